@@ -1,0 +1,30 @@
+"""Physics timestep and control rate, in one place (docs/DESIGN.md "Timing")."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+
+TIMESTEP_S = 0.002  # physics step
+SUBSTEPS = 10  # physics steps per control step
+CONTROL_DT_S = TIMESTEP_S * SUBSTEPS  # 50 Hz: one policy action, one reference frame
+
+# Divergence guard: a finger joint turning faster than this, or any non-finite state, means
+# the integration broke down (real fingers peak near 20 rad/s).
+MAX_QVEL = 500.0
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """MuJoCo options. Elliptic friction cones with a high impratio keep grasped objects
+    from creeping out of the hand (MuJoCo documentation, "Contact")."""
+
+    integrator: int = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+    cone: int = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+    impratio: float = 10.0
+    iterations: int = 50
+    ls_iterations: int = 20
+
+
+SOLVER = SolverConfig()

@@ -1,0 +1,242 @@
+"""The grasp environment (METHOD sections 4-8): ``reset(rng, obj, hand)`` and
+``step(state, action)``.
+
+``step`` advances the state it is given (its ``MjData`` is updated in place for speed) and
+is otherwise a pure function of (state, action): the same seed gives the same trajectory,
+bit for bit. The only randomness is the initial finger pose noise drawn in ``reset``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from . import observation as obs_mod
+from .config import MAX_QVEL, SUBSTEPS
+from .errors import InvalidInputError, SimulationDiverged
+from .hand import MAX_DOF_SPEED, HandSpec
+from .joints import DOF_EULER_SLOT, DOF_LOWER, DOF_UPPER, FINGERS, N_DOFS, N_JOINTS
+from .objects import ObjectSpec
+from .reference import Reference, load_default_reference
+from .reward import SETTINGS, RewardInputs, RewardSetting, reward_terms
+from .scene import Scene, build_scene
+from .wrist import wrist_offset
+
+INIT_NOISE_RAD = 0.02  # uniform +/- noise on the initial finger pose (about 1 degree)
+_SLOT_ROWS = np.array([s[0] for s in DOF_EULER_SLOT])
+_SLOT_COLS = np.array([s[1] for s in DOF_EULER_SLOT])
+_DISTMAX = 0.5  # m: mj_geomDistance search radius, beyond anything in the scene
+
+
+@dataclass
+class EnvState:
+    """One episode in progress. ``data`` belongs to this episode alone."""
+
+    scene: Scene
+    reference: Reference
+    setting: RewardSetting
+    data: mujoco.MjData
+    t: int = 0
+    ref_tips: np.ndarray = field(default_factory=lambda: np.zeros((0, 5, 3)))
+    prev_joint_pos: np.ndarray = field(default_factory=lambda: np.zeros((N_JOINTS, 3)))
+
+    @property
+    def phase(self) -> float:
+        return self.t / self.reference.n_steps
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.reference.n_steps
+
+
+@dataclass(frozen=True)
+class Sensed:
+    """What one control step measures; the observation, reward and metrics read it.
+
+    tips: float [5, 3] m hand frame. tip_vec: float [5, 3] m, fingertip surface to nearest
+    object point, hand frame. tip_distance: float [5] m (negative when penetrating).
+    touching: bool [5]. centroid_distance: m. penetration: m, deepest hand-object contact.
+    """
+
+    joint_pos: np.ndarray
+    tips: np.ndarray
+    tip_vec: np.ndarray
+    tip_distance: np.ndarray
+    touching: np.ndarray
+    centroid_distance: float
+    penetration: float
+
+
+@dataclass(frozen=True)
+class StepResult:
+    obs: np.ndarray  # float64 [OBS_SIZE]
+    reward: float
+    terms: dict[str, float]
+    sensed: Sensed
+    done: bool
+
+
+def _to_hand(d: mujoco.MjData, palm: int, points: np.ndarray) -> np.ndarray:
+    """World points float [k, 3] -> hand frame."""
+    rot = d.xmat[palm].reshape(3, 3)
+    return (points - d.xpos[palm]) @ rot
+
+
+_REF_TIPS: dict[tuple[HandSpec, str], np.ndarray] = {}
+
+
+def reference_tips(scene: Scene, ref: Reference) -> np.ndarray:
+    """float [n + 1, 5, 3] m, hand frame: fingertips of the reference pose on this hand."""
+    key = (scene.hand, ref.name + hashlib.sha1(ref.dof.tobytes()).hexdigest())
+    if key not in _REF_TIPS:
+        d = mujoco.MjData(scene.model)
+        out = np.empty((ref.dof.shape[0], len(FINGERS), 3))
+        for k, q in enumerate(ref.dof):
+            d.qpos[scene.dof_qpos] = q
+            mujoco.mj_kinematics(scene.model, d)
+            out[k] = _to_hand(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
+        _REF_TIPS[key] = out
+    return _REF_TIPS[key]
+
+
+def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
+    m = scene.model
+    tips_w = d.geom_xpos[scene.tip_geom]
+    fromto = np.zeros(6)
+    vec = np.empty((len(FINGERS), 3))
+    dist = np.empty(len(FINGERS))
+    for i, g in enumerate(scene.tip_geom):
+        dist[i] = mujoco.mj_geomDistance(m, d, int(g), scene.object_geom, _DISTMAX, fromto)
+        vec[i] = fromto[3:] - fromto[:3]
+    rot = d.xmat[scene.palm_body].reshape(3, 3)
+    ncon = d.ncon
+    g1, g2 = d.contact.geom1[:ncon], d.contact.geom2[:ncon]
+    on_obj = (g1 == scene.object_geom) | (g2 == scene.object_geom)
+    other = np.where(g1 == scene.object_geom, g2, g1)
+    touching = np.array([bool(np.any(on_obj & (other == g))) for g in scene.tip_geom])
+    hand_obj = on_obj & np.isin(other, scene.hand_geoms)
+    pen = float(max(0.0, -np.min(d.contact.dist[:ncon][hand_obj]))) if np.any(hand_obj) else 0.0
+    centroid = (scene.tip_mass @ tips_w) / scene.tip_mass.sum()  # eq. 14
+    return Sensed(
+        joint_pos=_to_hand(d, scene.palm_body, d.xpos[scene.joint_body]),
+        tips=_to_hand(d, scene.palm_body, tips_w),
+        tip_vec=vec @ rot,
+        tip_distance=dist,
+        touching=touching,
+        centroid_distance=float(np.linalg.norm(centroid - d.xpos[scene.object_body])),
+        penetration=pen,
+    )
+
+
+def observe(state: EnvState, s: Sensed, joint_vel: np.ndarray) -> np.ndarray:
+    d, sc = state.data, state.scene
+    q = d.qpos[sc.dof_qpos]
+    qd = d.qvel[sc.dof_qvel]
+    angle = np.zeros((N_JOINTS, 3))
+    angle[_SLOT_ROWS, _SLOT_COLS] = q
+    rate = np.zeros((N_JOINTS, 3))
+    rate[_SLOT_ROWS, _SLOT_COLS] = qd
+    return obs_mod.assemble(
+        {
+            "phase": np.array([state.phase]),
+            "scale": np.array([sc.obj.scale]),
+            "tip_distance_sum": np.array([np.sum(np.maximum(s.tip_distance, 0.0))]),
+            "centroid_distance": np.array([s.centroid_distance]),
+            "joint_pos": s.joint_pos,
+            "joint_angle": angle,
+            "joint_vel": joint_vel,
+            "joint_ang_vel": rate,
+            "tip_to_surface": s.tip_vec,
+        }
+    )
+
+
+def reset(
+    rng: np.random.Generator,
+    obj: ObjectSpec,
+    hand: HandSpec | None = None,
+    reference: Reference | None = None,
+    setting: str | RewardSetting = "ours",
+    init_noise: float = INIT_NOISE_RAD,
+) -> tuple[EnvState, np.ndarray]:
+    """Start an episode: the hand above the object in the reference's first pose."""
+    hand = hand or HandSpec()
+    ref = reference or load_default_reference()
+    if isinstance(setting, str):
+        if setting not in SETTINGS:
+            raise InvalidInputError(f"reward setting must be one of {list(SETTINGS)}, got {setting!r}")
+        setting = SETTINGS[setting]
+    scene = build_scene(hand, obj)
+    d = mujoco.MjData(scene.model)
+    q0 = np.clip(ref.dof[0] + rng.uniform(-init_noise, init_noise, N_DOFS), DOF_LOWER, DOF_UPPER)
+    d.qpos[scene.dof_qpos] = q0
+    d.act[scene.model.actuator_actadr[scene.finger_act]] = q0
+    mujoco.mj_forward(scene.model, d)
+    state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref))
+    s = sense(scene, d)
+    state.prev_joint_pos = s.joint_pos
+    return state, observe(state, s, np.zeros((N_JOINTS, 3)))
+
+
+def step(state: EnvState, action: np.ndarray) -> StepResult:
+    """Apply DoF velocities float [20] rad/s (clipped to +/- MAX_DOF_SPEED) for one control step."""
+    if state.done:
+        raise InvalidInputError(f"the episode ended at step {state.reference.n_steps}; call reset")
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (N_DOFS,) or not np.all(np.isfinite(a)):
+        raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
+    sc, d = state.scene, state.data
+    d.ctrl[sc.finger_act] = np.clip(a, -MAX_DOF_SPEED, MAX_DOF_SPEED)
+    d.ctrl[sc.wrist_act] = wrist_offset((state.t + 1) / state.reference.n_steps, state.reference.timeline)
+    resets = _bad_state_warnings(d)
+    mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
+    _check_divergence(d, state.t, resets)
+    state.t += 1
+    s = sense(sc, d)
+    joint_vel = (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * sc.model.opt.timestep)
+    state.prev_joint_pos = s.joint_pos
+    k = state.t
+    terms = reward_terms(
+        RewardInputs(
+            phase=state.phase,
+            dof=d.qpos[sc.dof_qpos],
+            ref_dof=state.reference.dof[k],
+            dof_vel=d.qvel[sc.dof_qvel],
+            ref_dof_vel=state.reference.velocity[k],
+            tips=s.tips,
+            ref_tips=state.ref_tips[k],
+            tip_distance=s.tip_distance,
+            touching=s.touching,
+            centroid_distance=s.centroid_distance,
+            max_tip_error=np.array([2.0 * sc.hand.finger_length(f) for f in FINGERS]),
+        ),
+        state.setting,
+    )
+    return StepResult(observe(state, s, joint_vel), terms["total"], terms, s, state.done)
+
+
+_BAD_STATE = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+def _bad_state_warnings(d: mujoco.MjData) -> int:
+    return sum(int(d.warning[w].number) for w in _BAD_STATE)
+
+
+def _check_divergence(d: mujoco.MjData, t: int, resets_before: int) -> None:
+    # MuJoCo resets the state itself when it meets NaN or huge values (a "bad QPOS/QVEL/QACC"
+    # warning):
+    # that reset is a divergence too, though the state it leaves is finite.
+    reset = _bad_state_warnings(d) > resets_before
+    bad_state = reset or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+    if bad_state or np.max(np.abs(d.qvel)) > MAX_QVEL:
+        raise SimulationDiverged(
+            f"simulation diverged at control step {t + 1}: expected finite joint speeds below "
+            f"{MAX_QVEL} rad/s, got max |qvel| = {np.max(np.abs(d.qvel)):.3g}"
+        )

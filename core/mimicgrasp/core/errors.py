@@ -1,0 +1,30 @@
+"""Domain errors. Every message says what was expected and what was given.
+
+The server maps each class to one HTTP status (a 4xx for input errors, never a 500).
+"""
+
+from __future__ import annotations
+
+
+class MimicGraspError(Exception):
+    """Base class of every error the core raises on purpose."""
+
+
+class InvalidInputError(MimicGraspError, ValueError):
+    """A caller-supplied value is outside what the core supports."""
+
+
+class InvalidObjectError(InvalidInputError):
+    """Unknown object shape, or a scale or pose out of the supported range."""
+
+
+class InvalidHandError(InvalidInputError):
+    """Finger scales of the wrong shape or outside the supported range."""
+
+
+class ReferenceFormatError(InvalidInputError):
+    """A reference clip (JSON or BVH) is malformed or lacks required bones or fields."""
+
+
+class SimulationDiverged(MimicGraspError):
+    """The physics produced NaN or exploding velocities; the rollout is not trustworthy."""

@@ -1,0 +1,139 @@
+"""The reward of METHOD section 8, eq. 4-14, term by term (docs/DESIGN.md "Reward").
+
+Every term comes back by name; imitation terms lie in [0, 1], penalty terms in [-1, 0].
+The normalisers max(.) are the largest deviation possible (docs/DESIGN.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from .hand import MAX_DOF_SPEED
+from .joints import DOF_LOWER, DOF_UPPER, JOINTS
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    w_p: float = 0.4  # eq. 6
+    w_v: float = 0.2  # eq. 6
+    w_e: float = 0.4  # eq. 6
+    w_rho: float = 0.25  # eq. 10
+    w_c: float = 0.5  # eq. 10
+    w_a: float = 0.25  # eq. 10
+    phi_trans: float = 0.4  # eq. 5, section 5
+    hang_phase: float = 0.6  # eq. 12
+    hang_penalty: float = 0.2  # eq. 12, per fingertip
+    distance_cap_m: float = 0.25  # max(||drho||) and max(||dc||): no fingertip is further
+
+
+@dataclass(frozen=True)
+class RewardSetting:
+    """How w^I and w^G of eq. 4 are set: constants, or w^G by the ramp of eq. 5."""
+
+    name: str
+    w_imitation: float
+    w_adaptive: float
+    adaptive_schedule: Literal["constant", "ramp"] = "constant"
+
+    def weights(self, phase: float, w: RewardWeights) -> tuple[float, float]:
+        if self.adaptive_schedule == "constant":
+            return self.w_imitation, self.w_adaptive
+        return self.w_imitation, self.w_adaptive * min(phase / w.phi_trans, 1.0)
+
+
+# The paper's four settings (Table 2 and Fig. 6).
+SETTINGS: dict[str, RewardSetting] = {
+    "imitation": RewardSetting("imitation", 1.0, 0.0),
+    "adaptation": RewardSetting("adaptation", 0.0, 1.0),
+    "deepmimic": RewardSetting("deepmimic", 1.0, 1.0),
+    "ours": RewardSetting("ours", 1.0, 1.0, "ramp"),
+}
+WEIGHTS = RewardWeights()
+
+# Start of each joint's DoFs in the 20-vector, for per-joint norms by np.add.reduceat.
+_JOINT_START = np.cumsum([0] + [len(j.dofs) for j in JOINTS[:-1]])
+_RANGE = np.array(DOF_UPPER) - np.array(DOF_LOWER)
+
+
+def _per_joint_norm(dev: np.ndarray) -> float:
+    """sum_i ||dev||^i over the 15 joints, for dev float [20]."""
+    return float(np.sum(np.sqrt(np.add.reduceat(dev * dev, _JOINT_START))))
+
+
+# eq. 7 normaliser: every joint at the opposite end of its range from the reference.
+MAX_POSE_DEV = _per_joint_norm(_RANGE)
+# eq. 8 normaliser: every DoF at full speed against a reference at full speed.
+MAX_VEL_DEV = _per_joint_norm(np.full(len(_RANGE), 2.0 * MAX_DOF_SPEED))
+
+
+@dataclass(frozen=True)
+class RewardInputs:
+    """Everything the reward reads at step t (hand frame for positions).
+
+    dof, ref_dof: float [20] rad. dof_vel, ref_dof_vel: float [20] rad/s.
+    tips, ref_tips: float [5, 3] m, fingertip centres, the reference's by forward
+    kinematics of the reference pose on this hand. tip_distance: float [5] m, to the
+    object's surface. touching: bool [5]. centroid_distance: m (eq. 3). max_tip_error:
+    float [5] m, the largest possible fingertip error (twice each finger's reach).
+    """
+
+    phase: float
+    dof: np.ndarray
+    ref_dof: np.ndarray
+    dof_vel: np.ndarray
+    ref_dof_vel: np.ndarray
+    tips: np.ndarray
+    ref_tips: np.ndarray
+    tip_distance: np.ndarray
+    touching: np.ndarray
+    centroid_distance: float
+    max_tip_error: np.ndarray
+
+
+def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEIGHTS) -> dict[str, float]:
+    """Named terms of eq. 4-13; ``total`` = w_I * R_I + w_G * R_G exactly."""
+    r_p = max(0.0, 1.0 - _per_joint_norm(x.dof - x.ref_dof) / MAX_POSE_DEV)  # eq. 7
+    r_v = max(0.0, 1.0 - _per_joint_norm(x.dof_vel - x.ref_dof_vel) / MAX_VEL_DEV)  # eq. 8
+    tip_err = np.linalg.norm(x.tips - x.ref_tips, axis=1)
+    r_e = max(0.0, 1.0 - float(tip_err.sum() / x.max_tip_error.sum()))  # eq. 9
+    cap = w.distance_cap_m
+    free = ~x.touching
+    d = np.minimum(np.maximum(x.tip_distance, 0.0), cap)
+    r_rho = -float(np.sum(d * free)) / (len(d) * cap)  # eq. 11
+    r_c = -min(x.centroid_distance, cap) / cap  # eq. 13
+    hanging = x.phase >= w.hang_phase
+    r_a = -w.hang_penalty * float(np.sum(free)) if hanging else 0.0  # eq. 12
+    r_imitation = w.w_p * r_p + w.w_v * r_v + w.w_e * r_e  # eq. 6
+    r_adaptive = w.w_rho * r_rho + w.w_c * r_c + w.w_a * r_a  # eq. 10
+    w_i, w_g = setting.weights(x.phase, w)  # eq. 5
+    return {
+        "r_p": r_p,
+        "r_v": r_v,
+        "r_e": r_e,
+        "r_rho": r_rho,
+        "r_c": r_c,
+        "r_a": r_a,
+        "imitation": r_imitation,
+        "adaptive": r_adaptive,
+        "w_imitation": w_i,
+        "w_adaptive": w_g,
+        "total": w_i * r_imitation + w_g * r_adaptive,  # eq. 4
+    }
+
+
+TERM_RANGES: dict[str, tuple[float, float]] = {
+    "r_p": (0.0, 1.0),
+    "r_v": (0.0, 1.0),
+    "r_e": (0.0, 1.0),
+    "r_rho": (-1.0, 0.0),
+    "r_c": (-1.0, 0.0),
+    "r_a": (-1.0, 0.0),
+    "imitation": (0.0, 1.0),
+    "adaptive": (-1.0, 0.0),
+    "w_imitation": (0.0, 1.0),
+    "w_adaptive": (0.0, 1.0),
+    "total": (-1.0, 1.0),
+}

@@ -1,0 +1,111 @@
+"""Scenes: one pure, cached function of (hand spec, object spec) -> compiled model.
+
+A ``Scene`` holds the read-only ``MjModel`` shared by every rollout of that pair and the
+indices the environment needs; each rollout makes its own ``MjData``.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .config import SOLVER, TIMESTEP_S
+from .hand import HandSpec, add_finger_actuators, add_hand
+from .joints import DOF_NAMES, FINGERS, JOINT_NAMES
+from .objects import ObjectSpec, add_object, add_table
+from .wrist import PALM_DOWN_QUAT, WRIST_AXES, WRIST_DAMPRATIO, WRIST_KP, wrist_start
+
+SCENE_CACHE_SIZE = 512
+
+
+@dataclass(frozen=True)
+class Scene:
+    hand: HandSpec
+    obj: ObjectSpec
+    model: mujoco.MjModel
+    dof_qpos: np.ndarray  # int [20]: qpos address of each finger DoF, joint-table order
+    dof_qvel: np.ndarray  # int [20]
+    finger_act: np.ndarray  # int [20]: actuator ids of the finger servos
+    wrist_act: np.ndarray  # int [3]
+    wrist_qpos: np.ndarray  # int [3]
+    joint_body: np.ndarray  # int [15]: body id moved by each joint
+    tip_geom: np.ndarray  # int [5]
+    tip_site: np.ndarray  # int [5]
+    tip_mass: np.ndarray  # float [5], kg (eq. 14 weights)
+    palm_body: int
+    object_body: int
+    object_geom: int
+    object_qpos: int  # address of the object's free joint (pos 3, quat 4)
+    table_geom: int
+    hand_geoms: np.ndarray  # int [n]: every collider of the hand
+
+
+def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
+    spec = mujoco.MjSpec()
+    spec.modelname = "mimicgrasp"
+    spec.compiler.degree = False  # every angle in this code base is in radians
+    spec.option.timestep = TIMESTEP_S
+    spec.option.integrator = SOLVER.integrator
+    spec.option.cone = SOLVER.cone
+    spec.option.impratio = SOLVER.impratio
+    spec.option.iterations = SOLVER.iterations
+    spec.option.ls_iterations = SOLVER.ls_iterations
+    world = spec.worldbody
+    world.add_light(pos=[0.0, -0.3, 0.8], dir=[0.0, 0.3, -0.8])
+    add_table(world, obj.solid)
+    add_object(world, obj)
+    mount = world.add_body(name="wrist", pos=list(wrist_start(obj, hand)), quat=list(PALM_DOWN_QUAT))
+    for axis_name, axis in WRIST_AXES.items():
+        mount.add_joint(name=f"wrist_{axis_name}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=list(axis))
+    palm = add_hand(mount, hand)
+    palm.pos = [0.0, 0.0, 0.0]
+    for axis_name in WRIST_AXES:
+        act = spec.add_actuator(name=f"wrist_{axis_name}", target=f"wrist_{axis_name}")
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        act.set_to_position(kp=WRIST_KP, dampratio=WRIST_DAMPRATIO)
+    add_finger_actuators(spec)
+    return spec
+
+
+@functools.lru_cache(maxsize=SCENE_CACHE_SIZE)
+def build_scene(hand: HandSpec, obj: ObjectSpec) -> Scene:
+    model = build_spec(hand, obj).compile()
+    return _index(hand, obj, model)
+
+
+def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
+    def jid(name: str) -> int:
+        return int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name))
+
+    def oid(kind: mujoco.mjtObj, name: str) -> int:
+        return int(mujoco.mj_name2id(m, kind, name))
+
+    dof_j = [jid(n) for n in DOF_NAMES]
+    wrist_j = [jid(f"wrist_{a}") for a in WRIST_AXES]
+    palm = oid(mujoco.mjtObj.mjOBJ_BODY, "palm")
+    obj_body = oid(mujoco.mjtObj.mjOBJ_BODY, "object")
+    tip_geom = np.array([oid(mujoco.mjtObj.mjOBJ_GEOM, f"{f}_tip") for f in FINGERS])
+    hand_bodies = {palm} | {oid(mujoco.mjtObj.mjOBJ_BODY, n) for n in JOINT_NAMES}
+    return Scene(
+        hand=hand,
+        obj=obj,
+        model=m,
+        dof_qpos=np.array([m.jnt_qposadr[j] for j in dof_j]),
+        dof_qvel=np.array([m.jnt_dofadr[j] for j in dof_j]),
+        finger_act=np.array([oid(mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in DOF_NAMES]),
+        wrist_act=np.array([oid(mujoco.mjtObj.mjOBJ_ACTUATOR, f"wrist_{a}") for a in WRIST_AXES]),
+        wrist_qpos=np.array([m.jnt_qposadr[j] for j in wrist_j]),
+        joint_body=np.array([oid(mujoco.mjtObj.mjOBJ_BODY, n) for n in JOINT_NAMES]),
+        tip_geom=tip_geom,
+        tip_site=np.array([oid(mujoco.mjtObj.mjOBJ_SITE, f"{f}_tip") for f in FINGERS]),
+        tip_mass=np.array([m.body_mass[m.geom_bodyid[g]] for g in tip_geom]),
+        palm_body=palm,
+        object_body=obj_body,
+        object_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "object"),
+        object_qpos=int(m.jnt_qposadr[jid("object")]),
+        table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table"),
+        hand_geoms=np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in hand_bodies]),
+    )

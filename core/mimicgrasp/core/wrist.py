@@ -1,0 +1,60 @@
+"""The scripted wrist (not the policy's): approach from above, hold during the grasp, lift,
+hold in the air. It adapts to the object's size and position (docs/DESIGN.md "Wrist").
+
+The wrist is a mount body with three world-aligned slide joints driven by stiff position
+servos; the palm hangs under it, palm down (hand Z, palmar, = world -Z; hand Y, distal,
+= world +Y; hand X, radial, = world -X: a right hand seen from above has its thumb on -X).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .hand import PALM_HALF, HandSpec
+from .objects import ObjectSpec
+from .reference import Timeline, min_jerk
+
+# Rotation of 180 degrees about Y: (w, x, y, z).
+PALM_DOWN_QUAT = (0.0, 0.0, 1.0, 0.0)
+# Slide axes in the mount's (palm-down) frame, chosen so that each equals a world axis.
+WRIST_AXES: dict[str, tuple[float, float, float]] = {
+    "x": (-1.0, 0.0, 0.0),
+    "y": (0.0, 1.0, 0.0),
+    "z": (0.0, 0.0, -1.0),
+}
+WRIST_KP = 4000.0  # N/m: a 0.3 kg load sags 0.7 mm
+WRIST_DAMPRATIO = 1.0
+
+APPROACH_HEIGHT_M = 0.10  # the wrist starts this far above its grasp pose
+LIFT_HEIGHT_M = 0.10  # and lifts the object this far
+PALM_CLEARANCE_M = 0.003  # gap between palm and object top at the grasp pose
+# Where the object's centre sits under the palm, hand frame: across, between the middle
+# and index roots; along, the MCP line just past the centre (0.1 radii), so the fingers wrap the
+# far side and small objects sit under the finger roots where the fingertips reach them.
+GRASP_X_M = 0.004
+MCP_LINE_Y_M = 0.085
+GRASP_BACKOFF_RADII = 0.1
+
+
+def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
+    """float64 [3], world m: the palm origin (wrist centre) at the grasp pose."""
+    del hand  # the grasp pose depends on the palm only, which finger scales leave alone
+    radius = obj.size / 2.0
+    x_hand = GRASP_X_M
+    y_hand = MCP_LINE_Y_M - GRASP_BACKOFF_RADII * radius
+    top = obj.offset[0], obj.offset[1], obj.size
+    # hand X = world -X, hand Y = world +Y (see module doc).
+    return np.array([top[0] + x_hand, top[1] - y_hand, top[2] + PALM_CLEARANCE_M + PALM_HALF[2]])
+
+
+def wrist_start(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
+    """float64 [3], world m: the wrist at phase 0."""
+    return wrist_grasp_pos(obj, hand) + np.array([0.0, 0.0, APPROACH_HEIGHT_M])
+
+
+def wrist_offset(phase: float, timeline: Timeline) -> np.ndarray:
+    """float64 [3], m: slide-joint targets (displacement from ``wrist_start``) at ``phase``."""
+    down = min_jerk(phase / timeline.approach_end) * APPROACH_HEIGHT_M
+    lift_span = timeline.lift_end - timeline.lift_start
+    up = min_jerk((phase - timeline.lift_start) / lift_span) * LIFT_HEIGHT_M
+    return np.array([0.0, 0.0, up - down])

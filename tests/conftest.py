@@ -1,0 +1,33 @@
+"""Shared test grid: every primitive x the paper's scales x the paper's hands."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+
+from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
+from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
+from mimicgrasp.core.objects import SHAPES, ObjectSpec
+from mimicgrasp.core.rollout import RolloutResult, rollout
+
+SCALES = (0.3, 0.5, 0.75, 1.0, 1.2)
+HANDS = tuple(HAND_PRESETS)  # normal 1.0, short 0.7, long 1.3, mixed
+GRID = [(s, lam, h) for s in SHAPES for lam in SCALES for h in HANDS]
+GRID_IDS = [f"{s}-{lam}-{h}" for s, lam, h in GRID]
+
+
+@functools.cache
+def baseline_rollout(policy: str, shape: str, scale: float, hand: str, seed: int = 0) -> RolloutResult:
+    """One rollout per grid cell and baseline, shared by the tests of a worker."""
+    pol = ReplayPolicy() if policy == "replay" else CurlUntilContactPolicy()
+    return rollout(pol, ObjectSpec(shape, scale), HAND_PRESETS[hand], seed=seed)
+
+
+@pytest.fixture(params=GRID, ids=GRID_IDS)
+def cell(request: pytest.FixtureRequest) -> tuple[str, float, str]:
+    return request.param  # type: ignore[no-any-return]
+
+
+def hand_of(name: str) -> HandSpec:
+    return HAND_PRESETS[name]

@@ -1,0 +1,133 @@
+"""Environment invariants over the whole grid: start, determinism, reward, observation."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from mimicgrasp.core import env, observation
+from mimicgrasp.core.errors import InvalidInputError, SimulationDiverged
+from mimicgrasp.core.joints import N_DOFS
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.reward import SETTINGS, TERM_RANGES, WEIGHTS, RewardSetting
+
+from .conftest import baseline_rollout, hand_of
+
+
+def test_observation_has_the_papers_199_values() -> None:
+    assert observation.OBS_SIZE == 199
+    starts = [observation.SLICES[f.name].start for f in observation.FIELDS]
+    assert starts == sorted(starts) and starts[0] == 0
+
+
+def test_no_initial_penetration(cell: tuple[str, float, str]) -> None:
+    shape, scale, hand = cell
+    state, obs = env.reset(np.random.default_rng(0), ObjectSpec(shape, scale), hand_of(hand))
+    d = state.data
+    assert obs.shape == (observation.OBS_SIZE,)
+    assert np.all(np.isfinite(obs))
+    # The object rests on the table (touching it, not sunk) and nothing touches the hand.
+    for i in range(d.ncon):
+        c = d.contact[i]
+        pair = {c.geom1, c.geom2}
+        assert pair == {state.scene.object_geom, state.scene.table_geom}, "hand in contact at start"
+        assert c.dist > -1e-4
+    # Two seconds of the approach-free rest: the object stays where it was put.
+    before = d.xpos[state.scene.object_body].copy()
+    mujoco.mj_step(state.scene.model, d, nstep=50)
+    assert np.linalg.norm(d.xpos[state.scene.object_body] - before) < 1e-3
+
+
+def test_same_seed_same_trajectory_bit_for_bit(cell: tuple[str, float, str]) -> None:
+    shape, scale, hand = cell
+    a = baseline_rollout("curl", shape, scale, hand, seed=3)
+    baseline_rollout.cache_clear()  # force a genuinely new rollout
+    b = baseline_rollout("curl", shape, scale, hand, seed=3)
+    assert a is not b
+    assert np.array_equal(a.trajectory.dof, b.trajectory.dof)
+    assert np.array_equal(a.trajectory.object_pos, b.trajectory.object_pos)
+    assert np.array_equal(a.trajectory.terms["total"], b.trajectory.terms["total"])
+
+
+def test_different_seeds_differ() -> None:
+    a = baseline_rollout("replay", "sphere", 0.75, "normal", seed=1)
+    b = baseline_rollout("replay", "sphere", 0.75, "normal", seed=2)
+    assert not np.array_equal(a.trajectory.dof, b.trajectory.dof)
+
+
+def _check_terms(terms: dict[str, np.ndarray], setting: RewardSetting) -> None:
+    for name, values in terms.items():
+        lo, hi = TERM_RANGES[name]
+        assert np.all(np.isfinite(values)), name
+        assert np.all(values >= lo - 1e-12) and np.all(values <= hi + 1e-12), name
+    imitation = WEIGHTS.w_p * terms["r_p"] + WEIGHTS.w_v * terms["r_v"] + WEIGHTS.w_e * terms["r_e"]
+    adaptive = WEIGHTS.w_rho * terms["r_rho"] + WEIGHTS.w_c * terms["r_c"] + WEIGHTS.w_a * terms["r_a"]
+    assert np.array_equal(imitation, terms["imitation"])
+    assert np.array_equal(adaptive, terms["adaptive"])
+    assert np.array_equal(terms["w_imitation"] * imitation + terms["w_adaptive"] * adaptive, terms["total"])
+
+
+def test_reward_terms_in_range_and_total_is_weighted_sum(cell: tuple[str, float, str]) -> None:
+    shape, scale, hand = cell
+    for policy in ("replay", "curl"):
+        _check_terms(baseline_rollout(policy, shape, scale, hand).trajectory.terms, SETTINGS["ours"])
+
+
+@pytest.mark.parametrize("setting", list(SETTINGS))
+def test_every_setting_weights(setting: str) -> None:
+    from mimicgrasp.core.baselines import CurlUntilContactPolicy
+    from mimicgrasp.core.rollout import rollout
+
+    res = rollout(CurlUntilContactPolicy(), ObjectSpec("sphere", 0.75), setting=setting)
+    terms = res.trajectory.terms
+    _check_terms(terms, SETTINGS[setting])
+    phase = np.arange(1, res.reference.n_steps + 1) / res.reference.n_steps
+    expected = {
+        "imitation": (np.ones_like(phase), np.zeros_like(phase)),
+        "adaptation": (np.zeros_like(phase), np.ones_like(phase)),
+        "deepmimic": (np.ones_like(phase), np.ones_like(phase)),
+        "ours": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),  # eq. 5
+    }[setting]
+    assert np.allclose(terms["w_imitation"], expected[0])
+    assert np.allclose(terms["w_adaptive"], expected[1])
+
+
+def test_hanging_penalty_only_after_phase_0_6() -> None:
+    res = baseline_rollout("replay", "sphere", 0.3, "normal")  # the replay never touches it
+    terms = res.trajectory.terms
+    phase = np.arange(1, res.reference.n_steps + 1) / res.reference.n_steps
+    assert np.all(terms["r_a"][phase < WEIGHTS.hang_phase] == 0.0)
+    free = ~res.trajectory.touching[1:]
+    late = phase >= WEIGHTS.hang_phase
+    assert np.allclose(terms["r_a"][late], -WEIGHTS.hang_penalty * free[late].sum(axis=1))
+
+
+def test_bad_actions_are_refused() -> None:
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    with pytest.raises(InvalidInputError, match="20 finite velocities"):
+        env.step(state, np.zeros(N_DOFS - 1))
+    with pytest.raises(InvalidInputError, match="finite"):
+        env.step(state, np.full(N_DOFS, math.nan))
+    while not state.done:
+        env.step(state, np.zeros(N_DOFS))
+    with pytest.raises(InvalidInputError, match="episode ended"):
+        env.step(state, np.zeros(N_DOFS))
+
+
+def test_divergence_is_a_domain_error() -> None:
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    state.data.qvel[state.scene.dof_qvel[0]] = 1e9  # an exploding joint
+    with pytest.raises(SimulationDiverged, match="diverged"):
+        env.step(state, np.zeros(N_DOFS))
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    state.data.qpos[state.scene.object_qpos] = math.nan
+    with pytest.raises(SimulationDiverged):
+        env.step(state, np.zeros(N_DOFS))
+
+
+def test_unknown_setting_is_refused() -> None:
+    with pytest.raises(InvalidInputError, match="reward setting must be one of"):
+        env.reset(np.random.default_rng(0), ObjectSpec(), setting="best")

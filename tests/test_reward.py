@@ -1,0 +1,73 @@
+"""eq. 4-14 on hand-made inputs whose answer is known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mimicgrasp.core.joints import DOF_LOWER, DOF_UPPER, N_DOFS
+from mimicgrasp.core.reward import MAX_POSE_DEV, SETTINGS, WEIGHTS, RewardInputs, reward_terms
+
+
+def _inputs(**over: object) -> RewardInputs:
+    tips = np.arange(15, dtype=float).reshape(5, 3) * 0.01
+    base: dict[str, object] = {
+        "phase": 0.5,
+        "dof": np.zeros(N_DOFS),
+        "ref_dof": np.zeros(N_DOFS),
+        "dof_vel": np.zeros(N_DOFS),
+        "ref_dof_vel": np.zeros(N_DOFS),
+        "tips": tips,
+        "ref_tips": tips.copy(),
+        "tip_distance": np.zeros(5),
+        "touching": np.ones(5, dtype=bool),
+        "centroid_distance": 0.0,
+        "max_tip_error": np.full(5, 0.2),
+    }
+    base.update(over)
+    return RewardInputs(**base)  # type: ignore[arg-type]
+
+
+def test_perfect_imitation_and_grasp() -> None:
+    t = reward_terms(_inputs(), SETTINGS["deepmimic"])
+    assert (t["r_p"], t["r_v"], t["r_e"]) == (1.0, 1.0, 1.0)
+    assert (t["r_rho"], t["r_c"], t["r_a"]) == (0.0, 0.0, 0.0)
+    assert t["total"] == pytest.approx(1.0)
+
+
+def test_pose_term_is_zero_at_the_largest_deviation() -> None:
+    t = reward_terms(_inputs(dof=np.array(DOF_LOWER), ref_dof=np.array(DOF_UPPER)), SETTINGS["imitation"])
+    assert t["r_p"] == pytest.approx(0.0, abs=1e-12)
+    one = np.zeros(N_DOFS)
+    one[5] = 0.3  # one DoF 0.3 rad off: r_p = 1 - 0.3 / max (eq. 7)
+    assert reward_terms(_inputs(dof=one), SETTINGS["imitation"])["r_p"] == pytest.approx(
+        1 - 0.3 / MAX_POSE_DEV
+    )
+
+
+def test_fingertip_penalty_counts_only_free_fingertips() -> None:
+    touching = np.array([True, False, True, False, True])
+    dist = np.array([0.0, 0.05, 0.0, 0.10, 0.0])
+    t = reward_terms(_inputs(touching=touching, tip_distance=dist), SETTINGS["adaptation"])
+    assert t["r_rho"] == pytest.approx(-(0.05 + 0.10) / (5 * WEIGHTS.distance_cap_m))  # eq. 11
+
+
+@pytest.mark.parametrize(("phase", "expected"), [(0.59, 0.0), (0.6, -0.4), (0.9, -0.4)])
+def test_hanging_penalty(phase: float, expected: float) -> None:
+    touching = np.array([True, False, True, False, True])
+    t = reward_terms(_inputs(phase=phase, touching=touching), SETTINGS["adaptation"])
+    assert t["r_a"] == pytest.approx(expected)  # eq. 12: -0.2 per free fingertip after 0.6
+
+
+def test_centroid_penalty_is_capped() -> None:
+    t = reward_terms(_inputs(centroid_distance=10.0), SETTINGS["adaptation"])
+    assert t["r_c"] == -1.0
+    t = reward_terms(_inputs(centroid_distance=0.05), SETTINGS["adaptation"])
+    assert t["r_c"] == pytest.approx(-0.05 / WEIGHTS.distance_cap_m)  # eq. 13
+
+
+@pytest.mark.parametrize(("phase", "w_g"), [(0.0, 0.0), (0.2, 0.5), (0.4, 1.0), (0.8, 1.0)])
+def test_eq5_ramp(phase: float, w_g: float) -> None:
+    t = reward_terms(_inputs(phase=phase, centroid_distance=0.1), SETTINGS["ours"])
+    assert t["w_adaptive"] == pytest.approx(w_g)
+    assert t["total"] == pytest.approx(t["imitation"] + w_g * t["adaptive"])
