@@ -152,3 +152,17 @@ def clamp_to_limits(dof: np.ndarray, source: str) -> tuple[np.ndarray, tuple[str
             f"{source} exceeds the Table 1 joint limits; clamped {detail}", UserWarning, stacklevel=3
         )
     return clipped, tuple(DOF_NAMES[i] for i in out)
+
+
+def markdown_table() -> str:
+    """The joint table as the README shows it (a test keeps the README in step)."""
+    rows = [
+        "| # | DoF | joint | axis | lower (deg) | upper (deg) | rest (deg) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for i, d in enumerate(DOFS):
+        kind = "flexion (X)" if d.axis == "x" else "abduction (Z)"
+        rows.append(
+            f"| {i} | `{d.name}` | {d.joint} | {kind} | {d.lower_deg:g} | {d.upper_deg:g} | {d.rest_deg:g} |"
+        )
+    return "\n".join(rows)
