@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from mimicgrasp.core.joints import DOF_LOWER, DOF_UPPER, N_DOFS
-from mimicgrasp.core.reward import MAX_POSE_DEV, SETTINGS, WEIGHTS, RewardInputs, reward_terms
+from mimicgrasp.core.metrics import D_MIN, sequence_similarity
+from mimicgrasp.core.reward import (
+    MAX_POSE_DEV,
+    POSE_TOLERANCE_RAD,
+    SETTINGS,
+    RewardInputs,
+    reward_terms,
+)
 
 
 def _inputs(**over: object) -> RewardInputs:
@@ -22,7 +29,8 @@ def _inputs(**over: object) -> RewardInputs:
         "tip_distance": np.zeros(5),
         "touching": np.ones(5, dtype=bool),
         "centroid_distance": 0.0,
-        "max_tip_error": np.full(5, 0.2),
+        "finger_length": np.full(5, 0.1),
+        "object_size": 0.075,
     }
     base.update(over)
     return RewardInputs(**base)  # type: ignore[arg-type]
@@ -35,9 +43,14 @@ def test_perfect_imitation_and_grasp() -> None:
     assert t["total"] == pytest.approx(1.0)
 
 
-def test_pose_term_is_zero_at_the_largest_deviation() -> None:
-    t = reward_terms(_inputs(dof=np.array(DOF_LOWER), ref_dof=np.array(DOF_UPPER)), SETTINGS["imitation"])
+def test_pose_term_reaches_zero_where_eq15_stops_matching() -> None:
+    edge = np.full(N_DOFS, POSE_TOLERANCE_RAD)
+    assert np.sum(edge**2) == pytest.approx(D_MIN)  # the frame-match boundary of eq. 15
+    assert sequence_similarity(0.99 * edge[None], np.zeros((1, N_DOFS))) == 1.0
+    t = reward_terms(_inputs(dof=edge), SETTINGS["imitation"])
     assert t["r_p"] == pytest.approx(0.0, abs=1e-12)
+    far = reward_terms(_inputs(dof=np.array(DOF_LOWER), ref_dof=np.array(DOF_UPPER)), SETTINGS["imitation"])
+    assert far["r_p"] == 0.0  # clipped, never negative
     one = np.zeros(N_DOFS)
     one[5] = 0.3  # one DoF 0.3 rad off: r_p = 1 - 0.3 / max (eq. 7)
     assert reward_terms(_inputs(dof=one), SETTINGS["imitation"])["r_p"] == pytest.approx(
@@ -49,7 +62,8 @@ def test_fingertip_penalty_counts_only_free_fingertips() -> None:
     touching = np.array([True, False, True, False, True])
     dist = np.array([0.0, 0.05, 0.0, 0.10, 0.0])
     t = reward_terms(_inputs(touching=touching, tip_distance=dist), SETTINGS["adaptation"])
-    assert t["r_rho"] == pytest.approx(-(0.05 + 0.10) / (5 * WEIGHTS.distance_cap_m))  # eq. 11
+    # eq. 11, each distance capped at the object's size (0.075 m here)
+    assert t["r_rho"] == pytest.approx(-(0.05 + 0.075) / (5 * 0.075))
 
 
 @pytest.mark.parametrize(("phase", "expected"), [(0.59, 0.0), (0.6, -0.4), (0.9, -0.4)])
@@ -63,7 +77,7 @@ def test_centroid_penalty_is_capped() -> None:
     t = reward_terms(_inputs(centroid_distance=10.0), SETTINGS["adaptation"])
     assert t["r_c"] == -1.0
     t = reward_terms(_inputs(centroid_distance=0.05), SETTINGS["adaptation"])
-    assert t["r_c"] == pytest.approx(-0.05 / WEIGHTS.distance_cap_m)  # eq. 13
+    assert t["r_c"] == pytest.approx(-0.05 / 0.075)  # eq. 13, as eta
 
 
 @pytest.mark.parametrize(("phase", "w_g"), [(0.0, 0.0), (0.2, 0.5), (0.4, 1.0), (0.8, 1.0)])

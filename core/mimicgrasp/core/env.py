@@ -8,7 +8,7 @@ bit for bit. The only randomness is the initial finger pose noise drawn in ``res
 
 from __future__ import annotations
 
-import hashlib
+import functools
 from dataclasses import dataclass, field
 
 import mujoco
@@ -42,6 +42,7 @@ class EnvState:
     t: int = 0
     ref_tips: np.ndarray = field(default_factory=lambda: np.zeros((0, 5, 3)))
     prev_joint_pos: np.ndarray = field(default_factory=lambda: np.zeros((N_JOINTS, 3)))
+    finger_length: np.ndarray = field(default_factory=lambda: np.zeros(len(FINGERS)))
 
     @property
     def phase(self) -> float:
@@ -85,21 +86,23 @@ def _to_hand(d: mujoco.MjData, palm: int, points: np.ndarray) -> np.ndarray:
     return (points - d.xpos[palm]) @ rot
 
 
-_REF_TIPS: dict[tuple[HandSpec, str], np.ndarray] = {}
-
-
 def reference_tips(scene: Scene, ref: Reference) -> np.ndarray:
     """float [n + 1, 5, 3] m, hand frame: fingertips of the reference pose on this hand."""
-    key = (scene.hand, ref.name + hashlib.sha1(ref.dof.tobytes()).hexdigest())
-    if key not in _REF_TIPS:
-        d = mujoco.MjData(scene.model)
-        out = np.empty((ref.dof.shape[0], len(FINGERS), 3))
-        for k, q in enumerate(ref.dof):
-            d.qpos[scene.dof_qpos] = q
-            mujoco.mj_kinematics(scene.model, d)
-            out[k] = _to_hand(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
-        _REF_TIPS[key] = out
-    return _REF_TIPS[key]
+    return _reference_tips(scene, ref.name, ref.dof.tobytes())
+
+
+@functools.lru_cache(maxsize=256)
+def _reference_tips(scene: Scene, name: str, dof_bytes: bytes) -> np.ndarray:
+    del name  # part of the cache key only
+    dof = np.frombuffer(dof_bytes).reshape(-1, N_DOFS)
+    d = mujoco.MjData(scene.model)
+    out = np.empty((dof.shape[0], len(FINGERS), 3))
+    for k, q in enumerate(dof):
+        d.qpos[scene.dof_qpos] = q
+        mujoco.mj_kinematics(scene.model, d)
+        out[k] = _to_hand(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
+    out.setflags(write=False)
+    return out
 
 
 def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
@@ -175,7 +178,8 @@ def reset(
     d.qpos[scene.dof_qpos] = q0
     d.act[scene.model.actuator_actadr[scene.finger_act]] = q0
     mujoco.mj_forward(scene.model, d)
-    state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref))
+    lengths = np.array([hand.finger_length(f) for f in FINGERS])
+    state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
     s = sense(scene, d)
     state.prev_joint_pos = s.joint_pos
     return state, observe(state, s, np.zeros((N_JOINTS, 3)))
@@ -211,7 +215,8 @@ def step(state: EnvState, action: np.ndarray) -> StepResult:
             tip_distance=s.tip_distance,
             touching=s.touching,
             centroid_distance=s.centroid_distance,
-            max_tip_error=np.array([2.0 * sc.hand.finger_length(f) for f in FINGERS]),
+            finger_length=state.finger_length,
+            object_size=sc.obj.size,
         ),
         state.setting,
     )

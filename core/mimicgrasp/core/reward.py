@@ -1,7 +1,9 @@
 """The reward of METHOD section 8, eq. 4-14, term by term (docs/DESIGN.md "Reward").
 
 Every term comes back by name; imitation terms lie in [0, 1], penalty terms in [-1, 0].
-The normalisers max(.) are the largest deviation possible (docs/DESIGN.md).
+The normalisers max(.) are the largest deviation that still counts (docs/DESIGN.md): for the
+pose, the deviation at which a frame stops matching the reference in eq. 15 (d_min); for the
+fingertip and centroid distances, the object's size.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from typing import Literal
 import numpy as np
 
 from .hand import MAX_DOF_SPEED
-from .joints import DOF_LOWER, DOF_UPPER, JOINTS
+from .joints import JOINTS, N_DOFS
+from .metrics import D_MIN
 
 
 @dataclass(frozen=True)
@@ -26,7 +29,7 @@ class RewardWeights:
     phi_trans: float = 0.4  # eq. 5, section 5
     hang_phase: float = 0.6  # eq. 12
     hang_penalty: float = 0.2  # eq. 12, per fingertip
-    distance_cap_m: float = 0.25  # max(||drho||) and max(||dc||): no fingertip is further
+
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,6 @@ WEIGHTS = RewardWeights()
 
 # Start of each joint's DoFs in the 20-vector, for per-joint norms by np.add.reduceat.
 _JOINT_START = np.cumsum([0] + [len(j.dofs) for j in JOINTS[:-1]])
-_RANGE = np.array(DOF_UPPER) - np.array(DOF_LOWER)
 
 
 def _per_joint_norm(dev: np.ndarray) -> float:
@@ -63,10 +65,13 @@ def _per_joint_norm(dev: np.ndarray) -> float:
     return float(np.sum(np.sqrt(np.add.reduceat(dev * dev, _JOINT_START))))
 
 
-# eq. 7 normaliser: every joint at the opposite end of its range from the reference.
-MAX_POSE_DEV = _per_joint_norm(_RANGE)
+# The per-DoF deviation at which a frame stops matching in eq. 15: 20 DoFs each off by
+# delta have a squared distance of 20 delta^2 = d_min.
+POSE_TOLERANCE_RAD = float(np.sqrt(D_MIN / N_DOFS))
+# eq. 7 normaliser: every DoF off by that tolerance (2.70 rad summed over the joints).
+MAX_POSE_DEV = _per_joint_norm(np.full(N_DOFS, POSE_TOLERANCE_RAD))
 # eq. 8 normaliser: every DoF at full speed against a reference at full speed.
-MAX_VEL_DEV = _per_joint_norm(np.full(len(_RANGE), 2.0 * MAX_DOF_SPEED))
+MAX_VEL_DEV = _per_joint_norm(np.full(N_DOFS, 2.0 * MAX_DOF_SPEED))
 
 
 @dataclass(frozen=True)
@@ -90,7 +95,8 @@ class RewardInputs:
     tip_distance: np.ndarray
     touching: np.ndarray
     centroid_distance: float
-    max_tip_error: np.ndarray
+    finger_length: np.ndarray
+    object_size: float
 
 
 def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEIGHTS) -> dict[str, float]:
@@ -98,12 +104,14 @@ def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEI
     r_p = max(0.0, 1.0 - _per_joint_norm(x.dof - x.ref_dof) / MAX_POSE_DEV)  # eq. 7
     r_v = max(0.0, 1.0 - _per_joint_norm(x.dof_vel - x.ref_dof_vel) / MAX_VEL_DEV)  # eq. 8
     tip_err = np.linalg.norm(x.tips - x.ref_tips, axis=1)
-    r_e = max(0.0, 1.0 - float(tip_err.sum() / x.max_tip_error.sum()))  # eq. 9
-    cap = w.distance_cap_m
+    # eq. 9: a finger turned by the pose tolerance at its root moves its tip by about
+    # length x tolerance; that, summed over the fingers, is the normaliser.
+    r_e = max(0.0, 1.0 - float(tip_err.sum() / (POSE_TOLERANCE_RAD * x.finger_length.sum())))
+    size = x.object_size
     free = ~x.touching
-    d = np.minimum(np.maximum(x.tip_distance, 0.0), cap)
-    r_rho = -float(np.sum(d * free)) / (len(d) * cap)  # eq. 11
-    r_c = -min(x.centroid_distance, cap) / cap  # eq. 13
+    d = np.minimum(np.maximum(x.tip_distance, 0.0), size)
+    r_rho = -float(np.sum(d * free)) / (len(d) * size)  # eq. 11, each fingertip capped at D
+    r_c = -min(x.centroid_distance, size) / size  # eq. 13: like eta (eq. 16), capped at 1
     hanging = x.phase >= w.hang_phase
     r_a = -w.hang_penalty * float(np.sum(free)) if hanging else 0.0  # eq. 12
     r_imitation = w.w_p * r_p + w.w_v * r_v + w.w_e * r_e  # eq. 6

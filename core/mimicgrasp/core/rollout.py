@@ -63,8 +63,11 @@ class RolloutResult:
         return float(np.sum(self.trajectory.terms["total"]))
 
 
-class _Recorder:
-    def __init__(self, n: int, record_obs: bool) -> None:
+class EpisodeRecorder:
+    """Collects one episode step by step and turns it into a Trajectory and its metrics.
+    The rollout below and the trainer's batched workers both record through it."""
+
+    def __init__(self, record_obs: bool = False) -> None:
         self.rows: dict[str, list[np.ndarray]] = {
             k: [] for k in ("dof", "palm", "opos", "oquat", "touch", "dc", "pen")
         }
@@ -83,6 +86,11 @@ class _Recorder:
         r["pen"].append(np.array(sensed.penetration))
         if self.obs is not None:
             self.obs.append(obs)
+
+    def add_step(self, state: env.EnvState, res: env.StepResult) -> None:
+        self.add(state, res.sensed, res.obs)
+        for k, v in res.terms.items():
+            self.terms.setdefault(k, []).append(v)
 
     def trajectory(self) -> Trajectory:
         r = {k: np.array(v) for k, v in self.rows.items()}
@@ -116,16 +124,19 @@ def rollout(
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
     state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise)
-    rec = _Recorder(ref.n_steps, record_obs)
+    rec = EpisodeRecorder(record_obs)
     rec.add(state, env.sense(state.scene, state.data), obs)
     policy.reset()
     while not state.done:
         res = env.step(state, policy.act(obs))
         obs = res.obs
-        rec.add(state, res.sensed, obs)
-        for k, v in res.terms.items():
-            rec.terms.setdefault(k, []).append(v)
+        rec.add_step(state, res)
     traj = rec.trajectory()
+    return RolloutResult(obj, hand, ref, seed, traj, episode_metrics(traj, obj, ref))
+
+
+def episode_metrics(traj: Trajectory, obj: ObjectSpec, ref: Reference) -> GraspMetrics:
+    """All metrics of one recorded episode (metrics.py)."""
     tl = ref.timeline
     view = TrajectoryView(
         dof=traj.dof,
@@ -138,5 +149,4 @@ def rollout(
         phase=np.arange(ref.n_steps + 1) / ref.n_steps,
         control_dt=CONTROL_DT_S,
     )
-    metrics = grasp_metrics(view, obj.size, LIFT_HEIGHT_M, tl.close_end, tl.lift_start, tl.lift_end)
-    return RolloutResult(obj, hand, ref, seed, traj, metrics)
+    return grasp_metrics(view, obj.size, LIFT_HEIGHT_M, tl.close_end, tl.lift_start, tl.lift_end)

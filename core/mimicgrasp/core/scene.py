@@ -21,7 +21,7 @@ from .wrist import PALM_DOWN_QUAT, WRIST_AXES, WRIST_DAMPRATIO, WRIST_KP, wrist_
 SCENE_CACHE_SIZE = 512
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity hash: scenes are cached, one per spec pair
 class Scene:
     hand: HandSpec
     obj: ObjectSpec

@@ -1,0 +1,152 @@
+"""Trainer throughput, side by side in one run on this machine:
+
+- the raw simulation ceiling: the same batched stepping (16 environments, 2 worker
+  processes) with a constant action, no policy;
+- the same batch stepped by threads in one process, and in one process alone (why workers);
+- MimicGrasp's PPO end to end (collection + learning) on the same 16 environments;
+- Stable-Baselines3 PPO on the same environment (a gymnasium wrapper of the core), same
+  network, same batch, SubprocVecEnv (one process per environment, SB3's multi-core way).
+
+Run: .venv/bin/pip install -e '.[bench]' && .venv/bin/python bench/trainer.py [--updates 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from mimicgrasp.core import env
+from mimicgrasp.core.hand import MAX_DOF_SPEED
+from mimicgrasp.core.joints import N_DOFS
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.observation import OBS_SIZE
+from mimicgrasp.trainer.config import PRESETS
+from mimicgrasp.trainer.train import train
+from mimicgrasp.trainer.vecenv import VecEnv, _Shard
+
+NUM_ENVS = 16
+T = 180  # one episode
+
+
+def ceiling(updates: int) -> float:
+    cfg = PRESETS["ours"][1]
+    action = np.full((NUM_ENVS, N_DOFS), 0.3)
+    with VecEnv(NUM_ENVS, 2, cfg.task, cfg.setting, 0) as vec:
+        vec.reset()
+        t0 = time.perf_counter()
+        for _ in range(updates * T):
+            vec.step(action)
+        return updates * T * NUM_ENVS / (time.perf_counter() - t0)
+
+
+def in_process(updates: int, threads: int) -> float:
+    cfg = PRESETS["ours"][1]
+    seeds = np.random.SeedSequence(0).spawn(NUM_ENVS)
+    shards = [_Shard(list(part), cfg.task, cfg.setting) for part in np.array_split(np.array(seeds), threads)]
+    for s in shards:
+        s.reset()
+    action = np.full((NUM_ENVS // threads, N_DOFS), 0.3)
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in range(updates * T):
+            list(pool.map(lambda s: s.step(action[: len(s.states)]), shards))
+    return updates * T * NUM_ENVS / (time.perf_counter() - t0)
+
+
+def ours(updates: int) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = replace(PRESETS["ours"][1], out_dir=tmp, total_steps=updates * T * NUM_ENVS, progress=False)
+        t0 = time.perf_counter()
+        train(cfg)
+        return updates * T * NUM_ENVS / (time.perf_counter() - t0)
+
+
+class GraspGymEnv:
+    """The core environment behind gymnasium's interface, for SB3 (benchmark only)."""
+
+    def __init__(self) -> None:
+        import gymnasium as gym
+
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_SIZE,), np.float32)
+        self.action_space = gym.spaces.Box(-MAX_DOF_SPEED, MAX_DOF_SPEED, (N_DOFS,), np.float32)
+        self.metadata: dict[str, Any] = {}
+        self.render_mode = None
+        self.spec = None
+        self.rng = np.random.default_rng(0)
+        self.state: env.EnvState | None = None
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        shape = str(self.rng.choice(["sphere", "cube", "cylinder"]))
+        self.state, obs = env.reset(self.rng, ObjectSpec(shape, round(float(self.rng.uniform(0.3, 1.25)), 2)))
+        return obs.astype(np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        assert self.state is not None
+        res = env.step(self.state, np.asarray(action, dtype=np.float64))
+        return res.obs.astype(np.float32), res.reward, res.done, False, {}
+
+    def close(self) -> None:
+        return None
+
+
+def _make_gym() -> Any:
+    import gymnasium as gym
+
+    class Wrapped(GraspGymEnv, gym.Env):  # type: ignore[misc]
+        pass
+
+    return Wrapped()
+
+
+def sb3(updates: int) -> float:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    vec = make_vec_env(_make_gym, n_envs=NUM_ENVS, vec_env_cls=SubprocVecEnv, seed=0)
+    model = PPO("MlpPolicy", vec, n_steps=T, batch_size=T * NUM_ENVS // 4, n_epochs=5,
+                policy_kwargs={"net_arch": [256, 256]}, device="cpu", verbose=0, seed=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=updates * T * NUM_ENVS)
+    rate = updates * T * NUM_ENVS / (time.perf_counter() - t0)
+    vec.close()
+    return rate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--updates", type=int, default=4, help="updates (episodes per environment) per measurement")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; {NUM_ENVS} environments, {T}-step episodes")
+    rates = {
+        "ceiling (2 worker processes, constant action)": ceiling(args.updates),
+        "1 process, constant action": in_process(args.updates, 1),
+        "2 threads, constant action": in_process(args.updates, 2),
+        "MimicGrasp PPO, end to end": ours(args.updates),
+        "Stable-Baselines3 PPO, SubprocVecEnv": sb3(args.updates),
+    }
+    for name, rate in rates.items():
+        print(f"{name:48s} {rate:8.0f} env-steps/s")
+    top = rates["ceiling (2 worker processes, constant action)"]
+    mine = rates["MimicGrasp PPO, end to end"]
+    print(f"MimicGrasp PPO / SB3 PPO: {mine / rates['Stable-Baselines3 PPO, SubprocVecEnv']:.2f}x")
+    print(f"MimicGrasp PPO / simulation ceiling: {mine / top:.0%}")
+    print(f"2 threads / 1 process: {rates['2 threads, constant action'] / rates['1 process, constant action']:.2f}x;"
+          f" 2 processes / 1 process: {top / rates['1 process, constant action']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""CI smoke: a few thousand steps of PPO, export, parity, evaluation of a couple of cells."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from mimicgrasp.core.observation import OBS_SIZE
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.trainer.config import PRESETS
+from mimicgrasp.trainer.evaluate import Cell, run_cells
+from mimicgrasp.trainer.export import export_run
+from mimicgrasp.trainer.train import train
+
+
+def test_smoke_train_export_evaluate(tmp_path: Path) -> None:
+    cfg = replace(PRESETS["smoke"][1], out_dir=str(tmp_path), total_steps=2 * 4 * 180)
+    run = train(cfg)
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    assert [int(r["update"]) for r in rows] == [1, 2]
+    assert all(np.isfinite(float(r["loss/value"])) for r in rows)
+    for term in ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "total"):
+        assert f"reward/{term}" in rows[0]
+    path = export_run(run, cfg)  # raises if parity fails
+    policy = OnnxPolicy(path)
+    assert policy.info.metadata["training_steps"] == str(2 * 4 * 180)
+    assert policy.act(np.zeros(OBS_SIZE)).shape == (20,)
+    results = run_cells(
+        [Cell(str(path), "sphere", 0.75), Cell(str(path), "cube", 0.5)], episodes=1, workers=1
+    )
+    for r in results.values():
+        assert 0.0 <= r.sim <= 1.0 and np.isfinite(r.eta)
+
+
+def test_resume_continues_the_log(tmp_path: Path) -> None:
+    cfg = replace(PRESETS["smoke"][1], out_dir=str(tmp_path), total_steps=4 * 180)
+    run = train(cfg)
+    cfg2 = replace(cfg, total_steps=2 * 4 * 180, resume=str(run / "checkpoint.pt"))
+    train(cfg2)
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    assert [int(r["update"]) for r in rows] == [1, 2]
+    assert float(rows[1]["wall_s"]) >= float(rows[0]["wall_s"])
+
+
+def test_same_seed_same_training(tmp_path: Path) -> None:
+    logs = []
+    for k in range(2):
+        cfg = replace(PRESETS["smoke"][1], out_dir=str(tmp_path / str(k)), total_steps=4 * 180)
+        run = train(cfg)
+        logs.append(next(csv.DictReader((run / "log.csv").open())))
+    for key in ("episode/return", "loss/policy", "loss/value", "reward/total"):
+        assert logs[0][key] == logs[1][key], key

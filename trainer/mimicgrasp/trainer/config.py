@@ -1,0 +1,142 @@
+"""Training configuration: frozen dataclasses whose field docs are the ``--help``, and the
+presets (a dict of configs, never if/elif chains)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from mimicgrasp.core.objects import SHAPES
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Which objects and hands episodes are drawn from."""
+
+    shapes: tuple[str, ...] = ("sphere",)
+    """Object shapes, drawn uniformly."""
+    scale_range: tuple[float, float] = (0.5, 1.0)
+    """lambda ~ U[lo, hi] (the paper trained on [0.5, 1.0])."""
+    scale_step: float = 0.01
+    """lambda is rounded to this grid so that compiled scenes are reused."""
+    hand_randomisation: float = 0.0
+    """Probability that an episode's hand gets random per-finger length scales."""
+    finger_scale_range: tuple[float, float] = (0.7, 1.3)
+    """Per-finger scale range of randomised hands."""
+    offset_jitter_m: float = 0.0
+    """Uniform +/- jitter of the object's position on the table."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters (Schulman et al. 2017)."""
+
+    learning_rate: float = 3e-4
+    """Adam step size, annealed linearly to 0."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip: float = 0.2
+    """Surrogate clipping epsilon."""
+    value_coef: float = 0.5
+    """Weight of the value loss."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    epochs: int = 5
+    """Optimisation epochs per update."""
+    minibatches: int = 4
+    """Minibatches per epoch."""
+    max_grad_norm: float = 0.5
+    """Gradient clipping norm."""
+    init_log_std: float = -1.8
+    """Initial log standard deviation of the action distribution (normalised units)."""
+    target_kl: float = 0.05
+    """Stop an update's epochs early past this approximate KL."""
+    reward_scale: float = 0.1
+    """Rewards are multiplied by this for learning (returns of about 10, not 100)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run."""
+
+    name: str = "ours"
+    """Run name: the folder under ``out_dir`` and the exported policy's name."""
+    setting: str = "ours"
+    """Reward setting: imitation, adaptation, deepmimic or ours (reward.SETTINGS)."""
+    task: TaskConfig = field(default_factory=TaskConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    num_envs: int = 16
+    """Parallel environments; each update collects one full episode from each."""
+    num_workers: int = 2
+    """Worker processes stepping the environments (0: step them in the main process)."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes: with input and output, the paper's 4-layer network."""
+    residual: bool = True
+    """Actions are corrections to the reference's velocity at the current phase (the
+    feed-forward lives inside the exported graph), instead of raw velocities."""
+    total_steps: int = 3_000_000
+    """Environment (control) steps to train for."""
+    max_minutes: float = 0.0
+    """Stop after this wall time (0: no limit)."""
+    seed: int = 0
+    """Seed of every random draw: same seed, same run."""
+    out_dir: str = "runs"
+    """Where runs write logs and checkpoints."""
+    checkpoint_every: int = 20
+    """Updates between checkpoints."""
+    resume: str = ""
+    """Checkpoint to resume from."""
+    torch_threads: int = 1
+    """Torch intra-op threads in the learner."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+PAPER_TASK = TaskConfig()
+OURS_TASK = TaskConfig(
+    shapes=SHAPES,
+    scale_range=(0.3, 1.25),
+    hand_randomisation=0.5,
+    offset_jitter_m=0.01,
+)
+
+PRESETS: dict[str, tuple[str, TrainConfig]] = {
+    "ours": (
+        "The default policy: all shapes, wide scales, randomised hands, eq. 5 weights.",
+        TrainConfig(name="ours", setting="ours", task=OURS_TASK, total_steps=1_900_000, max_minutes=30.0),
+    ),
+    "paper-ours": (
+        "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
+        TrainConfig(name="paper-ours", setting="ours", task=PAPER_TASK),
+    ),
+    "paper-imitation": (
+        "Table 2 ablation: imitation only (w^I = 1, w^G = 0).",
+        TrainConfig(name="paper-imitation", setting="imitation", task=PAPER_TASK),
+    ),
+    "paper-adaptation": (
+        "Table 2 ablation: adaptation only (w^I = 0, w^G = 1).",
+        TrainConfig(name="paper-adaptation", setting="adaptation", task=PAPER_TASK),
+    ),
+    "paper-deepmimic": (
+        "Table 2 ablation: DeepMimic, w^I = w^G = 1 throughout.",
+        TrainConfig(name="paper-deepmimic", setting="deepmimic", task=PAPER_TASK),
+    ),
+    "smoke": (
+        "CI smoke run: a few thousand steps on spheres.",
+        TrainConfig(
+            name="smoke",
+            task=PAPER_TASK,
+            num_envs=4,
+            num_workers=0,
+            total_steps=2_880,
+            hidden=(64, 64),
+            checkpoint_every=1,
+            progress=False,
+        ),
+    ),
+}
+
+
+def with_overrides(cfg: TrainConfig, **kw: object) -> TrainConfig:
+    return replace(cfg, **kw)  # type: ignore[arg-type]

@@ -1,0 +1,282 @@
+"""``mimicgrasp-eval``: exported ONNX policies through the shared rollout (never the torch
+model), side by side with the paper's figures and the two baselines; writes a markdown
+report and PNG figures.
+
+    mimicgrasp-eval policies/default.onnx --ablation policies --logs runs --out reports
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import multiprocessing as mp
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
+from mimicgrasp.core.hand import HAND_PRESETS
+from mimicgrasp.core.objects import SHAPES, ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import Policy, rollout
+
+# The paper's results (METHOD section 11), fractions.
+PAPER_TABLE2 = {"imitation": (0.8970, 0.0897), "adaptation": (0.7543, 0.0132), "ours": (0.8642, 0.0159)}
+PAPER_TABLE3 = {"cube": (0.8377, 0.0189), "cylinder": (0.8208, 0.0169), "sphere": (0.8642, 0.0159)}
+PAPER_TABLE4 = {0.3: (0.7421, 0.0752), 1.2: (0.6796, 0.0673), 0.75: (0.8588, 0.0130)}
+ABLATION = ("paper-imitation", "paper-adaptation", "paper-deepmimic", "paper-ours")
+TRAIN_SCALES = (0.5, 0.75, 1.0)
+
+
+@dataclass(frozen=True)
+class Cell:
+    policy: str  # "replay", "curl" or a path to an ONNX file
+    shape: str
+    scale: float
+    hand: str = "normal"
+
+
+@dataclass(frozen=True)
+class CellResult:
+    cell: Cell
+    sim: float
+    eta: float
+    hold: float
+    slip_mm: float
+    pen_mm: float
+    all_five: float
+
+
+def make_policy(spec: str) -> Policy:
+    if spec == "replay":
+        return ReplayPolicy()
+    if spec == "curl":
+        return CurlUntilContactPolicy()
+    return OnnxPolicy(spec)
+
+
+def run_cell(args: tuple[Cell, int]) -> CellResult:
+    cell, episodes = args
+    policy = make_policy(cell.policy)
+    ms = [
+        rollout(policy, ObjectSpec(cell.shape, cell.scale), HAND_PRESETS[cell.hand], seed=s).metrics
+        for s in range(episodes)
+    ]
+    return CellResult(
+        cell,
+        sim=float(np.mean([m.sim for m in ms])),
+        eta=float(np.mean([m.eta for m in ms])),
+        hold=float(np.mean([m.hold_success for m in ms])),
+        slip_mm=float(np.mean([m.slip_mm for m in ms])),
+        pen_mm=float(np.max([m.max_penetration_mm for m in ms])),
+        all_five=float(np.mean([m.all_fingertips_touched for m in ms])),
+    )
+
+
+def run_cells(cells: Sequence[Cell], episodes: int, workers: int) -> dict[Cell, CellResult]:
+    jobs = [(c, episodes) for c in cells]
+    if workers <= 1:
+        return {r.cell: r for r in map(run_cell, jobs)}
+    with mp.get_context("spawn").Pool(workers) as pool:
+        return {r.cell: r for r in pool.imap_unordered(run_cell, jobs)}
+
+
+def _mean(
+    results: dict[Cell, CellResult],
+    pol: str,
+    shapes: Sequence[str],
+    scales: Sequence[float],
+    hand: str = "normal",
+) -> CellResult:
+    rs = [results[Cell(pol, s, lam, hand)] for s in shapes for lam in scales]
+    return CellResult(
+        Cell(pol, "+".join(shapes), -1.0, hand),
+        sim=float(np.mean([r.sim for r in rs])),
+        eta=float(np.mean([r.eta for r in rs])),
+        hold=float(np.mean([r.hold for r in rs])),
+        slip_mm=float(np.mean([r.slip_mm for r in rs])),
+        pen_mm=float(np.max([r.pen_mm for r in rs])),
+        all_five=float(np.mean([r.all_five for r in rs])),
+    )
+
+
+def _row(label: str, r: CellResult, paper: tuple[float, float] | None = None) -> str:
+    p = f"{paper[0]:.2%} | {paper[1]:.2%}" if paper else "– | –"
+    return (
+        f"| {label} | {r.sim:.2%} | {r.eta:.2%} | {p} | {r.hold:.0%} | {r.slip_mm:.1f} | {r.pen_mm:.1f} |"
+        f" {r.all_five:.0%} |"
+    )
+
+
+HEADER = (
+    "| | Sim | eta | paper Sim | paper eta | hold success | slip mm | max penetration mm"
+    " | five-tip contact |\n"
+    "|---|---|---|---|---|---|---|---|---|"
+)
+
+
+def report(
+    default: str, ablation: dict[str, str], results: dict[Cell, CellResult], episodes: int
+) -> list[str]:
+    pols = {"learned": default, "replay": "replay", "curl until contact": "curl"}
+    out = [
+        f"Each cell: mean of {episodes} episodes (seeds 0-{episodes - 1});"
+        " max penetration is the worst episode.",
+        "",
+    ]
+    out += ["## Table 2: reward settings on the sphere (lambda 0.5, 0.75, 1.0)", "", HEADER]
+    for name in ABLATION:
+        if name in ablation:
+            setting = name.removeprefix("paper-")
+            out.append(
+                _row(
+                    setting,
+                    _mean(results, ablation[name], ["sphere"], TRAIN_SCALES),
+                    PAPER_TABLE2.get(setting),
+                )
+            )
+    out += ["", "## Table 3: shapes (lambda 0.5, 0.75, 1.0)", "", HEADER]
+    for shape in SHAPES:
+        for label, pol in pols.items():
+            out.append(
+                _row(
+                    f"{shape}, {label}",
+                    _mean(results, pol, [shape], TRAIN_SCALES),
+                    PAPER_TABLE3[shape] if label == "learned" else None,
+                )
+            )
+    out.append(_row("all shapes, learned", _mean(results, default, SHAPES, TRAIN_SCALES)))
+    out += ["", "## Table 4: sizes (all shapes)", "", HEADER]
+    for lam in (0.3, 0.75, 1.2):
+        for label, pol in pols.items():
+            out.append(
+                _row(
+                    f"lambda {lam}, {label}",
+                    _mean(results, pol, SHAPES, [lam]),
+                    PAPER_TABLE4[lam] if label == "learned" else None,
+                )
+            )
+    out += ["", "## Retargeted hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", HEADER]
+    for hand in ("short", "long", "mixed"):
+        for label, pol in pols.items():
+            out.append(_row(f"{hand} hand, {label}", _mean(results, pol, SHAPES, TRAIN_SCALES, hand)))
+    return out
+
+
+def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
+    cells: list[Cell] = []
+    for pol in (default, "replay", "curl"):
+        cells += [Cell(pol, s, lam) for s in SHAPES for lam in (0.3, 0.5, 0.75, 1.0, 1.2)]
+        cells += [
+            Cell(pol, s, lam, h) for h in ("short", "long", "mixed") for s in SHAPES for lam in TRAIN_SCALES
+        ]
+    for path in ablation.values():
+        cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
+    return list(dict.fromkeys(cells))
+
+
+def return_curves(logs: Path, out: Path) -> Path | None:
+    """Fig. 6: mean episode return per update of the four reward settings."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    drawn = False
+    for name in ABLATION:
+        path = logs / name / "log.csv"
+        if not path.exists():
+            continue
+        rows = list(csv.DictReader(path.open()))
+        steps = [float(r["env_steps"]) for r in rows]
+        # Curves on one scale: the imitation part and the adaptive part as in eq. 4 with w = 1.
+        ret = [float(r["episode/return"]) for r in rows]
+        ax.plot(steps, ret, label=name.removeprefix("paper-"))
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode return (each setting's own reward)")
+    ax.set_title("Cumulative return per episode (cf. paper Fig. 6)")
+    ax.legend()
+    fig.tight_layout()
+    target = out / "return_curves.png"
+    fig.savefig(target, dpi=120)
+    plt.close(fig)
+    return target
+
+
+def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    labels = {"learned": default, "replay": "replay", "curl": "curl"}
+    x = np.arange(len(SHAPES))
+    for k, (metric, title) in enumerate((("sim", "Sim"), ("eta", "eta"), ("hold", "hold success"))):
+        for j, (label, pol) in enumerate(labels.items()):
+            vals = [getattr(_mean(results, pol, [s], TRAIN_SCALES), metric) for s in SHAPES]
+            axes[k].bar(x + 0.27 * (j - 1), vals, 0.27, label=label)
+        if metric in ("sim", "eta"):
+            paper = [PAPER_TABLE3[s][0 if metric == "sim" else 1] for s in SHAPES]
+            axes[k].scatter(x, paper, color="k", marker="_", s=400, label="paper", zorder=3)
+        axes[k].set_xticks(x, SHAPES)
+        axes[k].set_title(title)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    target = out / "shapes.png"
+    fig.savefig(target, dpi=120)
+    plt.close(fig)
+    return target
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="mimicgrasp-eval", description=__doc__.splitlines()[0])
+    ap.add_argument("policy", help="the ONNX policy to evaluate")
+    ap.add_argument(
+        "--ablation", type=Path, help="folder holding paper-{imitation,adaptation,deepmimic,ours}.onnx"
+    )
+    ap.add_argument("--logs", type=Path, help="runs folder with each ablation run's log.csv (return curves)")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per cell (the paper: 10)")
+    ap.add_argument("--workers", type=int, default=2, help="evaluation processes")
+    ap.add_argument("--out", type=Path, default=Path("reports"), help="where the report and figures go")
+    args = ap.parse_args(argv)
+    ablation = {}
+    if args.ablation:
+        ablation = {
+            n: str(args.ablation / f"{n}.onnx") for n in ABLATION if (args.ablation / f"{n}.onnx").exists()
+        }
+    OnnxPolicy(args.policy)  # refuse a mismatched policy before any work
+    t0 = time.perf_counter()
+    results = run_cells(plan(args.policy, ablation), args.episodes, args.workers)
+    args.out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        f"# Evaluation of `{Path(args.policy).name}`",
+        "",
+        *report(args.policy, ablation, results, args.episodes),
+    ]
+    figs = [shape_figure(args.policy, results, args.out)]
+    if args.logs:
+        curve = return_curves(args.logs, args.out)
+        if curve:
+            figs.append(curve)
+    lines += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
+    lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s."]
+    text = "\n".join(lines) + "\n"
+    (args.out / "EVAL.md").write_text(text)
+    print(text)
+    bad = [c for c, r in results.items() if not all(math.isfinite(v) for v in (r.sim, r.eta, r.slip_mm))]
+    if bad:
+        raise SystemExit(f"non-finite metrics in {len(bad)} cells")
+
+
+if __name__ == "__main__":
+    main()

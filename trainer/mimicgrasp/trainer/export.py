@@ -1,0 +1,98 @@
+"""ONNX export: the deterministic policy with its normaliser and action head in the graph,
+a dynamic batch axis, and the metadata the core checks at load time."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import asdict
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from mimicgrasp.core.observation import OBS_SIZE, layout_document
+from mimicgrasp.core.policy import INPUT_NAME, OUTPUT_NAME, PREFIX, OnnxPolicy, core_contract
+
+from .config import TrainConfig
+from .model import ActorCritic, DeterministicPolicy
+from .train import build_model
+
+PARITY_ATOL = 1e-5
+OPSET = 17
+
+
+def code_version() -> str:
+    version = importlib_metadata.version("mimicgrasp")
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).parent,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        rev = "unknown"
+    return f"{version}+{rev}"
+
+
+def export_onnx(model: ActorCritic, path: Path, extra: dict[str, str]) -> Path:
+    """Write ``path``; the graph maps raw observations [B, 199] to velocities [B, 20]."""
+    policy = DeterministicPolicy(model).eval()
+    dummy = torch.zeros(2, OBS_SIZE)
+    torch.onnx.export(
+        policy,
+        (dummy,),
+        str(path),
+        input_names=[INPUT_NAME],
+        output_names=[OUTPUT_NAME],
+        dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    proto = onnx.load(str(path))
+    meta = {**core_contract(), "obs_layout": json.dumps(layout_document()), **extra}
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = PREFIX + key, value
+    onnx.checker.check_model(proto, full_check=True)
+    onnx.save(proto, str(path))
+    return path
+
+
+def parity_error(model: ActorCritic, path: Path, obs: np.ndarray) -> float:
+    """Largest |torch - onnxruntime| over a batch of observations float [B, 199]."""
+    policy = DeterministicPolicy(model).eval()
+    with torch.no_grad():
+        expected = policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+    got = OnnxPolicy(path).act_batch(obs)
+    return float(np.max(np.abs(expected - got)))
+
+
+def export_run(run: Path, cfg: TrainConfig) -> Path:
+    """Export a finished run's checkpoint as ``<run>/<name>.onnx`` with a model card."""
+    model = build_model(cfg)
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    model.load_state_dict(ck["model"])
+    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    extra = {
+        "name": cfg.name,
+        "version": time.strftime("%Y%m%d", time.gmtime()),
+        "reward_setting": cfg.setting,
+        "training_steps": str(ck["steps"]),
+        "training_wall_s": f"{ck['wall']:.0f}",
+        "training_machine": summary.get("machine", ""),
+        "training_config": json.dumps(asdict(cfg)),
+        "code_version": code_version(),
+        "torch_version": torch.__version__,
+    }
+    path = export_onnx(model, run / f"{cfg.name}.onnx", extra)
+    rng = np.random.default_rng(0)
+    err = parity_error(model, path, rng.normal(size=(64, OBS_SIZE)).astype(np.float32))
+    if err > PARITY_ATOL:
+        raise RuntimeError(f"torch-vs-onnxruntime parity failed: max error {err:.2e} > {PARITY_ATOL}")
+    return path

@@ -1,0 +1,250 @@
+"""``mimicgrasp-train``: PPO over the batched core environments, top to bottom.
+
+mimicgrasp-train ours                     # the default policy
+mimicgrasp-train paper-imitation --total-steps 500000
+mimicgrasp-train ours --resume runs/ours/checkpoint.pt
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import platform
+import random
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mimicgrasp.core.reference import load_default_reference
+
+from .config import PRESETS, TrainConfig
+from .model import ActorCritic
+from .ppo import gae, ppo_loss
+from .vecenv import TERM_NAMES, VecEnv
+
+
+def seed_everything(seed: int) -> None:
+    # Environments draw from their own seeded Generators (vecenv.py); this covers the rest.
+    random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def build_model(cfg: TrainConfig) -> ActorCritic:
+    ref_vel = torch.as_tensor(load_default_reference().velocity, dtype=torch.float32)
+    return ActorCritic(ref_vel, cfg.hidden, cfg.residual, cfg.ppo.init_log_std)
+
+
+class Rollout:
+    """One update's worth of experience, [T, N] per field."""
+
+    def __init__(self, T: int, N: int, obs_size: int, act_size: int) -> None:
+        self.obs = torch.zeros(T, N, obs_size)
+        self.u = torch.zeros(T, N, act_size)
+        self.logp = torch.zeros(T, N)
+        self.value = torch.zeros(T, N)
+        self.reward = torch.zeros(T, N)
+        self.done = torch.zeros(T, N)
+        self.terms = np.zeros((T, N, len(TERM_NAMES)))
+
+
+def collect(
+    vec: VecEnv, model: ActorCritic, obs: np.ndarray, buf: Rollout, reward_scale: float
+) -> tuple[np.ndarray, list[dict[str, float]]]:
+    episodes: list[dict[str, float]] = []
+    for t in range(buf.obs.shape[0]):
+        o = torch.as_tensor(obs)
+        with torch.no_grad():
+            dist, value = model.distribution(o)
+            u = dist.sample()
+            vel = model.head(o, u)
+        batch = vec.step(vel.numpy().astype(np.float64))
+        buf.obs[t], buf.u[t], buf.value[t] = o, u, value
+        buf.logp[t] = dist.log_prob(u).sum(-1)
+        buf.reward[t] = torch.as_tensor(batch.reward) * reward_scale
+        buf.done[t] = torch.as_tensor(batch.done, dtype=torch.float32)
+        buf.terms[t] = batch.terms
+        episodes.extend(batch.episodes)
+        obs = batch.obs
+    return obs, episodes
+
+
+def learn(
+    model: ActorCritic, opt: torch.optim.Optimizer, buf: Rollout, last_obs: np.ndarray, cfg: TrainConfig
+) -> dict[str, float]:
+    p = cfg.ppo
+    with torch.no_grad():
+        last_value = model.value(torch.as_tensor(last_obs))
+    adv, ret = gae(buf.reward, buf.value, buf.done, last_value, p.gamma, p.gae_lambda)
+    flat = {
+        "obs": buf.obs.flatten(0, 1),
+        "u": buf.u.flatten(0, 1),
+        "logp": buf.logp.flatten(),
+        "adv": adv.flatten(),
+        "ret": ret.flatten(),
+    }
+    n = flat["obs"].shape[0]
+    size = n // p.minibatches
+    stats: dict[str, float] = {}
+    for _ in range(p.epochs):
+        perm = torch.randperm(n)
+        for start in range(0, size * p.minibatches, size):
+            idx = perm[start : start + size]
+            dist, value = model.distribution(flat["obs"][idx])
+            loss, stats = ppo_loss(
+                dist.log_prob(flat["u"][idx]).sum(-1),
+                flat["logp"][idx],
+                flat["adv"][idx],
+                value,
+                flat["ret"][idx],
+                dist.entropy().sum(-1),
+                p.clip,
+                p.value_coef,
+                p.entropy_coef,
+            )
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), p.max_grad_norm)
+            opt.step()
+        if stats["loss/approx_kl"] > p.target_kl:
+            break
+    stats["policy/std"] = float(model.log_std.detach().exp().mean())
+    return stats
+
+
+def summarise(
+    update: int,
+    steps: int,
+    wall: float,
+    buf: Rollout,
+    episodes: list[dict[str, float]],
+    stats: dict[str, float],
+) -> dict[str, float]:
+    row: dict[str, float] = {"update": update, "env_steps": steps, "wall_s": round(wall, 2)}
+    for i, name in enumerate(TERM_NAMES):
+        row[f"reward/{name}"] = float(buf.terms[..., i].mean())
+    for key in ("return", "sim", "eta", "hold_success", "max_penetration_mm", "slip_mm"):
+        row[f"episode/{key}"] = float(np.mean([e[key] for e in episodes])) if episodes else float("nan")
+    row.update(stats)
+    return row
+
+
+def save_checkpoint(
+    path: Path, model: ActorCritic, opt: torch.optim.Optimizer, update: int, steps: int, wall: float
+) -> None:
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "opt": opt.state_dict(),
+            "update": update,
+            "steps": steps,
+            "wall": wall,
+            "torch_rng": torch.get_rng_state(),
+        },
+        path,
+    )
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Run one training; returns the run folder (log.csv, checkpoint.pt, config.json)."""
+    seed_everything(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+    run = Path(cfg.out_dir) / cfg.name
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    model = build_model(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
+    T = load_default_reference().n_steps
+    n_updates = max(1, cfg.total_steps // (T * cfg.num_envs))
+    start, steps, wall0 = 0, 0, 0.0
+    if cfg.resume:
+        ck = torch.load(cfg.resume, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        torch.set_rng_state(ck["torch_rng"])
+        start, steps, wall0 = ck["update"], ck["steps"], ck["wall"]
+    log_path = run / "log.csv"
+    writer: Any = None
+    t0 = time.perf_counter() - wall0
+    bar = _progress(cfg, n_updates, start)
+    with (
+        VecEnv(cfg.num_envs, cfg.num_workers, cfg.task, cfg.setting, cfg.seed + start) as vec,
+        log_path.open("a", newline="") as log,
+    ):
+        obs = vec.reset()
+        buf = Rollout(T, cfg.num_envs, obs.shape[1], model.log_std.shape[0])
+        for update in range(start, n_updates):
+            for group in opt.param_groups:  # linear annealing
+                group["lr"] = cfg.ppo.learning_rate * (1 - update / n_updates)
+            obs, episodes = collect(vec, model, obs, buf, cfg.ppo.reward_scale)
+            stats = learn(model, opt, buf, obs, cfg)
+            model.norm.update(buf.obs)  # frozen during an update, refreshed between them
+            steps += T * cfg.num_envs
+            row = summarise(update + 1, steps, time.perf_counter() - t0, buf, episodes, stats)
+            if writer is None:
+                writer = csv.DictWriter(log, fieldnames=list(row))
+                if log.tell() == 0:
+                    writer.writeheader()
+            writer.writerow(row)
+            log.flush()
+            bar(row)
+            if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == n_updates:
+                save_checkpoint(run / "checkpoint.pt", model, opt, update + 1, steps, row["wall_s"])
+            if cfg.max_minutes and row["wall_s"] > 60 * cfg.max_minutes:
+                save_checkpoint(run / "checkpoint.pt", model, opt, update + 1, steps, row["wall_s"])
+                break
+    (run / "summary.json").write_text(
+        json.dumps(
+            {
+                "steps": steps,
+                "wall_s": time.perf_counter() - t0,
+                "machine": f"{platform.machine()}, {_cores()} cores",
+            },
+            indent=1,
+        )
+    )
+    return run
+
+
+def _cores() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+def _progress(cfg: TrainConfig, total: int, start: int) -> Any:
+    if not cfg.progress:
+        return lambda row: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=start, desc=cfg.name, unit="upd")
+
+    def show(row: dict[str, float]) -> None:
+        bar.update(1)
+        bar.set_postfix(
+            ret=f"{row['episode/return']:.1f}",
+            sim=f"{row['episode/sim']:.2f}",
+            eta=f"{row['episode/eta']:.3f}",
+            hold=f"{row['episode/hold_success']:.2f}",
+            r_rho=f"{row['reward/r_rho']:.3f}",
+        )
+
+    return show
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.extras.overridable_config_cli(PRESETS, prog="mimicgrasp-train", args=argv)
+    run = train(cfg)
+    from .export import export_run
+
+    onnx_path = export_run(run, cfg)
+    print(f"exported {onnx_path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+"""Batched environments over the shared core (``mimicgrasp.core.env``), never a copy of it.
+
+Environments are split over worker processes: MuJoCo releases the GIL, but the core's
+per-step Python (sensing, observation, reward) does not, so threads top out early on these
+2 cores, and processes do not (bench/trainer.py measures both). Episodes have a fixed length,
+so every environment finishes together: one update collects exactly one episode from each.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from mimicgrasp.core import env
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.joints import N_DOFS
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.observation import OBS_SIZE
+from mimicgrasp.core.reference import Reference, load_default_reference
+from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
+
+from .config import TaskConfig
+
+TERM_NAMES = ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "imitation", "adaptive", "total")
+
+
+def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec, HandSpec]:
+    shape = str(rng.choice(list(task.shapes)))
+    lo, hi = task.scale_range
+    scale = round(float(rng.uniform(lo, hi)) / task.scale_step) * task.scale_step
+    offset = tuple(float(v) for v in rng.uniform(-task.offset_jitter_m, task.offset_jitter_m, 2))
+    obj = ObjectSpec(shape, round(scale, 6), offset=(round(offset[0], 3), round(offset[1], 3)))
+    hand = HandSpec()
+    if rng.random() < task.hand_randomisation:
+        flo, fhi = task.finger_scale_range
+        hand = HandSpec.from_scale([round(float(v), 2) for v in rng.uniform(flo, fhi, 5)])
+    return obj, hand
+
+
+@dataclass
+class Batch:
+    """One control step of every environment."""
+
+    obs: np.ndarray  # float32 [N, OBS_SIZE]
+    reward: np.ndarray  # float32 [N]
+    done: np.ndarray  # bool [N]
+    terms: np.ndarray  # float32 [N, len(TERM_NAMES)]
+    episodes: list[dict[str, float]]  # metrics of the episodes that ended at this step
+
+
+class _Shard:
+    """The environments one process steps."""
+
+    def __init__(self, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str) -> None:
+        self.rngs = [np.random.default_rng(s) for s in seeds]
+        self.task = task
+        self.setting = setting
+        self.ref: Reference = load_default_reference()
+        self.states: list[env.EnvState] = []
+        self.recorders: list[EpisodeRecorder] = []
+        self.specs: list[tuple[ObjectSpec, HandSpec]] = []
+
+    def _start(self, i: int) -> np.ndarray:
+        obj, hand = sample_task(self.rngs[i], self.task)
+        state, obs = env.reset(self.rngs[i], obj, hand, self.ref, self.setting)
+        rec = EpisodeRecorder()
+        rec.add(state, env.sense(state.scene, state.data), obs)
+        if i < len(self.states):
+            self.states[i], self.recorders[i], self.specs[i] = state, rec, (obj, hand)
+        else:
+            self.states.append(state)
+            self.recorders.append(rec)
+            self.specs.append((obj, hand))
+        return obs
+
+    def reset(self) -> np.ndarray:
+        self.states, self.recorders, self.specs = [], [], []
+        return np.array([self._start(i) for i in range(len(self.rngs))], dtype=np.float32)
+
+    def step(self, actions: np.ndarray) -> Batch:
+        n = len(self.states)
+        obs = np.empty((n, OBS_SIZE), dtype=np.float32)
+        reward = np.empty(n, dtype=np.float32)
+        done = np.zeros(n, dtype=bool)
+        terms = np.empty((n, len(TERM_NAMES)), dtype=np.float32)
+        episodes: list[dict[str, float]] = []
+        for i, state in enumerate(self.states):
+            res = env.step(state, actions[i])
+            self.recorders[i].add_step(state, res)
+            reward[i] = res.reward
+            terms[i] = [res.terms[k] for k in TERM_NAMES]
+            obs[i] = res.obs
+            if res.done:
+                done[i] = True
+                episodes.append(self._summary(i))
+                obs[i] = self._start(i)  # the next episode's first observation
+        return Batch(obs, reward, done, terms, episodes)
+
+    def _summary(self, i: int) -> dict[str, float]:
+        traj = self.recorders[i].trajectory()
+        obj, _ = self.specs[i]
+        m = episode_metrics(traj, obj, self.ref)
+        return {
+            "return": float(np.sum(traj.terms["total"])),
+            "sim": m.sim,
+            "eta": m.eta,
+            "hold_success": float(m.hold_success),
+            "max_penetration_mm": m.max_penetration_mm,
+            "slip_mm": m.slip_mm,
+        }
+
+
+def _worker(conn: Connection, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str) -> None:
+    shard = _Shard(seeds, task, setting)
+    while True:
+        cmd, payload = conn.recv()
+        if cmd == "reset":
+            conn.send(shard.reset())
+        elif cmd == "step":
+            conn.send(shard.step(payload))
+        else:
+            conn.close()
+            return
+
+
+class VecEnv:
+    """``num_envs`` environments over ``num_workers`` processes (0: in this process)."""
+
+    def __init__(self, num_envs: int, num_workers: int, task: TaskConfig, setting: str, seed: int) -> None:
+        seeds = np.random.SeedSequence(seed).spawn(num_envs)
+        self.num_envs = num_envs
+        self.n_steps = load_default_reference().n_steps
+        self._local: _Shard | None = None
+        self._conns: list[Connection] = []
+        self._procs: list[Any] = []
+        self._bounds: list[tuple[int, int]] = []
+        if num_workers <= 0:
+            self._local = _Shard(seeds, task, setting)
+            return
+        ctx = mp.get_context("spawn")
+        splits = np.array_split(np.arange(num_envs), num_workers)
+        for part in splits:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(
+                target=_worker, args=(child, [seeds[i] for i in part], task, setting), daemon=True
+            )
+            proc.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(proc)
+            self._bounds.append((int(part[0]), int(part[-1]) + 1))
+
+    def reset(self) -> np.ndarray:
+        if self._local is not None:
+            return self._local.reset()
+        for c in self._conns:
+            c.send(("reset", None))
+        return np.concatenate([c.recv() for c in self._conns])
+
+    def step(self, actions: np.ndarray) -> Batch:
+        if actions.shape != (self.num_envs, N_DOFS):
+            raise ValueError(f"expected actions of shape ({self.num_envs}, {N_DOFS}), got {actions.shape}")
+        if self._local is not None:
+            return self._local.step(actions)
+        for c, (a, b) in zip(self._conns, self._bounds, strict=True):
+            c.send(("step", actions[a:b]))
+        parts: list[Batch] = [c.recv() for c in self._conns]
+        return Batch(
+            obs=np.concatenate([p.obs for p in parts]),
+            reward=np.concatenate([p.reward for p in parts]),
+            done=np.concatenate([p.done for p in parts]),
+            terms=np.concatenate([p.terms for p in parts]),
+            episodes=[e for p in parts for e in p.episodes],
+        )
+
+    def close(self) -> None:
+        for c in self._conns:
+            try:
+                c.send(("close", None))
+                c.close()
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self._conns, self._procs = [], []
+
+    def __enter__(self) -> VecEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
