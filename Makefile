@@ -6,10 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test test-slow lint serve clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[trainer,dev]'
+	$(PY) -m pip install --quiet -e ./client -e '.[server,trainer,dev]'
 	touch $(STAMP)
 
 lint: $(STAMP)
@@ -24,8 +24,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -n 2 -m slow
 
 serve: $(STAMP)
-	@echo "The grasp service is built in issue 4 (server/); until then 'make serve' has nothing to start." >&2
-	@exit 2
+	$(VENV)/bin/mimicgrasp-server --host 127.0.0.1 --port 8000 --policies policies
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

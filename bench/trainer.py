@@ -1,9 +1,9 @@
 """Trainer throughput, side by side in one run on this machine:
 
-- the raw simulation ceiling: the same batched stepping (16 environments, 2 worker
+- the raw simulation ceiling: the same batched stepping (the default's 32 environments, 2 worker
   processes) with a constant action, no policy;
 - the same batch stepped by threads in one process, and in one process alone (why workers);
-- MimicGrasp's PPO end to end (collection + learning) on the same 16 environments;
+- MimicGrasp's PPO end to end (collection + learning) on the same environments;
 - Stable-Baselines3 PPO on the same environment (a gymnasium wrapper of the core), same
   network, same batch, SubprocVecEnv (one process per environment, SB3's multi-core way).
 
@@ -32,7 +32,7 @@ from mimicgrasp.trainer.config import PRESETS
 from mimicgrasp.trainer.train import train
 from mimicgrasp.trainer.vecenv import VecEnv, _Shard
 
-NUM_ENVS = 16
+NUM_ENVS = PRESETS["ours"][1].num_envs
 T = 180  # one episode
 
 
@@ -114,8 +114,17 @@ def sb3(updates: int) -> float:
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     vec = make_vec_env(_make_gym, n_envs=NUM_ENVS, vec_env_cls=SubprocVecEnv, seed=0)
-    model = PPO("MlpPolicy", vec, n_steps=T, batch_size=T * NUM_ENVS // 4, n_epochs=5,
-                policy_kwargs={"net_arch": [256, 256]}, device="cpu", verbose=0, seed=0)
+    model = PPO(
+        "MlpPolicy",
+        vec,
+        n_steps=T,
+        batch_size=T * NUM_ENVS // 4,
+        n_epochs=5,
+        policy_kwargs={"net_arch": [256, 256]},
+        device="cpu",
+        verbose=0,
+        seed=0,
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=updates * T * NUM_ENVS)
     rate = updates * T * NUM_ENVS / (time.perf_counter() - t0)
@@ -125,12 +134,16 @@ def sb3(updates: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--updates", type=int, default=4, help="updates (episodes per environment) per measurement")
+    ap.add_argument(
+        "--updates", type=int, default=4, help="updates (episodes per environment) per measurement"
+    )
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; {NUM_ENVS} environments, {T}-step episodes")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores; {NUM_ENVS} environments, {T}-step episodes"
+    )
     rates = {
         "ceiling (2 worker processes, constant action)": ceiling(args.updates),
         "1 process, constant action": in_process(args.updates, 1),
@@ -144,8 +157,11 @@ def main() -> None:
     mine = rates["MimicGrasp PPO, end to end"]
     print(f"MimicGrasp PPO / SB3 PPO: {mine / rates['Stable-Baselines3 PPO, SubprocVecEnv']:.2f}x")
     print(f"MimicGrasp PPO / simulation ceiling: {mine / top:.0%}")
-    print(f"2 threads / 1 process: {rates['2 threads, constant action'] / rates['1 process, constant action']:.2f}x;"
-          f" 2 processes / 1 process: {top / rates['1 process, constant action']:.2f}x")
+    one = rates["1 process, constant action"]
+    print(
+        f"2 threads / 1 process: {rates['2 threads, constant action'] / one:.2f}x;"
+        f" 2 processes / 1 process: {top / one:.2f}x"
+    )
 
 
 if __name__ == "__main__":

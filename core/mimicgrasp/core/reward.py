@@ -31,7 +31,6 @@ class RewardWeights:
     hang_penalty: float = 0.2  # eq. 12, per fingertip
 
 
-
 @dataclass(frozen=True)
 class RewardSetting:
     """How w^I and w^G of eq. 4 are set: constants, or w^G by the ramp of eq. 5."""

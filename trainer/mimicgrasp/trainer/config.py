@@ -30,7 +30,7 @@ class TaskConfig:
 class PPOConfig:
     """PPO hyper-parameters (Schulman et al. 2017)."""
 
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-4
     """Adam step size, annealed linearly to 0."""
     gamma: float = 0.99
     """Discount."""
@@ -48,9 +48,9 @@ class PPOConfig:
     """Minibatches per epoch."""
     max_grad_norm: float = 0.5
     """Gradient clipping norm."""
-    init_log_std: float = -1.8
+    init_log_std: float = -1.2
     """Initial log standard deviation of the action distribution (normalised units)."""
-    target_kl: float = 0.05
+    target_kl: float = 0.02
     """Stop an update's epochs early past this approximate KL."""
     reward_scale: float = 0.1
     """Rewards are multiplied by this for learning (returns of about 10, not 100)."""
@@ -66,7 +66,7 @@ class TrainConfig:
     """Reward setting: imitation, adaptation, deepmimic or ours (reward.SETTINGS)."""
     task: TaskConfig = field(default_factory=TaskConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    num_envs: int = 16
+    num_envs: int = 32
     """Parallel environments; each update collects one full episode from each."""
     num_workers: int = 2
     """Worker processes stepping the environments (0: step them in the main process)."""
@@ -101,6 +101,9 @@ OURS_TASK = TaskConfig(
     offset_jitter_m=0.01,
 )
 
+# The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
+ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
+
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "ours": (
         "The default policy: all shapes, wide scales, randomised hands, eq. 5 weights.",
@@ -108,19 +111,19 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
-        TrainConfig(name="paper-ours", setting="ours", task=PAPER_TASK),
+        replace(ABLATION, name="paper-ours", setting="ours"),
     ),
     "paper-imitation": (
         "Table 2 ablation: imitation only (w^I = 1, w^G = 0).",
-        TrainConfig(name="paper-imitation", setting="imitation", task=PAPER_TASK),
+        replace(ABLATION, name="paper-imitation", setting="imitation"),
     ),
     "paper-adaptation": (
         "Table 2 ablation: adaptation only (w^I = 0, w^G = 1).",
-        TrainConfig(name="paper-adaptation", setting="adaptation", task=PAPER_TASK),
+        replace(ABLATION, name="paper-adaptation", setting="adaptation"),
     ),
     "paper-deepmimic": (
         "Table 2 ablation: DeepMimic, w^I = w^G = 1 throughout.",
-        TrainConfig(name="paper-deepmimic", setting="deepmimic", task=PAPER_TASK),
+        replace(ABLATION, name="paper-deepmimic", setting="deepmimic"),
     ),
     "smoke": (
         "CI smoke run: a few thousand steps on spheres.",

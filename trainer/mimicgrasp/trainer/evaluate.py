@@ -238,6 +238,44 @@ def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Pa
     return target
 
 
+def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) -> str:
+    """A policy's card: what it is, how it was trained, and what it scored."""
+    import json
+
+    info = OnnxPolicy(path).info
+    meta = info.metadata
+    cfg = json.loads(meta.get("training_config", "{}"))
+    task = cfg.get("task", {})
+    wall = float(meta.get("training_wall_s", "nan"))
+    lines = [
+        f"# Policy `{Path(path).stem}`",
+        "",
+        f"- file: `{Path(path).name}`, sha256 `{info.sha256[:16]}`",
+        f"- preset: `{cfg.get('name', '?')}`, reward setting `{meta.get('reward_setting', '?')}`",
+        f"- training: {int(meta.get('training_steps', 0)):,} environment steps in {wall / 60:.1f} min "
+        f"on {meta.get('training_machine', '?')}",
+        f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
+        f"randomised hands {task.get('hand_randomisation', 0):.0%} of episodes",
+        f"- code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')}",
+        "",
+        "Results (mimicgrasp-eval, 10 episodes a cell unless the report says otherwise):",
+        "",
+        HEADER,
+    ]
+    shapes = ["sphere"] if sphere_only else list(SHAPES)
+    for shape in shapes:
+        for lam in TRAIN_SCALES:
+            cell = Cell(path, shape, lam)
+            if cell in results:
+                lines.append(_row(f"{shape} {lam}", results[cell]))
+    if not sphere_only:
+        for lam in (0.3, 1.2):
+            lines.append(_row(f"all shapes, lambda {lam}", _mean(results, path, SHAPES, [lam])))
+        for hand in ("short", "long", "mixed"):
+            lines.append(_row(f"{hand} hand", _mean(results, path, SHAPES, TRAIN_SCALES, hand)))
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="mimicgrasp-eval", description=__doc__.splitlines()[0])
     ap.add_argument("policy", help="the ONNX policy to evaluate")
@@ -248,6 +286,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=10, help="episodes per cell (the paper: 10)")
     ap.add_argument("--workers", type=int, default=2, help="evaluation processes")
     ap.add_argument("--out", type=Path, default=Path("reports"), help="where the report and figures go")
+    ap.add_argument(
+        "--cards", action="store_true", help="write <policy>.md model cards beside the ONNX files"
+    )
     args = ap.parse_args(argv)
     ablation = {}
     if args.ablation:
@@ -272,6 +313,10 @@ def main(argv: list[str] | None = None) -> None:
     lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s."]
     text = "\n".join(lines) + "\n"
     (args.out / "EVAL.md").write_text(text)
+    if args.cards:
+        Path(args.policy).with_suffix(".md").write_text(model_card(args.policy, results, sphere_only=False))
+        for path in ablation.values():
+            Path(path).with_suffix(".md").write_text(model_card(path, results, sphere_only=True))
     print(text)
     bad = [c for c, r in results.items() if not all(math.isfinite(v) for v in (r.sim, r.eta, r.slip_mm))]
     if bad:

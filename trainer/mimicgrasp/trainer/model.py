@@ -61,9 +61,15 @@ def mlp(sizes: list[int], out_gain: float) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+# rad/s per unit of the actor's output. As corrections to the reference, 1 rad/s a unit keeps
+# Adam's steps small next to the exploration noise (docs/TRAINING.md); raw velocities use
+# the whole action bound.
+RESIDUAL_SCALE = 1.0
+
+
 class ActionHead(nn.Module):
     """Normalised action u -> DoF velocities (rad/s): the reference's velocity at the current
-    phase (when residual) plus MAX_DOF_SPEED * u, clipped to the action bound."""
+    phase plus RESIDUAL_SCALE * u (residual), or MAX_DOF_SPEED * u; clipped to the bound."""
 
     ref_velocity: torch.Tensor
 
@@ -71,12 +77,13 @@ class ActionHead(nn.Module):
         super().__init__()
         table = ref_velocity if residual else torch.zeros_like(ref_velocity)
         self.register_buffer("ref_velocity", table.to(torch.float32))
+        self.scale = RESIDUAL_SCALE if residual else MAX_DOF_SPEED
         self.n_steps = int(ref_velocity.shape[0]) - 1
 
     def forward(self, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         phase = obs[:, PHASE_INDEX]
         k = torch.clamp(torch.round(phase * self.n_steps), 0, self.n_steps - 1).to(torch.int64)
-        vel = self.ref_velocity[k] + MAX_DOF_SPEED * u
+        vel = self.ref_velocity[k] + self.scale * u
         return torch.clamp(vel, -MAX_DOF_SPEED, MAX_DOF_SPEED)
 
 

@@ -107,7 +107,10 @@ def learn(
             )
             opt.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), p.max_grad_norm)
+            # Clipped apart: the value loss's large early gradients would otherwise use up
+            # the shared norm and starve the actor.
+            torch.nn.utils.clip_grad_norm_([*model.actor.parameters(), model.log_std], p.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(model.critic.parameters(), p.max_grad_norm)
             opt.step()
         if stats["loss/approx_kl"] > p.target_kl:
             break

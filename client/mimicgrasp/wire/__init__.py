@@ -1,0 +1,196 @@
+"""The wire contract of the grasp service: request and response models, pydantic only.
+
+The server validates with these models and the client SDK builds and parses with them, so
+both sides share one definition. Limits mirror the simulation core's (a server test keeps
+them equal); units and frames are documented in docs/API.md.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+SHAPES = ("sphere", "cube", "cylinder")
+SCALE_MIN, SCALE_MAX = 0.25, 1.5
+FINGER_SCALE_MIN, FINGER_SCALE_MAX = 0.6, 1.5
+MAX_OFFSET_M = 0.10
+FPS_MIN, FPS_MAX, FPS_DEFAULT = 10, 120, 30
+SEED_MAX = 2**31 - 1
+POLICY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+
+_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+Scale = Annotated[float, Field(ge=SCALE_MIN, le=SCALE_MAX, allow_inf_nan=False)]
+FingerScale = Annotated[float, Field(ge=FINGER_SCALE_MIN, le=FINGER_SCALE_MAX, allow_inf_nan=False)]
+Offset = Annotated[float, Field(ge=-MAX_OFFSET_M, le=MAX_OFFSET_M, allow_inf_nan=False)]
+
+
+def _lax_float(v: object) -> object:
+    """Strict mode refuses ints for floats; JSON writers often drop '.0', so accept them
+    (never booleans, which JSON keeps distinct)."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        return float(v)
+    return v
+
+
+class ObjectRequest(BaseModel):
+    """The object: a library primitive at the paper's size factor lambda."""
+
+    model_config = _STRICT
+
+    shape: Literal["sphere", "cube", "cylinder"] = Field(description="Object primitive.")
+    scale: Scale = Field(description=f"The paper's lambda, in [{SCALE_MIN}, {SCALE_MAX}].")
+    position: tuple[Offset, Offset] = Field(
+        (0.0, 0.0), description="Object centre on the table (x, y), metres, world frame."
+    )
+    yaw: float = Field(
+        0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False, description="Rotation about up, rad."
+    )
+
+    @field_validator("scale", "yaw", mode="before")
+    @classmethod
+    def _floats(cls, v: object) -> object:
+        return _lax_float(v)
+
+    @field_validator("position", mode="before")
+    @classmethod
+    def _pair(cls, v: object) -> object:
+        return [_lax_float(x) for x in v] if isinstance(v, list | tuple) else v
+
+
+class HandRequest(BaseModel):
+    """Finger length scales: one number, 5 (thumb to little finger) or 5 lists of 3
+    (proximal, middle, distal segment)."""
+
+    model_config = _STRICT
+
+    finger_scale: (
+        FingerScale
+        | Annotated[list[FingerScale], Field(min_length=5, max_length=5)]
+        | Annotated[
+            list[Annotated[list[FingerScale], Field(min_length=3, max_length=3)]],
+            Field(min_length=5, max_length=5),
+        ]
+    ) = Field(1.0, description=f"Each in [{FINGER_SCALE_MIN}, {FINGER_SCALE_MAX}].")
+
+    @field_validator("finger_scale", mode="before")
+    @classmethod
+    def _floats(cls, v: object) -> object:
+        if isinstance(v, list):
+            return [[_lax_float(y) for y in x] if isinstance(x, list) else _lax_float(x) for x in v]
+        return _lax_float(v)
+
+
+class GraspRequest(BaseModel):
+    """POST /grasp body. Only ``object`` is required."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        frozen=True,
+        json_schema_extra={
+            "examples": [
+                {"object": {"shape": "sphere", "scale": 0.75}},
+                {
+                    "object": {"shape": "cylinder", "scale": 1.0},
+                    "hand": {"finger_scale": [1.0, 1.1, 1.1, 1.0, 0.9]},
+                    "policy": "default",
+                    "seed": 0,
+                    "fps": 30,
+                },
+            ]
+        },
+    )
+
+    object: ObjectRequest
+    hand: HandRequest = HandRequest()
+    policy: str = Field("default", pattern=POLICY_NAME_PATTERN, description="A name from GET /policies.")
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the initial pose noise.")
+    fps: int = Field(FPS_DEFAULT, ge=FPS_MIN, le=FPS_MAX, description="Output frame rate, frames per second.")
+    include_reference: bool = Field(False, description="Also return the reference sequence.")
+
+
+class PolicyRef(BaseModel):
+    name: str
+    version: str
+    sha256: str
+
+
+class Frames(BaseModel):
+    """Per-frame arrays; frame k is at ``time[k]`` seconds. See ``conventions``."""
+
+    time: list[float]
+    dof: list[list[float]] = Field(description="n x 20, radians, dof_names order.")
+    euler: list[list[list[float]]] = Field(description="n x 15 x 3 (r_X, r_Y, r_Z), radians, R = Rz @ Rx.")
+    joint_quat: list[list[list[float]]] = Field(description="n x 15 x 4 local rotations (x, y, z, w).")
+    wrist_pos: list[list[float]] = Field(description="n x 3, metres, world frame.")
+    wrist_quat: list[list[float]] = Field(description="n x 4 (x, y, z, w), world frame.")
+    object_pos: list[list[float]] = Field(description="n x 3, metres, world frame.")
+    object_quat: list[list[float]] = Field(description="n x 4 (x, y, z, w), world frame.")
+
+
+class ReferenceFrames(BaseModel):
+    time: list[float]
+    dof: list[list[float]]
+
+
+class Metrics(BaseModel):
+    sim: float = Field(description="Naturalness, eq. 15 of the paper, fraction 0..1.")
+    eta: float = Field(description="Centroid offset ratio, eq. 16, fraction of the object's size.")
+    contact_time: float | None = Field(
+        description="t', s: first moment all five fingertips touch; null if never."
+    )
+    hold_success: bool
+    slip_mm: float
+    lift_mm: float
+    max_penetration_mm: float
+    fingertip_contacts: dict[str, float] = Field(
+        description="Per finger, fraction of post-closing frames touching."
+    )
+
+
+class Conventions(BaseModel):
+    units: str = "metres, radians, seconds"
+    world_frame: str = "right-handed, Z up, the table top is z = 0 (the GLB converts to glTF's Y up)"
+    hand_frame: str = "X radial (toward the thumb), Y distal, Z palmar"
+    euler: str = "per joint (r_X, r_Y, r_Z); R = Rz(r_Z) @ Rx(r_X); r_Y is always 0 (locked)"
+    quaternion: str = "(x, y, z, w), unit, hemisphere-continuous over time"
+
+
+class GraspResponse(BaseModel):
+    policy: PolicyRef
+    seed: int
+    fps: int
+    request: GraspRequest
+    conventions: Conventions = Conventions()
+    joint_names: list[str]
+    dof_names: list[str]
+    frames: Frames
+    metrics: Metrics
+    reference: ReferenceFrames | None = None
+
+
+class PolicyInfo(BaseModel):
+    name: str
+    version: str
+    sha256: str
+    metadata: dict[str, str]
+    card: str | None = Field(None, description="The model card (markdown), with its evaluation results.")
+
+
+class PolicyList(BaseModel):
+    policies: list[PolicyInfo]
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details: the body of every error."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    errors: list[dict[str, object]] | None = None

@@ -1,0 +1,1 @@
+"""MimicGrasp's grasp service: FastAPI over the shared simulation core (no torch)."""

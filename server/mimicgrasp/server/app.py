@@ -1,0 +1,302 @@
+"""``create_app(settings)``: the grasp service. Routes are thin: parse, call the service,
+return bytes. Rollouts run in worker threads, at most ``max_concurrency`` at once, with a
+bounded queue; past it the answer is 503 with Retry-After."""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from typing import Annotated, Any
+
+import anyio
+import orjson
+from fastapi import Depends, FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from mimicgrasp.core.errors import MimicGraspError
+from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
+
+from . import errors
+from .errors import ServiceError
+from .service import PolicyRegistry, ResponseCache, cache_key, grasp_json, simulate
+from .settings import Settings
+
+log = logging.getLogger("mimicgrasp.server")
+JSON = "application/json"
+GLB = "model/gltf-binary"
+
+
+class Gate:
+    """Admission control: ``limit`` rollouts at once, ``queue`` more waiting, the rest refused."""
+
+    def __init__(self, limit: int, queue: int) -> None:
+        self.limiter = anyio.CapacityLimiter(limit)
+        self.capacity = limit + queue
+        self.admitted = 0
+
+    def try_enter(self) -> bool:
+        if self.admitted >= self.capacity:
+            return False
+        self.admitted += 1
+        return True
+
+    def leave(self) -> None:
+        self.admitted -= 1
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "mimicgrasp_requests_total", "HTTP requests", ["route", "status"], registry=self.registry
+        )
+        self.latency = Histogram(
+            "mimicgrasp_request_seconds", "request latency", ["route"], registry=self.registry
+        )
+        self.rollouts = Counter("mimicgrasp_rollouts_total", "rollouts simulated", registry=self.registry)
+        self.cache_hits = Counter(
+            "mimicgrasp_cache_hits_total", "responses served from cache", registry=self.registry
+        )
+        self.rejections = Counter(
+            "mimicgrasp_rejections_total", "requests refused for load", registry=self.registry
+        )
+
+
+class State:
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.registry: PolicyRegistry | None = None
+        self.cache = ResponseCache(settings.cache_entries)
+        self.gate = Gate(settings.max_concurrency, settings.max_queue)
+        self.metrics = Metrics()
+        self.draining = False
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    state = State(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        state.registry = PolicyRegistry(settings.policies)
+        if not state.registry.policies:
+            log.error("no policy could be loaded from %s", settings.policies)
+        yield
+        state.draining = True
+
+    app = FastAPI(
+        title="MimicGrasp",
+        version="0.1.0",
+        summary="Learned, physics-checked hand grasps for any object size.",
+        lifespan=lifespan,
+        responses={422: {"model": Problem}, 503: {"model": Problem}},
+    )
+    app.state.mimicgrasp = state
+    app.add_exception_handler(RequestValidationError, errors.validation_handler)
+    app.add_exception_handler(ServiceError, errors.service_handler)
+    app.add_exception_handler(MimicGraspError, errors.domain_handler)
+    app.add_exception_handler(StarletteHTTPException, errors.http_handler)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["*"],
+            expose_headers=["ETag"],
+        )
+    _routes(app, state)
+    return app
+
+
+def _check_key(state: State) -> Callable[[Request], None]:
+    def check(request: Request) -> None:
+        want = state.settings.api_key
+        if want is None:
+            return
+        got = request.headers.get("x-api-key", "")
+        if not hmac.compare_digest(got.encode(), want.encode()):
+            raise ServiceError(401, "Unauthorized", "missing or wrong X-API-Key header")
+
+    return check
+
+
+def _negotiate(request: Request, fmt: str | None) -> str:
+    if fmt is not None:
+        if fmt not in ("json",):
+            raise ServiceError(
+                406, "Not acceptable", f"format must be 'json', got {fmt!r}", {"Vary": "Accept"}
+            )
+        return JSON
+    accept = request.headers.get("accept", "*/*")
+    kinds = [part.split(";")[0].strip().lower() for part in accept.split(",")]
+    if any(k in (JSON, "application/*", "*/*", "application/problem+json") for k in kinds):
+        return JSON
+    raise ServiceError(
+        406, "Not acceptable", f"this server answers {JSON}; Accept was {accept!r}", {"Vary": "Accept"}
+    )
+
+
+async def _body(request: Request, state: State) -> GraspRequest:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype != JSON:
+        raise ServiceError(
+            415, "Unsupported media type", f"expected Content-Type {JSON}, got {ctype or 'none'!r}"
+        )
+    declared = request.headers.get("content-length")
+    limit = state.settings.max_body_bytes
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise ServiceError(
+            413, "Body too large", f"request body must be at most {limit} bytes, got {declared}"
+        )
+    raw = b""
+    async for chunk in request.stream():
+        raw += chunk
+        if len(raw) > limit:
+            raise ServiceError(413, "Body too large", f"request body must be at most {limit} bytes")
+    try:
+        data = orjson.loads(raw)  # orjson refuses NaN and Infinity, as JSON does
+    except orjson.JSONDecodeError as exc:
+        raise ServiceError(422, "Invalid request", f"body is not valid JSON: {exc}") from exc
+    try:
+        return GraspRequest.model_validate(data)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors()) from exc
+
+
+async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -> Response:
+    assert state.registry is not None
+    policy = state.registry.get(req.policy)
+    key = cache_key(req, policy, mime)
+    etag = f'"{key[:32]}"'
+    headers = {"ETag": etag, "Vary": "Accept", "Cache-Control": "public, max-age=3600"}
+    if request.headers.get("if-none-match") in (etag, "*"):
+        return Response(status_code=304, headers=headers)
+    cached = state.cache.get(key)
+    if cached is not None:
+        state.metrics.cache_hits.inc()
+        return Response(cached, media_type=mime, headers=headers)
+    if state.draining or not state.gate.try_enter():
+        state.metrics.rejections.inc()
+        raise ServiceError(
+            503,
+            "Overloaded",
+            "too many grasps in flight; retry later",
+            {"Retry-After": str(state.settings.retry_after_s)},
+        )
+    try:
+        with anyio.fail_after(state.settings.request_timeout_s):
+            body = await anyio.to_thread.run_sync(_compute, req, policy, limiter=state.gate.limiter)
+    except TimeoutError as exc:
+        raise ServiceError(
+            503,
+            "Timed out",
+            f"the grasp took longer than {state.settings.request_timeout_s} s",
+            {"Retry-After": str(state.settings.retry_after_s)},
+        ) from exc
+    finally:
+        state.gate.leave()
+    state.metrics.rollouts.inc()
+    state.cache.put(key, body)
+    return Response(body, media_type=mime, headers=headers)
+
+
+def _compute(req: GraspRequest, policy: Any) -> bytes:
+    return grasp_json(req, policy, simulate(req, policy))
+
+
+def _routes(app: FastAPI, state: State) -> None:
+    auth = [Depends(_check_key(state))]
+
+    @app.middleware("http")
+    async def observe(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        route = (
+            request.url.path
+            if request.url.path in ("/grasp", "/policies", "/healthz", "/readyz")
+            else "other"
+        )
+        state.metrics.requests.labels(route, str(response.status_code)).inc()
+        state.metrics.latency.labels(route).observe(time.perf_counter() - t0)
+        return response
+
+    @app.post(
+        "/grasp",
+        dependencies=auth,
+        response_model=GraspResponse,
+        tags=["grasp"],
+        openapi_extra={
+            "requestBody": {"required": True, "content": {JSON: {"schema": GraspRequest.model_json_schema()}}}
+        },
+    )
+    async def post_grasp(request: Request, format: Annotated[str | None, Query()] = None) -> Response:
+        """Run the policy closed-loop in MuJoCo; answer the joint-angle sequence and metrics."""
+        mime = _negotiate(request, format)
+        return await _grasp(request, state, await _body(request, state), mime)
+
+    @app.get("/grasp", dependencies=auth, response_model=GraspResponse, tags=["grasp"])
+    async def get_grasp(
+        request: Request,
+        shape: Annotated[str, Query()],
+        scale: Annotated[float, Query()],
+        finger_scale: Annotated[float, Query()] = 1.0,
+        policy: Annotated[str, Query()] = "default",
+        seed: Annotated[int, Query()] = 0,
+        fps: Annotated[int, Query()] = 30,
+        format: Annotated[str | None, Query()] = None,
+    ) -> Response:
+        """The same as POST, for loaders that fetch by URL."""
+        mime = _negotiate(request, format)
+        data = {
+            "object": {"shape": shape, "scale": scale},
+            "hand": {"finger_scale": finger_scale},
+            "policy": policy,
+            "seed": seed,
+            "fps": fps,
+        }
+        try:
+            req = GraspRequest.model_validate(data)
+        except ValidationError as exc:
+            raise RequestValidationError(exc.errors()) from exc
+        return await _grasp(request, state, req, mime)
+
+    @app.get("/healthz", tags=["ops"])
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["ops"])
+    async def readyz() -> Response:
+        ready = state.registry is not None and bool(state.registry.policies) and not state.draining
+        body = {
+            "status": "ready" if ready else "not ready",
+            "policies": sorted(state.registry.policies) if state.registry else [],
+        }
+        return Response(orjson.dumps(body), status_code=200 if ready else 503, media_type=JSON)
+
+    @app.get("/policies", dependencies=auth, response_model=PolicyList, tags=["grasp"])
+    async def policies() -> PolicyList:
+        assert state.registry is not None
+        return PolicyList(
+            policies=[
+                PolicyInfo(
+                    name=n,
+                    version=p.policy.info.version,
+                    sha256=p.policy.info.sha256,
+                    metadata={k: v for k, v in p.policy.info.metadata.items() if k != "obs_layout"},
+                    card=p.card,
+                )
+                for n, p in sorted(state.registry.policies.items())
+            ]
+        )
+
+    @app.get("/metrics", tags=["ops"])
+    async def metrics() -> Response:
+        return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

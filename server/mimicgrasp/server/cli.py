@@ -1,0 +1,38 @@
+"""``mimicgrasp-server``: run the grasp service with uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+
+import uvicorn
+
+from .settings import Settings
+
+
+def main(argv: list[str] | None = None) -> None:
+    base = Settings()
+    ap = argparse.ArgumentParser(prog="mimicgrasp-server", description="The MimicGrasp grasp service.")
+    ap.add_argument("--host", default=base.host)
+    ap.add_argument("--port", type=int, default=base.port)
+    ap.add_argument("--workers", type=int, default=base.workers)
+    ap.add_argument("--policies", type=Path, default=base.policies, help="folder of <name>.onnx policies")
+    args = ap.parse_args(argv)
+    # Workers are separate processes that build their app from the environment.
+    os.environ["MIMICGRASP_POLICIES"] = str(args.policies)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    uvicorn.run(
+        "mimicgrasp.server.app:create_app",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        timeout_graceful_shutdown=20,
+        log_level="info",
+    )
+
+
+if __name__ == "__main__":
+    main()

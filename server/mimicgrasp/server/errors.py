@@ -1,0 +1,77 @@
+"""One error body (RFC 9457 problem+json) and one table from error to status."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import orjson
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, SimulationDiverged
+
+PROBLEM = "application/problem+json"
+
+
+class ServiceError(Exception):
+    """An error the service answers on purpose, with its status and message."""
+
+    def __init__(self, status: int, title: str, detail: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(detail)
+        self.status, self.title, self.detail, self.headers = status, title, detail, headers or {}
+
+
+# Domain error -> (status, title). Order matters: the first matching class wins.
+STATUS_OF: tuple[tuple[type[Exception], int, str], ...] = (
+    (InvalidInputError, 422, "Invalid input"),
+    (SimulationDiverged, 500, "Simulation diverged"),
+    (MimicGraspError, 500, "Simulation error"),
+)
+
+
+def problem(status: int, title: str, detail: str, request: Request | None = None, **extra: Any) -> Response:
+    body = {"type": "about:blank", "title": title, "status": status, "detail": detail}
+    if request is not None:
+        body["instance"] = request.url.path
+    body.update({k: v for k, v in extra.items() if k != "headers"})
+    return Response(orjson.dumps(body), status_code=status, media_type=PROBLEM, headers=extra.get("headers"))
+
+
+def _safe(value: Any) -> Any:
+    """Error details never echo raw input: a NaN in it would not even serialise."""
+    if (isinstance(value, float) and value != value) or value in (float("inf"), float("-inf")):
+        return str(value)
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return repr(value)[:200]
+
+
+async def validation_handler(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    errors = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
+        errors.append({"field": loc, "message": e.get("msg", ""), "value": _safe(e.get("input"))})
+    detail = "; ".join(f"{x['field']}: {x['message']} (got {x['value']!r})" for x in errors[:5])
+    return problem(422, "Invalid request", detail, request, errors=errors)
+
+
+async def service_handler(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, ServiceError)
+    return problem(exc.status, exc.title, exc.detail, request, headers=exc.headers)
+
+
+async def domain_handler(request: Request, exc: Exception) -> Response:
+    for cls, status, title in STATUS_OF:
+        if isinstance(exc, cls):
+            return problem(status, title, str(exc), request)
+    return problem(500, "Internal error", "unexpected error", request)
+
+
+async def http_handler(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    return problem(
+        exc.status_code, str(exc.detail), str(exc.detail), request, headers=getattr(exc, "headers", None)
+    )

@@ -1,0 +1,157 @@
+"""The service layer: policies, one grasp = one closed-loop rollout of the shared core,
+responses serialised once and cached by content."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+from mimicgrasp.core import animation
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError
+from mimicgrasp.core.reference import load_default_reference
+from mimicgrasp.core.rollout import RolloutResult, rollout
+from mimicgrasp.wire import POLICY_NAME_PATTERN, Conventions, GraspRequest
+
+from .errors import ServiceError
+
+log = logging.getLogger("mimicgrasp.server")
+_NAME = re.compile(POLICY_NAME_PATTERN)
+
+
+@dataclass
+class LoadedPolicy:
+    policy: OnnxPolicy
+    card: str | None
+
+
+class PolicyRegistry:
+    """Every ``<name>.onnx`` in one folder, validated against the core at startup. A file
+    that fails is refused with a log line; the others still serve."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.policies: dict[str, LoadedPolicy] = {}
+        self.refused: dict[str, str] = {}
+        for path in sorted(folder.glob("*.onnx")):
+            name = path.stem
+            if not _NAME.match(name):
+                self.refused[name] = f"name does not match {POLICY_NAME_PATTERN}"
+                log.error("policy %s refused: %s", path.name, self.refused[name])
+                continue
+            try:
+                pol = OnnxPolicy(path)
+            except PolicyLoadError as exc:
+                self.refused[name] = str(exc)
+                log.error("policy %s refused: %s", path.name, exc)
+                continue
+            card = path.with_suffix(".md")
+            self.policies[name] = LoadedPolicy(pol, card.read_text() if card.exists() else None)
+            log.info("policy %s loaded (sha256 %s)", name, pol.info.sha256[:12])
+
+    def get(self, name: str) -> OnnxPolicy:
+        # Names are looked up in the loaded table only, never joined into a path.
+        found = self.policies.get(name)
+        if found is None:
+            raise ServiceError(
+                404,
+                "Unknown policy",
+                f"policy {name!r} is not loaded; expected one of {sorted(self.policies)}",
+            )
+        return found.policy
+
+
+class ResponseCache:
+    """A bounded LRU of serialised responses, keyed by request and policy digest."""
+
+    def __init__(self, entries: int) -> None:
+        self.entries = entries
+        self._data: OrderedDict[str, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: str) -> bytes | None:
+        with self._lock:
+            if key in self._data:
+                self._data.move_to_end(key)
+                return self._data[key]
+            return None
+
+    def put(self, key: str, value: bytes) -> None:
+        if self.entries == 0:
+            return
+        with self._lock:
+            self._data[key] = value
+            self._data.move_to_end(key)
+            while len(self._data) > self.entries:
+                self._data.popitem(last=False)
+
+
+def cache_key(req: GraspRequest, policy: OnnxPolicy, fmt: str) -> str:
+    canon = req.model_dump_json()
+    return hashlib.sha256(f"{fmt}|{policy.info.sha256}|{canon}".encode()).hexdigest()
+
+
+def simulate(req: GraspRequest, policy: OnnxPolicy) -> RolloutResult:
+    x, y = req.object.position
+    obj = ObjectSpec(req.object.shape, req.object.scale, offset=(x, y), yaw=req.object.yaw)
+    return rollout(policy, obj, HandSpec.from_scale(req.hand.finger_scale), seed=req.seed)
+
+
+def _r(a: object, nd: int = 6) -> object:
+    """Round floats (nested lists) so that responses are compact and byte-stable."""
+    return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
+
+
+def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
+    anim = animation.from_trajectory(res.trajectory, req.fps)
+    m = res.metrics
+    body: dict[str, object] = {
+        "policy": {"name": policy.info.name, "version": policy.info.version, "sha256": policy.info.sha256},
+        "seed": req.seed,
+        "fps": req.fps,
+        "request": req.model_dump(mode="json"),
+        "joint_names": list(JOINT_NAMES),
+        "dof_names": list(DOF_NAMES),
+        "frames": {
+            "time": _r(anim.time),
+            "dof": _r(anim.dof),
+            "euler": _r(anim.euler),
+            "joint_quat": _r(anim.joint_quat),
+            "wrist_pos": _r(anim.wrist_pos),
+            "wrist_quat": _r(anim.wrist_quat),
+            "object_pos": _r(anim.object_pos),
+            "object_quat": _r(anim.object_quat),
+        },
+        "metrics": {
+            "sim": round(m.sim, 6),
+            "eta": round(m.eta, 6),
+            "contact_time": None if m.contact_time is None else round(m.contact_time, 6),
+            "hold_success": m.hold_success,
+            "slip_mm": round(m.slip_mm, 3),
+            "lift_mm": round(m.lift_mm, 3),
+            "max_penetration_mm": round(m.max_penetration_mm, 3),
+            "fingertip_contacts": {
+                f: round(v, 4) for f, v in zip(FINGERS, m.fingertip_contacts, strict=True)
+            },
+        },
+    }
+    body["conventions"] = Conventions().model_dump()
+    if req.include_reference:
+        ref = load_default_reference()
+        t = animation.resample_times(ref.duration, req.fps)
+        src = np.arange(ref.dof.shape[0]) * (ref.duration / ref.n_steps)
+        body["reference"] = {
+            "time": _r(t),
+            "dof": _r(np.column_stack([np.interp(t, src, ref.dof[:, i]) for i in range(ref.dof.shape[1])])),
+        }
+    return orjson.dumps(body)

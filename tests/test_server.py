@@ -1,0 +1,176 @@
+"""The grasp service in process (Starlette's TestClient runs the real app and lifespan)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from mimicgrasp import wire
+from mimicgrasp.core import hand as hand_mod
+from mimicgrasp.core import objects
+from mimicgrasp.core.joints import DOF_NAMES, JOINT_NAMES
+from mimicgrasp.server.app import create_app
+from mimicgrasp.server.settings import Settings
+from mimicgrasp.trainer.config import PRESETS
+from mimicgrasp.trainer.export import export_onnx
+from mimicgrasp.trainer.train import build_model
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real exported policy: zero corrections, i.e. the reference replayed closed-loop."""
+    folder = tmp_path_factory.mktemp("policies")
+    model = build_model(PRESETS["smoke"][1])
+    with torch.no_grad():
+        for p in model.actor.parameters():
+            p.zero_()
+    export_onnx(model, folder / "default.onnx", {"name": "default", "version": "test"})
+    (folder / "default.md").write_text("# card\n")
+    (folder / "broken.onnx").write_bytes(b"junk")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def client(policy_dir: Path) -> Iterator[TestClient]:
+    app = create_app(Settings(policies=policy_dir, max_concurrency=2, cache_entries=8))
+    with TestClient(app) as c:
+        yield c
+
+
+def test_wire_limits_are_the_cores() -> None:
+    assert wire.SHAPES == objects.SHAPES
+    assert (wire.SCALE_MIN, wire.SCALE_MAX) == (objects.SCALE_MIN, objects.SCALE_MAX)
+    assert (wire.FINGER_SCALE_MIN, wire.FINGER_SCALE_MAX) == (
+        hand_mod.FINGER_SCALE_MIN,
+        hand_mod.FINGER_SCALE_MAX,
+    )
+    assert wire.MAX_OFFSET_M == objects.MAX_OFFSET_M
+
+
+def test_grasp_json(client: TestClient) -> None:
+    r = client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.75}, "fps": 30})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["joint_names"] == list(JOINT_NAMES) and body["dof_names"] == list(DOF_NAMES)
+    fr = body["frames"]
+    n = len(fr["time"])
+    assert n == 3.6 * 30 + 1 and fr["time"][0] == 0.0
+    assert np.all(np.diff(fr["time"]) > 0)
+    assert np.array(fr["dof"]).shape == (n, 20)
+    assert np.array(fr["euler"]).shape == (n, 15, 3)
+    q = np.array(fr["joint_quat"])
+    assert q.shape == (n, 15, 4) and np.allclose(np.linalg.norm(q, axis=-1), 1, atol=1e-5)
+    assert np.all(np.sum(q[1:] * q[:-1], axis=-1) >= 0)  # hemisphere-continuous
+    m = body["metrics"]
+    assert 0 <= m["sim"] <= 1 and m["sim"] > 0.9  # the zero-correction policy replays the reference
+    assert set(m["fingertip_contacts"]) == {"thumb", "index", "middle", "ring", "little"}
+    assert body["policy"]["name"] == "default" and len(body["policy"]["sha256"]) == 64
+    assert r.headers["content-type"] == "application/json" and r.headers["etag"]
+
+
+def test_identical_requests_are_byte_identical_and_cached(client: TestClient) -> None:
+    req = {"object": {"shape": "cube", "scale": 0.6}, "seed": 3}
+    a = client.post("/grasp", json=req)
+    b = client.post("/grasp", json=req)
+    assert a.content == b.content and a.headers["etag"] == b.headers["etag"]
+    r = client.post("/grasp", json=req, headers={"If-None-Match": a.headers["etag"]})
+    assert r.status_code == 304 and r.content == b""
+    g = client.get("/grasp", params={"shape": "cube", "scale": 0.6, "seed": 3})
+    assert g.status_code == 200 and g.json()["metrics"] == a.json()["metrics"]
+
+
+def test_reference_on_request(client: TestClient) -> None:
+    r = client.post(
+        "/grasp", json={"object": {"shape": "sphere", "scale": 0.5}, "include_reference": True, "fps": 10}
+    )
+    ref = r.json()["reference"]
+    assert np.array(ref["dof"]).shape == (len(ref["time"]), 20)
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"object": {"shape": "torus", "scale": 0.75}}, "object.shape"),
+        ({"object": {"shape": "sphere", "scale": 5}}, "object.scale"),
+        ({"object": {"shape": "sphere", "scale": True}}, "object.scale"),
+        ({"object": {"shape": "sphere", "scale": "0.7"}}, "object.scale"),
+        ({"object": {"shape": "sphere", "scale": 0.7}, "hand": {"finger_scale": 3.0}}, "hand.finger_scale"),
+        (
+            {"object": {"shape": "sphere", "scale": 0.7}, "hand": {"finger_scale": [1, 1]}},
+            "hand.finger_scale",
+        ),
+        ({"object": {"shape": "sphere", "scale": 0.7}, "fps": 1000}, "fps"),
+        ({"object": {"shape": "sphere", "scale": 0.7}, "colour": "red"}, "colour"),
+        ({"object": {"shape": "sphere", "scale": 0.7}, "policy": "../../etc/passwd"}, "policy"),
+        ({}, "object"),
+    ],
+)
+def test_client_mistakes_are_422_problems(client: TestClient, body: dict[str, object], field: str) -> None:
+    r = client.post("/grasp", json=body)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    p = r.json()
+    assert p["status"] == 422 and field in p["detail"]
+    assert any(e["field"].startswith(field) for e in p["errors"])
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b'{"object": {"shape": "sphere", "scale": NaN}}',
+        b'{"object": {"shape": "sphere", "scale": Infinity}}',
+        b"{not json",
+    ],
+)
+def test_nan_infinity_and_garbage_are_422_not_500(client: TestClient, raw: bytes) -> None:
+    r = client.post("/grasp", content=raw, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["status"] == 422
+
+
+def test_media_types_sizes_and_unknown_policy(client: TestClient) -> None:
+    ok = {"object": {"shape": "sphere", "scale": 0.7}}
+    assert (
+        client.post("/grasp", content=b"shape=sphere", headers={"Content-Type": "text/plain"}).status_code
+        == 415
+    )
+    big = b'{"object": {"shape": "sphere", "scale": 0.7}, "policy": "' + b"a" * 20000 + b'"}'
+    assert client.post("/grasp", content=big, headers={"Content-Type": "application/json"}).status_code == 413
+    r = client.post("/grasp", json={**ok, "policy": "nosuch"})
+    assert r.status_code == 404 and "nosuch" in r.json()["detail"]
+    r = client.post("/grasp", json=ok, headers={"Accept": "text/html"})
+    assert r.status_code == 406 and r.headers["vary"] == "Accept"
+    assert client.get("/grasp", params={"shape": "sphere", "scale": 0.7, "format": "xml"}).status_code == 406
+
+
+def test_ops_endpoints(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["policies"] == ["default"]  # broken.onnx refused
+    pols = client.get("/policies").json()["policies"]
+    assert [p["name"] for p in pols] == ["default"] and pols[0]["card"] == "# card\n"
+    assert pols[0]["metadata"]["obs_layout_hash"]
+    client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}})
+    text = client.get("/metrics").text
+    for name in (
+        "mimicgrasp_requests_total",
+        "mimicgrasp_rollouts_total",
+        "mimicgrasp_cache_hits_total",
+        "mimicgrasp_request_seconds_bucket",
+        "mimicgrasp_rejections_total",
+    ):
+        assert name in text
+    assert client.get("/openapi.json").json()["paths"]["/grasp"]["post"]
+
+
+def test_api_key(policy_dir: Path) -> None:
+    app = create_app(Settings(policies=policy_dir, api_key="s3cret"))
+    with TestClient(app) as c:
+        assert c.get("/policies").status_code == 401
+        assert c.get("/policies", headers={"X-API-Key": "wrong"}).status_code == 401
+        assert c.get("/policies", headers={"X-API-Key": "s3cret"}).status_code == 200
+        assert c.get("/healthz").status_code == 200
