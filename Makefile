@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+WEB_STAMP := web/node_modules/.installed
 
 .PHONY: test test-slow lint serve clean
 
@@ -12,12 +13,16 @@ $(STAMP): pyproject.toml client/pyproject.toml
 	$(PY) -m pip install --quiet -e ./client -e '.[server,trainer,dev]'
 	touch $(STAMP)
 
+$(WEB_STAMP): web/package.json web/package-lock.json
+	cd web && npm ci --no-audit --no-fund --loglevel=error
+	touch $(WEB_STAMP)
+
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m mypy
 
-test: lint
+test: lint $(WEB_STAMP)
 	$(PY) -m pytest -n 2
 
 test-slow: $(STAMP)
@@ -27,4 +32,4 @@ serve: $(STAMP)
 	$(VENV)/bin/mimicgrasp-server --host 127.0.0.1 --port 8000 --policies policies
 
 clean:
-	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache
+	rm -rf $(VENV) web/node_modules .mypy_cache .ruff_cache .pytest_cache

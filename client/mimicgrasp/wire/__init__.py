@@ -110,7 +110,10 @@ class GraspRequest(BaseModel):
     policy: str = Field("default", pattern=POLICY_NAME_PATTERN, description="A name from GET /policies.")
     seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the initial pose noise.")
     fps: int = Field(FPS_DEFAULT, ge=FPS_MIN, le=FPS_MAX, description="Output frame rate, frames per second.")
-    include_reference: bool = Field(False, description="Also return the reference sequence.")
+    include_reference: bool = Field(False, description="Also return the reference sequence (JSON).")
+    skeleton: Literal["native", "mixamo"] = Field(
+        "native", description="GLB bone names: ours, or Mixamo's (mixamorigRightHandIndex1...)."
+    )
 
 
 class PolicyRef(BaseModel):

@@ -26,7 +26,7 @@ from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList,
 
 from . import errors
 from .errors import ServiceError
-from .service import PolicyRegistry, ResponseCache, cache_key, grasp_json, simulate
+from .service import PolicyRegistry, ResponseCache, cache_key, grasp_glb, grasp_json, simulate
 from .settings import Settings
 
 log = logging.getLogger("mimicgrasp.server")
@@ -128,19 +128,29 @@ def _check_key(state: State) -> Callable[[Request], None]:
     return check
 
 
+FORMATS = {"json": JSON, "glb": GLB}
+
+
 def _negotiate(request: Request, fmt: str | None) -> str:
+    """``format=`` wins; else the first acceptable type in Accept (JSON for */*)."""
     if fmt is not None:
-        if fmt not in ("json",):
+        if fmt not in FORMATS:
             raise ServiceError(
-                406, "Not acceptable", f"format must be 'json', got {fmt!r}", {"Vary": "Accept"}
+                406, "Not acceptable", f"format must be 'json' or 'glb', got {fmt!r}", {"Vary": "Accept"}
             )
-        return JSON
+        return FORMATS[fmt]
     accept = request.headers.get("accept", "*/*")
-    kinds = [part.split(";")[0].strip().lower() for part in accept.split(",")]
-    if any(k in (JSON, "application/*", "*/*", "application/problem+json") for k in kinds):
-        return JSON
+    for part in accept.split(","):
+        kind = part.split(";")[0].strip().lower()
+        if kind in (JSON, "application/*", "*/*"):
+            return JSON
+        if kind in (GLB, "model/*"):
+            return GLB
     raise ServiceError(
-        406, "Not acceptable", f"this server answers {JSON}; Accept was {accept!r}", {"Vary": "Accept"}
+        406,
+        "Not acceptable",
+        f"this server answers {JSON} or {GLB}; Accept was {accept!r}",
+        {"Vary": "Accept"},
     )
 
 
@@ -193,7 +203,7 @@ async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -
         )
     try:
         with anyio.fail_after(state.settings.request_timeout_s):
-            body = await anyio.to_thread.run_sync(_compute, req, policy, limiter=state.gate.limiter)
+            body = await anyio.to_thread.run_sync(_compute, req, policy, mime, limiter=state.gate.limiter)
     except TimeoutError as exc:
         raise ServiceError(
             503,
@@ -208,8 +218,9 @@ async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -
     return Response(body, media_type=mime, headers=headers)
 
 
-def _compute(req: GraspRequest, policy: Any) -> bytes:
-    return grasp_json(req, policy, simulate(req, policy))
+def _compute(req: GraspRequest, policy: Any, mime: str) -> bytes:
+    res = simulate(req, policy)
+    return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
 
 
 def _routes(app: FastAPI, state: State) -> None:
@@ -251,6 +262,7 @@ def _routes(app: FastAPI, state: State) -> None:
         policy: Annotated[str, Query()] = "default",
         seed: Annotated[int, Query()] = 0,
         fps: Annotated[int, Query()] = 30,
+        skeleton: Annotated[str, Query()] = "native",
         format: Annotated[str | None, Query()] = None,
     ) -> Response:
         """The same as POST, for loaders that fetch by URL."""
@@ -261,6 +273,7 @@ def _routes(app: FastAPI, state: State) -> None:
             "policy": policy,
             "seed": seed,
             "fps": fps,
+            "skeleton": skeleton,
         }
         try:
             req = GraspRequest.model_validate(data)

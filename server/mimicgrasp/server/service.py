@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from mimicgrasp.core import animation
+from mimicgrasp.core import animation, gltf
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import RolloutResult, rollout
+from mimicgrasp.core.scene import build_scene
 from mimicgrasp.wire import POLICY_NAME_PATTERN, Conventions, GraspRequest
 
 from .errors import ServiceError
@@ -112,11 +113,38 @@ def _r(a: object, nd: int = 6) -> object:
     return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
 
 
+def metrics_body(res: RolloutResult) -> dict[str, object]:
+    m = res.metrics
+    return {
+        "sim": round(m.sim, 6),
+        "eta": round(m.eta, 6),
+        "contact_time": None if m.contact_time is None else round(m.contact_time, 6),
+        "hold_success": m.hold_success,
+        "slip_mm": round(m.slip_mm, 3),
+        "lift_mm": round(m.lift_mm, 3),
+        "max_penetration_mm": round(m.max_penetration_mm, 3),
+        "fingertip_contacts": {f: round(v, 4) for f, v in zip(FINGERS, m.fingertip_contacts, strict=True)},
+    }
+
+
+def policy_body(policy: OnnxPolicy) -> dict[str, str]:
+    return {"name": policy.info.name, "version": policy.info.version, "sha256": policy.info.sha256}
+
+
+def grasp_glb(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
+    anim = animation.from_trajectory(res.trajectory, req.fps)
+    extras = {
+        "policy": policy_body(policy),
+        "request": req.model_dump(mode="json"),
+        "metrics": metrics_body(res),
+    }
+    return gltf.write_glb(build_scene(res.hand, res.obj), anim, req.skeleton, extras)
+
+
 def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
     anim = animation.from_trajectory(res.trajectory, req.fps)
-    m = res.metrics
     body: dict[str, object] = {
-        "policy": {"name": policy.info.name, "version": policy.info.version, "sha256": policy.info.sha256},
+        "policy": policy_body(policy),
         "seed": req.seed,
         "fps": req.fps,
         "request": req.model_dump(mode="json"),
@@ -132,18 +160,7 @@ def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> byt
             "object_pos": _r(anim.object_pos),
             "object_quat": _r(anim.object_quat),
         },
-        "metrics": {
-            "sim": round(m.sim, 6),
-            "eta": round(m.eta, 6),
-            "contact_time": None if m.contact_time is None else round(m.contact_time, 6),
-            "hold_success": m.hold_success,
-            "slip_mm": round(m.slip_mm, 3),
-            "lift_mm": round(m.lift_mm, 3),
-            "max_penetration_mm": round(m.max_penetration_mm, 3),
-            "fingertip_contacts": {
-                f: round(v, 4) for f, v in zip(FINGERS, m.fingertip_contacts, strict=True)
-            },
-        },
+        "metrics": metrics_body(res),
     }
     body["conventions"] = Conventions().model_dump()
     if req.include_reference:
