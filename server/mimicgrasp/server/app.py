@@ -7,6 +7,7 @@ from __future__ import annotations
 import hmac
 import logging
 import time
+from pathlib import Path
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
@@ -16,7 +17,8 @@ import orjson
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import Response
+from fastapi.responses import FileResponse, Response
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -30,6 +32,7 @@ from .service import PolicyRegistry, ResponseCache, cache_key, grasp_glb, grasp_
 from .settings import Settings
 
 log = logging.getLogger("mimicgrasp.server")
+STATIC = Path(__file__).parent / "static"
 JSON = "application/json"
 GLB = "model/gltf-binary"
 
@@ -113,6 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             expose_headers=["ETag"],
         )
     _routes(app, state)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app
 
 
@@ -280,6 +284,10 @@ def _routes(app: FastAPI, state: State) -> None:
         except ValidationError as exc:
             raise RequestValidationError(exc.errors()) from exc
         return await _grasp(request, state, req, mime)
+
+    @app.get("/", include_in_schema=False)
+    async def viewer() -> FileResponse:
+        return FileResponse(STATIC / "index.html", media_type="text/html")
 
     @app.get("/healthz", tags=["ops"])
     async def healthz() -> dict[str, str]:
