@@ -107,3 +107,34 @@ def test_mixamo_names_survive_three_js_sanitising(client: TestClient) -> None:  
 def test_format_query_and_vary(client: TestClient) -> None:  # noqa: F811
     r = client.get("/grasp", params={"shape": "sphere", "scale": 0.7, "format": "glb"})
     assert r.status_code == 200 and r.content[:4] == b"glTF" and r.headers["vary"] == "Accept"
+
+
+def test_three_js_gltfloader_finds_the_clip(client: TestClient, tmp_path: Path) -> None:  # noqa: F811
+    paths = []
+    for skeleton in ("native", "mixamo"):
+        path = tmp_path / f"{skeleton}.glb"
+        path.write_bytes(_glb(client, {"object": {"shape": "cylinder", "scale": 0.9}, "skeleton": skeleton}))
+        paths.append(path)
+    out = subprocess.run(
+        ["node", str(ROOT / "web" / "three_check.mjs"), *map(str, paths)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    for line, skeleton in zip(out.stdout.splitlines(), ("native", "mixamo"), strict=True):
+        found = json.loads(line)
+        (clip,) = found["clips"]
+        assert clip["name"] == "grasp"
+        assert clip["duration"] == pytest.approx(3.6, abs=1e-5)
+        names = bone_names(skeleton)  # type: ignore[arg-type]
+        expected = [
+            f"{names[0]}.position",
+            f"{names[0]}.quaternion",
+            *(f"{n}.quaternion" for n in names[1:]),
+            "object.position",
+            "object.quaternion",
+        ]
+        assert clip["tracks"] == expected  # three.js kept every node name intact
+        assert found["bones"] == names and found["skinned"] == 1
