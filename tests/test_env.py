@@ -35,7 +35,7 @@ def test_no_initial_penetration(cell: tuple[str, float, str]) -> None:
         pair = {c.geom1, c.geom2}
         assert pair == {state.scene.object_geom, state.scene.table_geom}, "hand in contact at start"
         assert c.dist > -1e-4
-    # Two seconds of the approach-free rest: the object stays where it was put.
+    # A tenth of a second with the hand still far above: the object stays where it was put.
     before = d.xpos[state.scene.object_body].copy()
     mujoco.mj_step(state.scene.model, d, nstep=50)
     assert np.linalg.norm(d.xpos[state.scene.object_body] - before) < 1e-3

@@ -100,9 +100,8 @@ def _build() -> tuple[Joint, ...]:
             name = f"{finger}_{anatomical}"
             (xlo, xhi), zlim = _LIMITS[(kind, seg)]
             dofs: list[Dof] = []
-            if seg == 0:
+            if zlim is not None:  # the proximal joints: Table 1 gives them a Z range
                 flex_rest, abd_rest = rest_prox
-                assert zlim is not None  # table invariant, not input validation
                 # Z (abduction) is listed first because it is applied first (see module doc).
                 dofs.append(Dof(f"{name}_abd", name, "z", zlim[0], zlim[1], abd_rest))
                 dofs.append(Dof(f"{name}_flex", name, "x", xlo, xhi, flex_rest))
