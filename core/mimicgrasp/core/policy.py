@@ -99,7 +99,8 @@ class OnnxPolicy:
         found = {k[len(PREFIX) :]: v for k, v in meta.items() if k.startswith(PREFIX)}
         _check_contract(p.name, found, core_contract(reference))
         self._check_io(p.name)
-        self.info = PolicyInfo(found.get("name", p.stem), str(p), file_sha256(p), found)
+        # The file name is the policy's name (what requests use); the metadata keeps the run's.
+        self.info = PolicyInfo(p.stem, str(p), file_sha256(p), found)
 
     def _check_io(self, name: str) -> None:
         ins, outs = self._session.get_inputs(), self._session.get_outputs()
