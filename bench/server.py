@@ -63,8 +63,20 @@ def server(policies: Path, workers: int) -> Iterator[str]:
     port = _port()
     env_vars = {**os.environ, "MIMICGRASP_MAX_QUEUE": "64", "MIMICGRASP_CACHE_ENTRIES": "4096"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port), "--workers", str(workers),
-         "--policies", str(policies)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env_vars,
+        [
+            sys.executable,
+            "-m",
+            "mimicgrasp.server.cli",
+            "--port",
+            str(port),
+            "--workers",
+            str(workers),
+            "--policies",
+            str(policies),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env_vars,
     )
     base = f"http://127.0.0.1:{port}"
     try:
@@ -94,7 +106,9 @@ def latency(base: str, n: int) -> float:
 
 async def _load(base: str, bodies: list[dict[str, object]], concurrency: int) -> float:
     sem = asyncio.Semaphore(concurrency)
-    async with httpx.AsyncClient(base_url=base, timeout=120, limits=httpx.Limits(max_connections=concurrency)) as c:
+    limits = httpx.Limits(max_connections=concurrency)
+    async with httpx.AsyncClient(base_url=base, timeout=120, limits=limits) as c:
+
         async def one(body: dict[str, object]) -> None:
             async with sem:
                 (await c.post("/grasp", json=body)).raise_for_status()
