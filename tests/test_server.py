@@ -174,3 +174,12 @@ def test_api_key(policy_dir: Path) -> None:
         assert c.get("/policies", headers={"X-API-Key": "wrong"}).status_code == 401
         assert c.get("/policies", headers={"X-API-Key": "s3cret"}).status_code == 200
         assert c.get("/healthz").status_code == 200
+
+
+def test_object_position_and_yaw(client: TestClient) -> None:
+    body = {"object": {"shape": "cube", "scale": 0.6, "position": [0.02, -0.01], "yaw": 0.5}}
+    r = client.post("/grasp", json=body)
+    assert r.status_code == 200, r.text
+    assert r.json()["frames"]["object_pos"][0][:2] == pytest.approx([0.02, -0.01], abs=1e-6)
+    bad = client.post("/grasp", json={"object": {"shape": "cube", "scale": 0.6, "position": [0.5, 0]}})
+    assert bad.status_code == 422 and "object.position" in bad.json()["detail"]

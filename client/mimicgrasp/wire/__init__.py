@@ -8,7 +8,8 @@ them equal); units and frames are documented in docs/API.md.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -58,7 +59,7 @@ class ObjectRequest(BaseModel):
     @field_validator("position", mode="before")
     @classmethod
     def _pair(cls, v: object) -> object:
-        return [_lax_float(x) for x in v] if isinstance(v, list | tuple) else v
+        return tuple(_lax_float(x) for x in v) if isinstance(v, list | tuple) else v
 
 
 class HandRequest(BaseModel):
@@ -186,6 +187,26 @@ class PolicyInfo(BaseModel):
 
 class PolicyList(BaseModel):
     policies: list[PolicyInfo]
+
+
+def _safe(value: object) -> object:
+    """Error details never echo raw input verbatim: a NaN in it would not even serialise."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, str | int | float | bool) or value is None:
+        return value
+    return repr(value)[:200]
+
+
+def describe_errors(errors: Sequence[Mapping[str, Any]]) -> tuple[str, list[dict[str, object]]]:
+    """pydantic errors -> (the problem's detail, its ``errors`` list). The server answers
+    with it and the SDK raises with it before any I/O: one message, both sides."""
+    items: list[dict[str, object]] = []
+    for e in errors:
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
+        items.append({"field": loc, "message": e.get("msg", ""), "value": _safe(e.get("input"))})
+    detail = "; ".join(f"{x['field']}: {x['message']} (got {x['value']!r})" for x in items[:5])
+    return detail, items
 
 
 class Problem(BaseModel):

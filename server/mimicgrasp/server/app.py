@@ -7,6 +7,7 @@ from __future__ import annotations
 import hmac
 import logging
 import time
+import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -233,7 +234,9 @@ def _routes(app: FastAPI, state: State) -> None:
     @app.middleware("http")
     async def observe(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
         t0 = time.perf_counter()
+        rid = request.headers.get("x-request-id") or uuid.uuid4().hex
         response = await call_next(request)
+        response.headers["X-Request-ID"] = rid[:64]
         route = (
             request.url.path
             if request.url.path in ("/grasp", "/policies", "/healthz", "/readyz")

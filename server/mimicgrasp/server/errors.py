@@ -11,6 +11,7 @@ from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, SimulationDiverged
+from mimicgrasp.wire import describe_errors
 
 PROBLEM = "application/problem+json"
 
@@ -39,27 +40,16 @@ def problem(status: int, title: str, detail: str, request: Request | None = None
     return Response(orjson.dumps(body), status_code=status, media_type=PROBLEM, headers=extra.get("headers"))
 
 
-def _safe(value: Any) -> Any:
-    """Error details never echo raw input: a NaN in it would not even serialise."""
-    if (isinstance(value, float) and value != value) or value in (float("inf"), float("-inf")):
-        return str(value)
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return repr(value)[:200]
-
-
 async def validation_handler(request: Request, exc: Exception) -> Response:
-    assert isinstance(exc, RequestValidationError)
-    errors = []
-    for e in exc.errors():
-        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
-        errors.append({"field": loc, "message": e.get("msg", ""), "value": _safe(e.get("input"))})
-    detail = "; ".join(f"{x['field']}: {x['message']} (got {x['value']!r})" for x in errors[:5])
-    return problem(422, "Invalid request", detail, request, errors=errors)
+    if not isinstance(exc, RequestValidationError):
+        raise TypeError(f"expected RequestValidationError, got {type(exc).__name__}")
+    detail, items = describe_errors(list(exc.errors()))
+    return problem(422, "Invalid request", detail, request, errors=items)
 
 
 async def service_handler(request: Request, exc: Exception) -> Response:
-    assert isinstance(exc, ServiceError)
+    if not isinstance(exc, ServiceError):
+        raise TypeError(f"expected ServiceError, got {type(exc).__name__}")
     return problem(exc.status, exc.title, exc.detail, request, headers=exc.headers)
 
 
@@ -71,7 +61,8 @@ async def domain_handler(request: Request, exc: Exception) -> Response:
 
 
 async def http_handler(request: Request, exc: Exception) -> Response:
-    assert isinstance(exc, StarletteHTTPException)
+    if not isinstance(exc, StarletteHTTPException):
+        raise TypeError(f"expected HTTPException, got {type(exc).__name__}")
     return problem(
         exc.status_code, str(exc.detail), str(exc.detail), request, headers=getattr(exc, "headers", None)
     )

@@ -1,0 +1,35 @@
+"""MimicGrasp's Python SDK: ``GraspClient`` and ``AsyncGraspClient`` (httpx + pydantic only)."""
+
+from ._async import AsyncGraspClient
+from ._base import GraspResult
+from ._sync import GraspClient
+from .errors import (
+    APIError,
+    AuthenticationError,
+    BadRequest,
+    ConnectionFailed,
+    LocalValidationError,
+    MimicGraspClientError,
+    NotAcceptable,
+    NotFound,
+    Overloaded,
+    RateLimited,
+    ServerError,
+)
+
+__all__ = [
+    "APIError",
+    "AsyncGraspClient",
+    "AuthenticationError",
+    "BadRequest",
+    "ConnectionFailed",
+    "GraspClient",
+    "GraspResult",
+    "LocalValidationError",
+    "MimicGraspClientError",
+    "NotAcceptable",
+    "NotFound",
+    "Overloaded",
+    "RateLimited",
+    "ServerError",
+]

@@ -1,0 +1,98 @@
+"""The asynchronous client: I/O only; everything else is in ``_base``."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import httpx
+
+from mimicgrasp.wire import GraspRequest, PolicyList
+
+from . import _constants as C
+from ._base import GLB, JSON, BaseClient, Call, GraspResult
+from .errors import ConnectionFailed, MimicGraspClientError, Overloaded
+
+
+class AsyncGraspClient(BaseClient):
+    """``async with AsyncGraspClient() as c: await c.grasp("sphere", 0.75)``."""
+
+    def __init__(
+        self, base_url: str | None = None, *, transport: httpx.AsyncBaseTransport | None = None, **kw: Any
+    ) -> None:
+        super().__init__(base_url, **kw)
+        self._http = httpx.AsyncClient(
+            base_url=self.base_url, timeout=self.timeout, headers=self._headers(), transport=transport
+        )
+
+    async def __aenter__(self) -> AsyncGraspClient:
+        return self
+
+    async def __aexit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def _send(self, call: Call) -> httpx.Response:
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                response = await self._http.request(
+                    call.method, call.path, json=call.json, headers={"Accept": call.accept}
+                )
+            except httpx.TransportError as exc:
+                delay = self.retry_delay(attempt, None)
+                if delay is None:
+                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
+                await asyncio.sleep(delay)
+                continue
+            delay = self.retry_delay(attempt, response) if response.status_code >= 400 else None
+            if delay is None:
+                return self.parse(response)
+            await asyncio.sleep(delay)
+
+    async def grasp(self, shape: str, scale: float, **kw: Any) -> GraspResult:
+        return self.result(await self._send(self.grasp_call(self.build_request(shape, scale, **kw), JSON)))
+
+    async def grasp_glb(self, shape: str, scale: float, **kw: Any) -> bytes:
+        return (await self._send(self.grasp_call(self.build_request(shape, scale, **kw), GLB))).content
+
+    async def save_glb(self, path: str | Path, shape: str, scale: float, **kw: Any) -> Path:
+        target = Path(path)
+        target.write_bytes(await self.grasp_glb(shape, scale, **kw))
+        return target
+
+    async def grasp_request(self, req: GraspRequest) -> GraspResult:
+        return self.result(await self._send(self.grasp_call(req, JSON)))
+
+    async def grasp_many(
+        self, requests: Sequence[GraspRequest], concurrency: int = C.DEFAULT_CONCURRENCY
+    ) -> list[GraspResult | MimicGraspClientError]:
+        sem = asyncio.Semaphore(max(1, concurrency))
+
+        async def one(req: GraspRequest) -> GraspResult | MimicGraspClientError:
+            async with sem:
+                try:
+                    return await self.grasp_request(req)
+                except MimicGraspClientError as exc:
+                    return exc
+
+        return list(await asyncio.gather(*(one(r) for r in requests)))
+
+    async def policies(self) -> PolicyList:
+        return self.policy_list(await self._send(Call("GET", "/policies")))
+
+    async def health(self) -> dict[str, Any]:
+        """The server's readiness: {"status": "ready" | "not ready", "policies": [...]}."""
+        try:
+            out: dict[str, Any] = (await self._send(Call("GET", "/readyz"))).json()
+        except Overloaded as exc:  # 503: alive but not ready
+            return exc.problem
+        return out

@@ -1,0 +1,101 @@
+"""The synchronous client: I/O only; everything else is in ``_base``."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import httpx
+
+from mimicgrasp.wire import GraspRequest, PolicyList
+
+from . import _constants as C
+from ._base import GLB, JSON, BaseClient, Call, GraspResult
+from .errors import ConnectionFailed, MimicGraspClientError, Overloaded
+
+
+class GraspClient(BaseClient):
+    """``with GraspClient() as c: c.grasp("sphere", 0.75)``."""
+
+    def __init__(
+        self, base_url: str | None = None, *, transport: httpx.BaseTransport | None = None, **kw: Any
+    ) -> None:
+        super().__init__(base_url, **kw)
+        self._http = httpx.Client(
+            base_url=self.base_url, timeout=self.timeout, headers=self._headers(), transport=transport
+        )
+
+    def __enter__(self) -> GraspClient:
+        return self
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _send(self, call: Call) -> httpx.Response:
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                response = self._http.request(
+                    call.method, call.path, json=call.json, headers={"Accept": call.accept}
+                )
+            except httpx.TransportError as exc:
+                delay = self.retry_delay(attempt, None)
+                if delay is None:
+                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
+                time.sleep(delay)
+                continue
+            delay = self.retry_delay(attempt, response) if response.status_code >= 400 else None
+            if delay is None:
+                return self.parse(response)
+            time.sleep(delay)
+
+    def grasp(self, shape: str, scale: float, **kw: Any) -> GraspResult:
+        """One grasp as JSON (see ``BaseClient.build_request`` for the keywords)."""
+        return self.result(self._send(self.grasp_call(self.build_request(shape, scale, **kw), JSON)))
+
+    def grasp_glb(self, shape: str, scale: float, **kw: Any) -> bytes:
+        """One grasp as an animated GLB."""
+        return self._send(self.grasp_call(self.build_request(shape, scale, **kw), GLB)).content
+
+    def save_glb(self, path: str | Path, shape: str, scale: float, **kw: Any) -> Path:
+        target = Path(path)
+        target.write_bytes(self.grasp_glb(shape, scale, **kw))
+        return target
+
+    def grasp_request(self, req: GraspRequest) -> GraspResult:
+        return self.result(self._send(self.grasp_call(req, JSON)))
+
+    def grasp_many(
+        self, requests: Sequence[GraspRequest], concurrency: int = C.DEFAULT_CONCURRENCY
+    ) -> list[GraspResult | MimicGraspClientError]:
+        """Bounded, order-preserving; a failed item is its exception, the others still arrive."""
+
+        def one(req: GraspRequest) -> GraspResult | MimicGraspClientError:
+            try:
+                return self.grasp_request(req)
+            except MimicGraspClientError as exc:
+                return exc
+
+        with ThreadPoolExecutor(max(1, concurrency)) as pool:
+            return list(pool.map(one, requests))
+
+    def policies(self) -> PolicyList:
+        return self.policy_list(self._send(Call("GET", "/policies")))
+
+    def health(self) -> dict[str, Any]:
+        """The server's readiness: {"status": "ready" | "not ready", "policies": [...]}."""
+        try:
+            out: dict[str, Any] = self._send(Call("GET", "/readyz")).json()
+        except Overloaded as exc:  # 503: alive but not ready
+            return exc.problem
+        return out
