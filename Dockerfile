@@ -1,20 +1,32 @@
 # syntax=docker/dockerfile:1
-# The grasp service: only the server's dependencies (no torch), the shipped policies baked
-# in, a non-root user. Issue 6 adds the healthcheck, worker settings and the compose file.
+# The grasp service for production: only the server's dependencies (no torch, no build
+# tools in the final stage), the shipped policies baked in, a non-root numeric user.
+# The install commands below are the ones tests/test_deploy.py runs in a fresh venv.
+
 FROM python:3.11-slim AS build
 WORKDIR /src
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 COPY pyproject.toml README.md ./
 COPY client ./client
 COPY core ./core
 COPY server ./server
 COPY trainer ./trainer
 RUN python -m venv /opt/venv \
-    && /opt/venv/bin/pip install --no-cache-dir ./client '.[server]'
+    && /opt/venv/bin/pip install ./client \
+    && /opt/venv/bin/pip install '.[server]'
 
 FROM python:3.11-slim
 COPY --from=build /opt/venv /opt/venv
 COPY policies /app/policies
-ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MIMICGRASP_POLICIES=/app/policies
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    MIMICGRASP_POLICIES=/app/policies \
+    MIMICGRASP_HOST=0.0.0.0 \
+    MIMICGRASP_PORT=8000 \
+    MIMICGRASP_WORKERS=2
+WORKDIR /app
 USER 10001:10001
 EXPOSE 8000
-CMD ["mimicgrasp-server", "--host", "0.0.0.0", "--port", "8000"]
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status == 200 else 1)"]
+CMD ["mimicgrasp-server"]

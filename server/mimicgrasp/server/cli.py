@@ -11,6 +11,9 @@ import uvicorn
 
 from .settings import Settings
 
+# In-flight grasps get this long to finish after SIGTERM; orchestrators must wait longer.
+GRACEFUL_SHUTDOWN_S = 20
+
 
 def main(argv: list[str] | None = None) -> None:
     base = Settings()
@@ -29,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
         host=args.host,
         port=args.port,
         workers=args.workers,
-        timeout_graceful_shutdown=20,
+        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         log_level="info",
     )
 

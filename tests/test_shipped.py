@@ -1,0 +1,38 @@
+"""The shipped artefacts load on this core: a core change that would invalidate them (new
+observation layout, joint order, timestep, reference) fails here, not in production."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import rollout
+
+POLICIES = Path(__file__).resolve().parents[1] / "policies"
+SHIPPED = ["default", "paper-imitation", "paper-adaptation", "paper-deepmimic", "paper-ours"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_policy_loads_and_has_a_card(name: str) -> None:
+    policy = OnnxPolicy(POLICIES / f"{name}.onnx")
+    assert policy.info.name == name
+    meta = policy.info.metadata
+    assert int(meta["training_steps"]) > 100_000
+    card = (POLICIES / f"{name}.md").read_text()
+    assert meta["reward_setting"] in card and "Sim" in card
+
+
+def test_default_policy_grasps() -> None:
+    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec("sphere", 0.75), seed=0)
+    assert np.isfinite(res.metrics.eta) and 0.0 <= res.metrics.sim <= 1.0
+    assert res.metrics.max_penetration_mm < 10.0
+
+
+def test_report_is_shipped() -> None:
+    report = (POLICIES.parent / "reports" / "EVAL.md").read_text()
+    assert "Table 2" in report and "Table 3" in report and "Table 4" in report
+    assert (POLICIES.parent / "reports" / "return_curves.png").stat().st_size > 10_000
