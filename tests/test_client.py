@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -193,24 +191,6 @@ def test_cli_end_to_end(policy_dir: Path, tmp_path: Path, capsys: pytest.Capture
         assert cli(["--url", base, "grasp", "torus", "--scale", "0.5", "-o", str(tmp_path / "x.glb")]) == 1
         err = capsys.readouterr().err
         assert err.startswith("error: 422: object.shape") and "Traceback" not in err
-
-
-def test_client_imports_no_simulation_stack() -> None:
-    code = (
-        "import sys, mimicgrasp.client, mimicgrasp.client.cli; "
-        "bad = [m for m in ('mujoco', 'numpy', 'onnxruntime', 'torch', 'fastapi') if m in sys.modules]; "
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-    assert out.returncode == 0, out.stdout + out.stderr
-
-
-def test_server_imports_no_torch() -> None:
-    code = (
-        "import sys, mimicgrasp.server.app; bad = [m for m in ('torch',) if m in sys.modules]; "
-        "sys.exit(1 if bad else 0)"
-    )
-    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
 def test_bad_request_class(sdk: GraspClient) -> None:

@@ -34,7 +34,9 @@ def _final_stage() -> str:
 
 
 def test_hadolint_is_clean() -> None:
-    out = subprocess.run([str(BIN / "hadolint"), str(ROOT / "Dockerfile")], capture_output=True, text=True, check=False)
+    out = subprocess.run(
+        [str(BIN / "hadolint"), str(ROOT / "Dockerfile")], capture_output=True, text=True, check=False
+    )
     assert out.returncode == 0, out.stdout + out.stderr
 
 
@@ -51,8 +53,12 @@ def test_dockerfile_final_stage() -> None:
 
 
 def test_dclint_is_clean_and_compose_is_production_shaped() -> None:
-    out = subprocess.run([str(ROOT / "web" / "node_modules" / ".bin" / "dclint"), str(ROOT / "docker-compose.yml")],
-                         capture_output=True, text=True, check=False)
+    out = subprocess.run(
+        [str(ROOT / "web" / "node_modules" / ".bin" / "dclint"), str(ROOT / "docker-compose.yml")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert out.returncode == 0 and "problem" not in out.stdout, out.stdout + out.stderr
     doc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     grasp, proxy = doc["services"]["grasp"], doc["services"]["proxy"]
@@ -66,15 +72,22 @@ def test_dclint_is_clean_and_compose_is_production_shaped() -> None:
 
 def test_kubernetes_manifests_validate() -> None:
     files = sorted((ROOT / "deploy" / "k8s").glob("*.yaml"))
-    out = subprocess.run([str(BIN / "kubernetes-validate"), "--strict", "-k", "1.30.0", *map(str, files)],
-                         capture_output=True, text=True, check=False)
+    out = subprocess.run(
+        [str(BIN / "kubernetes-validate"), "--strict", "-k", "1.30.0", *map(str, files)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     kinds = {yaml.safe_load(f.read_text())["kind"] for f in files}
     assert kinds == {"Deployment", "Service", "HorizontalPodAutoscaler"}
     dep = yaml.safe_load((ROOT / "deploy" / "k8s" / "deployment.yaml").read_text())
     spec = dep["spec"]["template"]["spec"]
     (c,) = spec["containers"]
-    assert c["readinessProbe"]["httpGet"]["path"] == "/readyz" and c["livenessProbe"]["httpGet"]["path"] == "/healthz"
+    assert (
+        c["readinessProbe"]["httpGet"]["path"] == "/readyz"
+        and c["livenessProbe"]["httpGet"]["path"] == "/healthz"
+    )
     assert c["resources"]["requests"]["cpu"] and spec["terminationGracePeriodSeconds"] > GRACEFUL_SHUTDOWN_S
 
 
@@ -118,15 +131,22 @@ http {{
         proc.wait(timeout=10)
 
 
-def test_nginx_spreads_skips_a_stopped_replica_and_reflects_the_pool(policy_dir: Path, tmp_path: Path) -> None:  # noqa: F811
+def test_nginx_spreads_skips_a_stopped_replica_and_reflects_the_pool(
+    policy_dir: Path,  # noqa: F811
+    tmp_path: Path,
+) -> None:
     with running_server(policy_dir) as a:
         a_addr = a.removeprefix("http://")
         with running_server(policy_dir) as b:
             b_addr = b.removeprefix("http://")
             with _nginx(tmp_path, [a, b]) as proxy:
-                seen = Counter(httpx.get(f"{proxy}/readyz", timeout=5).headers["x-upstream"] for _ in range(20))
+                seen = Counter(
+                    httpx.get(f"{proxy}/readyz", timeout=5).headers["x-upstream"] for _ in range(20)
+                )
                 assert set(seen) == {a_addr, b_addr} and min(seen.values()) >= 5  # spread over both
-                r = httpx.post(f"{proxy}/grasp", json={"object": {"shape": "sphere", "scale": 0.6}}, timeout=60)
+                r = httpx.post(
+                    f"{proxy}/grasp", json={"object": {"shape": "sphere", "scale": 0.6}}, timeout=60
+                )
                 assert r.status_code == 200 and r.headers["x-request-id"]
         # b has stopped; nginx (a fresh one over the same pool) skips it for every request.
         with _nginx(tmp_path, [a, b]) as proxy:

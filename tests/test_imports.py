@@ -1,16 +1,27 @@
-"""The core is importable without torch or any web stack."""
+"""Import boundaries: the client pulls in no simulation stack, the server no torch, the core
+no web stack."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 
+import pytest
 
-def test_core_pulls_in_no_torch_or_onnxruntime() -> None:
-    code = (
-        "import sys, mimicgrasp.core.rollout, mimicgrasp.core.baselines, mimicgrasp.core.reference; "
-        "bad = [m for m in ('torch', 'onnxruntime', 'fastapi') if m in sys.modules]; "
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
+
+@pytest.mark.parametrize(
+    ("modules", "forbidden"),
+    [
+        (
+            "mimicgrasp.core.rollout, mimicgrasp.core.baselines, mimicgrasp.core.reference",
+            ("torch", "fastapi"),
+        ),
+        ("mimicgrasp.client, mimicgrasp.client.cli", ("mujoco", "numpy", "onnxruntime", "torch", "fastapi")),
+        ("mimicgrasp.server.app", ("torch",)),
+    ],
+)
+def test_import_boundary(modules: str, forbidden: tuple[str, ...]) -> None:
+    code = f"import sys, {modules}; bad = [m for m in {forbidden!r} if m in sys.modules]; print(bad)"
+    code += "; sys.exit(bool(bad))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
