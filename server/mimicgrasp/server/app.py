@@ -8,7 +8,7 @@ import hmac
 import logging
 import time
 import uuid
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -22,7 +22,9 @@ from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
 from pydantic import ValidationError
+from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mimicgrasp.core.errors import MimicGraspError
 from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
@@ -118,7 +120,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     _routes(app, state)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    app.add_middleware(ObserveMiddleware, metrics=state.metrics)
     return app
+
+
+ROUTES = ("/grasp", "/policies", "/healthz", "/readyz")
+
+
+class ObserveMiddleware:
+    """Request ids and Prometheus figures, as plain ASGI (Starlette's BaseHTTPMiddleware
+    costs a task and a queue per request, which shows on the cache-hit path)."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        incoming = dict(scope["headers"]).get(b"x-request-id", b"").decode("latin-1")
+        rid = (incoming or uuid.uuid4().hex)[:64]
+        status = 500
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                MutableHeaders(scope=message).append("X-Request-ID", rid)
+            await send(message)
+
+        await self.app(scope, receive, send_with_id)
+        route = scope["path"] if scope["path"] in ROUTES else "other"
+        self.metrics.requests.labels(route, str(status)).inc()
+        self.metrics.latency.labels(route).observe(time.perf_counter() - t0)
 
 
 def _check_key(state: State) -> Callable[[Request], None]:
@@ -230,21 +265,6 @@ def _compute(req: GraspRequest, policy: Any, mime: str) -> bytes:
 
 def _routes(app: FastAPI, state: State) -> None:
     auth = [Depends(_check_key(state))]
-
-    @app.middleware("http")
-    async def observe(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        t0 = time.perf_counter()
-        rid = request.headers.get("x-request-id") or uuid.uuid4().hex
-        response = await call_next(request)
-        response.headers["X-Request-ID"] = rid[:64]
-        route = (
-            request.url.path
-            if request.url.path in ("/grasp", "/policies", "/healthz", "/readyz")
-            else "other"
-        )
-        state.metrics.requests.labels(route, str(response.status_code)).inc()
-        state.metrics.latency.labels(route).observe(time.perf_counter() - t0)
-        return response
 
     @app.post(
         "/grasp",
