@@ -183,3 +183,45 @@ def test_object_position_and_yaw(client: TestClient) -> None:
     assert r.json()["frames"]["object_pos"][0][:2] == pytest.approx([0.02, -0.01], abs=1e-6)
     bad = client.post("/grasp", json={"object": {"shape": "cube", "scale": 0.6, "position": [0.5, 0]}})
     assert bad.status_code == 422 and "object.position" in bad.json()["detail"]
+
+
+def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) -> None:
+    """Four times capacity at once: the rest are refused fast, nothing is lost or garbled."""
+    import asyncio
+    import time
+
+    import httpx
+
+    app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_entries=0))
+
+    async def run() -> list[tuple[int, float, httpx.Response]]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://t", timeout=60) as c:
+
+                async def one(k: int) -> tuple[int, float, httpx.Response]:
+                    t0 = time.perf_counter()
+                    r = await c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}, "seed": k})
+                    return k, time.perf_counter() - t0, r
+
+                out = await asyncio.gather(*(one(k) for k in range(8)))
+                metrics = (await c.get("/metrics")).text
+        peak = float(
+            next(
+                line.split()[1]
+                for line in metrics.splitlines()
+                if line.startswith("mimicgrasp_rollouts_in_flight_peak ")
+            )
+        )
+        assert peak <= 1.0
+        return list(out)
+
+    results = asyncio.run(run())
+    codes = sorted(r.status_code for _, _, r in results)
+    assert set(codes) <= {200, 503} and codes.count(200) >= 2 and 503 in codes
+    for _, elapsed, r in results:
+        if r.status_code == 503:
+            assert r.headers["retry-after"] == "1" and r.json()["status"] == 503
+            assert elapsed < 0.1  # refused at once, not after a wait
+        else:
+            assert r.json()["metrics"]["sim"] >= 0.0  # complete, parseable

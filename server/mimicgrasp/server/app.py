@@ -20,7 +20,14 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
 from pydantic import ValidationError
 from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -47,6 +54,8 @@ class Gate:
         self.limiter = anyio.CapacityLimiter(limit)
         self.capacity = limit + queue
         self.admitted = 0
+        self.running = 0
+        self.peak_running = 0
 
     def try_enter(self) -> bool:
         if self.admitted >= self.capacity:
@@ -73,6 +82,12 @@ class Metrics:
         )
         self.rejections = Counter(
             "mimicgrasp_rejections_total", "requests refused for load", registry=self.registry
+        )
+        self.in_flight = Gauge(
+            "mimicgrasp_rollouts_in_flight", "rollouts running now", registry=self.registry
+        )
+        self.peak = Gauge(
+            "mimicgrasp_rollouts_in_flight_peak", "most rollouts at once", registry=self.registry
         )
 
 
@@ -243,7 +258,9 @@ async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -
         )
     try:
         with anyio.fail_after(state.settings.request_timeout_s):
-            body = await anyio.to_thread.run_sync(_compute, req, policy, mime, limiter=state.gate.limiter)
+            body = await anyio.to_thread.run_sync(
+                _compute, state.gate, req, policy, mime, limiter=state.gate.limiter
+            )
     except TimeoutError as exc:
         raise ServiceError(
             503,
@@ -258,9 +275,14 @@ async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -
     return Response(body, media_type=mime, headers=headers)
 
 
-def _compute(req: GraspRequest, policy: Any, mime: str) -> bytes:
-    res = simulate(req, policy)
-    return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
+def _compute(gate: Gate, req: GraspRequest, policy: Any, mime: str) -> bytes:
+    gate.running += 1  # under the limiter: never above max_concurrency
+    gate.peak_running = max(gate.peak_running, gate.running)
+    try:
+        res = simulate(req, policy)
+        return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
+    finally:
+        gate.running -= 1
 
 
 def _routes(app: FastAPI, state: State) -> None:
@@ -343,4 +365,6 @@ def _routes(app: FastAPI, state: State) -> None:
 
     @app.get("/metrics", tags=["ops"])
     async def metrics() -> Response:
+        state.metrics.in_flight.set(state.gate.running)
+        state.metrics.peak.set(state.gate.peak_running)
         return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
