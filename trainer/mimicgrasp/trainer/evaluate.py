@@ -212,6 +212,31 @@ def return_curves(logs: Path, out: Path) -> Path | None:
     return target
 
 
+def convergence(logs: Path) -> list[str]:
+    """Fig. 6 in numbers: how soon each Table 2 run got good, by two criteria (5-update
+    moving averages): 90% of its own return gain, and hold success >= 0.8 in training."""
+    out = [
+        "| setting | return first -> last | steps to 90% of the gain | steps to hold success >= 80% |",
+        "|---|---|---|---|",
+    ]
+    for name in ABLATION:
+        path = logs / name / "log.csv"
+        if not path.exists():
+            continue
+        rows = list(csv.DictReader(path.open()))
+        steps = np.array([float(r["env_steps"]) for r in rows])[4:]
+        ret = np.convolve([float(r["episode/return"]) for r in rows], np.ones(5) / 5, mode="valid")
+        hold = np.convolve([float(r["episode/hold_success"]) for r in rows], np.ones(5) / 5, mode="valid")
+        final = float(ret[-10:].mean())
+        gain = ret >= ret[0] + 0.9 * (final - ret[0])
+        first_gain = f"{steps[int(np.argmax(gain))]:,.0f}" if final > ret[0] else "never"
+        first_hold = f"{steps[int(np.argmax(hold >= 0.8))]:,.0f}" if np.any(hold >= 0.8) else "never"
+        out.append(
+            f"| {name.removeprefix('paper-')} | {ret[0]:.1f} -> {final:.1f} | {first_gain} | {first_hold} |"
+        )
+    return out
+
+
 def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Path:
     import matplotlib
 
@@ -309,6 +334,7 @@ def main(argv: list[str] | None = None) -> None:
         curve = return_curves(args.logs, args.out)
         if curve:
             figs.append(curve)
+        lines += ["", "## Convergence of the Table 2 runs (Fig. 6)", "", *convergence(args.logs)]
     lines += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
     lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s."]
     text = "\n".join(lines) + "\n"
