@@ -1,7 +1,7 @@
 """Grasp-service figures, measured side by side in one run on loopback:
 
-- the physics floor: the same number of physics steps on the same scene, no policy, no
-  observation, no HTTP;
+- the physics floor: the same grasp's physics alone (the policy's recorded actions replayed
+  open loop: same scene, same physics steps), no policy, no observation, no HTTP;
 - p50 latency of a default JSON /grasp on one worker (distinct seeds: no cache);
 - cache hits: repeated identical requests per second on one worker;
 - distinct requests: throughput of 2 workers over 1.
@@ -30,22 +30,46 @@ import numpy as np
 
 from mimicgrasp.core import env
 from mimicgrasp.core.config import SUBSTEPS
+from mimicgrasp.core.hand import MAX_DOF_SPEED
 from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
+from mimicgrasp.core.rollout import rollout
 from mimicgrasp.core.wrist import wrist_offset
 
 BODY = {"object": {"shape": "sphere", "scale": 0.75}}
 
 
-def physics_floor(repeats: int = 20) -> float:
-    """Seconds for one episode's physics alone (180 x 10 mj_step, wrist path driven)."""
+class _Recording:
+    """Wraps a policy and keeps its actions, to replay them open loop."""
+
+    def __init__(self, policy: OnnxPolicy) -> None:
+        self.policy, self.actions = policy, []  # type: ignore[var-annotated]
+
+    def reset(self) -> None:
+        self.actions.clear()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        a = self.policy.act(obs)
+        self.actions.append(np.clip(a, -MAX_DOF_SPEED, MAX_DOF_SPEED))
+        return a
+
+
+def physics_floor(policies: Path, repeats: int = 10) -> float:
+    """Seconds for the physics of the benchmarked grasp alone: the default policy's own
+    actions replayed open loop (same scene, same 180 x 10 mj_step), no policy, no
+    observation, no HTTP."""
+    rec = _Recording(OnnxPolicy(policies / "default.onnx"))
+    obj = ObjectSpec(BODY["object"]["shape"], BODY["object"]["scale"])  # type: ignore[index]
+    rollout(rec, obj, seed=0)
     ref = load_default_reference()
     times = []
-    for k in range(repeats):
-        state, _ = env.reset(np.random.default_rng(k), ObjectSpec("sphere", 0.75))
+    for _ in range(repeats):
+        state, _ = env.reset(np.random.default_rng(0), obj)
         m, d = state.scene.model, state.data
         t0 = time.perf_counter()
-        for t in range(ref.n_steps):
+        for t, action in enumerate(rec.actions):
+            d.ctrl[state.scene.finger_act] = action
             d.ctrl[state.scene.wrist_act] = wrist_offset((t + 1) / ref.n_steps, ref.timeline)
             mujoco.mj_step(m, d, nstep=SUBSTEPS)
         times.append(time.perf_counter() - t0)
@@ -124,7 +148,7 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=40)
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
-    floor = physics_floor()
+    floor = physics_floor(args.policies)
     with server(args.policies, 1) as base:
         p50 = latency(base, args.requests)
         asyncio.run(_load(base, [BODY], 1))  # fill the cache
