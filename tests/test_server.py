@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from mimicgrasp import wire
 from mimicgrasp.core import hand as hand_mod
 from mimicgrasp.core import objects
-from mimicgrasp.core.joints import DOF_NAMES, JOINT_NAMES
+from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
 from mimicgrasp.trainer.config import PRESETS
@@ -50,6 +50,7 @@ def test_wire_limits_are_the_cores() -> None:
         hand_mod.FINGER_SCALE_MAX,
     )
     assert wire.MAX_OFFSET_M == objects.MAX_OFFSET_M
+    assert wire.FINGERS == FINGERS
 
 
 def test_grasp_json(client: TestClient) -> None:
