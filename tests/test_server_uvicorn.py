@@ -64,3 +64,55 @@ def test_uvicorn_serves_a_grasp(policy_dir: Path) -> None:  # noqa: F811
     assert code in (0, -15), out
     assert "Application shutdown complete" in str(out)
     assert "policy broken.onnx refused" in str(out)
+
+
+def test_sigterm_turns_readiness_off_first_and_finishes_in_flight(policy_dir: Path) -> None:  # noqa: F811
+    import concurrent.futures
+    import signal as sig
+
+    port = _free_port()
+    cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--host", "127.0.0.1", "--port", str(port)]
+    proc = subprocess.Popen(
+        [*cmd, "--policies", str(policy_dir)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(150):
+            try:
+                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.2)
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            body = {"object": {"shape": "sphere", "scale": 0.7}}
+            in_flight = [
+                pool.submit(httpx.post, f"{base}/grasp", json={**body, "seed": k}, timeout=60)
+                for k in range(4)
+            ]
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:  # wait until both rollout slots are busy
+                text = httpx.get(f"{base}/metrics", timeout=5).text
+                running = next(
+                    float(line.split()[1])
+                    for line in text.splitlines()
+                    if line.startswith("mimicgrasp_rollouts_in_flight ")
+                )
+                if running >= 2:
+                    break
+                time.sleep(0.01)
+            t0 = time.monotonic()
+            proc.send_signal(sig.SIGTERM)
+            time.sleep(0.3)
+            ready = httpx.get(f"{base}/readyz", timeout=5)
+            late = httpx.post(f"{base}/grasp", json={**body, "seed": 99}, timeout=10)
+            results = [f.result() for f in in_flight]
+        assert ready.status_code == 503  # readiness turned first, the listener still open
+        assert late.status_code == 503 and late.headers["retry-after"]
+        codes = [r.status_code for r in results]
+        assert set(codes) <= {200, 503} and codes.count(200) >= 2  # the running grasps finished
+        out, _ = proc.communicate(timeout=30)
+        assert time.monotonic() - t0 < 25  # within the grace period (compose: 30 s)
+        assert "SIGTERM: not ready" in out and "Application shutdown complete" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()

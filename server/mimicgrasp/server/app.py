@@ -4,13 +4,17 @@ bounded queue; past it the answer is 503 with Retry-After."""
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
+import signal
+import threading
 import time
 import uuid
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
+from types import FrameType
 from typing import Annotated, Any
 
 import anyio
@@ -110,6 +114,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state.registry = PolicyRegistry(settings.policies)
         if not state.registry.policies:
             log.error("no policy could be loaded from %s", settings.policies)
+        _drain_on_sigterm(state)
         yield
         state.draining = True
 
@@ -169,6 +174,28 @@ class ObserveMiddleware:
         route = scope["path"] if scope["path"] in ROUTES else "other"
         self.metrics.requests.labels(route, str(status)).inc()
         self.metrics.latency.labels(route).observe(time.perf_counter() - t0)
+
+
+def _drain_on_sigterm(state: State) -> None:
+    """SIGTERM first turns readiness to 503 (new grasps get 503 + Retry-After), and only
+    ``drain_s`` later hands the signal to uvicorn, which closes the listener, lets in-flight
+    requests finish and exits: load balancers see the replica leave before it goes.
+    Outside uvicorn (tests, other servers) the previous handler is a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal handlers belong to the main thread (a test client runs elsewhere)
+    previous = signal.getsignal(signal.SIGTERM)
+    if not callable(previous):
+        return
+    loop = asyncio.get_running_loop()
+
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        if state.draining:
+            return
+        state.draining = True
+        log.info("SIGTERM: not ready; draining for %.1f s before shutdown", state.settings.drain_s)
+        loop.call_soon_threadsafe(loop.call_later, state.settings.drain_s, previous, signum, frame)
+
+    signal.signal(signal.SIGTERM, on_term)
 
 
 def _check_key(state: State) -> Callable[[Request], None]:

@@ -29,3 +29,9 @@ class Settings(BaseSettings):
     api_key: str | None = Field(None, description="if set, requests need X-API-Key (constant-time compare)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     retry_after_s: int = Field(1, ge=1, description="Retry-After on 503")
+    drain_s: float = Field(
+        2.0,
+        ge=0,
+        le=10,
+        description="after SIGTERM, answer /readyz 503 this long before closing the listener",
+    )
