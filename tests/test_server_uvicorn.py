@@ -23,10 +23,8 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@contextlib.contextmanager
-def running_server(policies: Path, *extra: str) -> Iterator[str]:
-    """``mimicgrasp-server`` on a free loopback port until the block ends (then SIGTERM);
-    the exit status and output land in ``_LAST_OUTPUT``."""
+def start_server(policies: Path, *extra: str) -> tuple[subprocess.Popen[str], str]:
+    """Start ``mimicgrasp-server`` on a free loopback port and wait until it is ready."""
     port = _free_port()
     cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(
@@ -36,16 +34,23 @@ def running_server(policies: Path, *extra: str) -> Iterator[str]:
         text=True,
     )
     base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
+                return proc, base
+        except httpx.TransportError:
+            time.sleep(0.2)
+    proc.kill()
+    raise AssertionError("server did not become ready")
+
+
+@contextlib.contextmanager
+def running_server(policies: Path, *extra: str) -> Iterator[str]:
+    """A ready server until the block ends (then SIGTERM); the exit status and output land
+    in ``_LAST_OUTPUT``."""
+    proc, base = start_server(policies, *extra)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.2)
-        else:
-            raise AssertionError("server did not become ready")
         yield base
     finally:
         proc.terminate()
@@ -70,19 +75,8 @@ def test_sigterm_turns_readiness_off_first_and_finishes_in_flight(policy_dir: Pa
     import concurrent.futures
     import signal as sig
 
-    port = _free_port()
-    cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--host", "127.0.0.1", "--port", str(port)]
-    proc = subprocess.Popen(
-        [*cmd, "--policies", str(policy_dir)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    base = f"http://127.0.0.1:{port}"
+    proc, base = start_server(policy_dir)
     try:
-        for _ in range(150):
-            try:
-                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.2)
         with concurrent.futures.ThreadPoolExecutor(4) as pool:
             body = {"object": {"shape": "sphere", "scale": 0.7}}
             in_flight = [

@@ -59,22 +59,37 @@ def make_policy(spec: str) -> Policy:
     return OnnxPolicy(spec)
 
 
+def _aggregate(cell: Cell, rs: Sequence[CellResult]) -> CellResult:
+    """Means over episodes or cells; penetration is the worst one."""
+    return CellResult(
+        cell,
+        sim=float(np.mean([r.sim for r in rs])),
+        eta=float(np.mean([r.eta for r in rs])),
+        hold=float(np.mean([r.hold for r in rs])),
+        slip_mm=float(np.mean([r.slip_mm for r in rs])),
+        pen_mm=float(np.max([r.pen_mm for r in rs])),
+        all_five=float(np.mean([r.all_five for r in rs])),
+    )
+
+
 def run_cell(args: tuple[Cell, int]) -> CellResult:
     cell, episodes = args
     policy = make_policy(cell.policy)
-    ms = [
-        rollout(policy, ObjectSpec(cell.shape, cell.scale), HAND_PRESETS[cell.hand], seed=s).metrics
-        for s in range(episodes)
-    ]
-    return CellResult(
-        cell,
-        sim=float(np.mean([m.sim for m in ms])),
-        eta=float(np.mean([m.eta for m in ms])),
-        hold=float(np.mean([m.hold_success for m in ms])),
-        slip_mm=float(np.mean([m.slip_mm for m in ms])),
-        pen_mm=float(np.max([m.max_penetration_mm for m in ms])),
-        all_five=float(np.mean([m.all_fingertips_touched for m in ms])),
-    )
+    episodes_ = []
+    for s in range(episodes):
+        m = rollout(policy, ObjectSpec(cell.shape, cell.scale), HAND_PRESETS[cell.hand], seed=s).metrics
+        episodes_.append(
+            CellResult(
+                cell,
+                m.sim,
+                m.eta,
+                float(m.hold_success),
+                m.slip_mm,
+                m.max_penetration_mm,
+                float(m.all_fingertips_touched),
+            )
+        )
+    return _aggregate(cell, episodes_)
 
 
 def run_cells(cells: Sequence[Cell], episodes: int, workers: int) -> dict[Cell, CellResult]:
@@ -93,15 +108,7 @@ def _mean(
     hand: str = "normal",
 ) -> CellResult:
     rs = [results[Cell(pol, s, lam, hand)] for s in shapes for lam in scales]
-    return CellResult(
-        Cell(pol, "+".join(shapes), -1.0, hand),
-        sim=float(np.mean([r.sim for r in rs])),
-        eta=float(np.mean([r.eta for r in rs])),
-        hold=float(np.mean([r.hold for r in rs])),
-        slip_mm=float(np.mean([r.slip_mm for r in rs])),
-        pen_mm=float(np.max([r.pen_mm for r in rs])),
-        all_five=float(np.mean([r.all_five for r in rs])),
-    )
+    return _aggregate(Cell(pol, "+".join(shapes), -1.0, hand), rs)
 
 
 def _row(label: str, r: CellResult, paper: tuple[float, float] | None = None) -> str:
