@@ -131,3 +131,66 @@ def test_divergence_is_a_domain_error() -> None:
 def test_unknown_setting_is_refused() -> None:
     with pytest.raises(InvalidInputError, match="reward setting must be one of"):
         env.reset(np.random.default_rng(0), ObjectSpec(), setting="best")
+
+
+def test_observe_writes_every_field_where_the_layout_says() -> None:
+    # observe() fills the vector by index for speed; assemble() is the layout's definition.
+    state, _ = env.reset(np.random.default_rng(4), ObjectSpec("cube", 0.75))
+    for _ in range(60):
+        env.step(state, np.full(N_DOFS, 1.0))
+    s = env.sense(state.scene, state.data)
+    joint_vel = np.random.default_rng(5).normal(size=(15, 3))
+    q, qd = state.data.qpos[state.scene.dof_qpos], state.data.qvel[state.scene.dof_qvel]
+    angle, rate = np.zeros((15, 3)), np.zeros((15, 3))
+    for i, (row, col) in enumerate(env.DOF_EULER_SLOT):
+        angle[row, col], rate[row, col] = q[i], qd[i]
+    expected = observation.assemble(
+        {
+            "phase": np.array([state.phase]),
+            "scale": np.array([0.75]),
+            "tip_distance_sum": np.array([np.sum(np.maximum(s.tip_distance, 0.0))]),
+            "centroid_distance": np.array([s.centroid_distance]),
+            "joint_pos": s.joint_pos,
+            "joint_angle": angle,
+            "joint_vel": joint_vel,
+            "joint_ang_vel": rate,
+            "tip_to_surface": s.tip_vec,
+        }
+    )
+    assert np.array_equal(env.observe(state, s, joint_vel), expected)
+
+
+def test_sense_reads_contacts_as_the_contact_list_says() -> None:
+    state, _ = env.reset(np.random.default_rng(6), ObjectSpec("sphere", 0.75))
+    for _ in range(80):  # fingers closing on the sphere
+        env.step(state, np.full(N_DOFS, 1.5))
+    sc, d = state.scene, state.data
+    s = env.sense(sc, d)
+    touching = np.zeros(5, dtype=bool)
+    deepest = 0.0
+    for i in range(d.ncon):
+        c = d.contact[i]
+        if sc.object_geom not in (c.geom1, c.geom2):
+            continue
+        other = c.geom2 if c.geom1 == sc.object_geom else c.geom1
+        if other in sc.tip_geom:
+            touching[list(sc.tip_geom).index(other)] = True
+        if other in sc.hand_geoms:
+            deepest = max(deepest, -c.dist)
+    assert touching.any(), "the test needs fingertips on the object"
+    assert np.array_equal(s.touching, touching)
+    assert s.penetration == deepest
+
+
+def test_reward_off_gives_the_same_motion() -> None:
+    from mimicgrasp.core.baselines import CurlUntilContactPolicy
+    from mimicgrasp.core.rollout import rollout
+
+    obj = ObjectSpec("cylinder", 0.75)
+    with_r = rollout(CurlUntilContactPolicy(), obj, seed=2)
+    without = rollout(CurlUntilContactPolicy(), obj, seed=2, reward=False)
+    assert np.array_equal(with_r.trajectory.dof, without.trajectory.dof)
+    assert with_r.metrics == without.metrics
+    assert without.trajectory.terms == {}
+    with pytest.raises(InvalidInputError, match="reward=False"):
+        _ = without.episode_return

@@ -11,6 +11,8 @@ from mimicgrasp.core.metrics import (
     TrajectoryView,
     centroid_offset_ratio,
     grasp_metrics,
+    lcs_length,
+    match_matrix,
     sequence_similarity,
 )
 
@@ -94,3 +96,24 @@ def test_dropped_or_slipping_object_fails() -> None:
     slipping = grasp_metrics(_view(drift=2 * SLIP_BOUND_MM / 1000), 0.1, 0.1, 0.3, 0.5, 0.7)
     assert not slipping.hold_success
     assert slipping.hold_slip_mm == pytest.approx(2 * SLIP_BOUND_MM, rel=1e-6)
+
+
+def test_bit_parallel_lcs_on_arbitrary_match_relations() -> None:
+    # Not only equality: any boolean matrix, including non-transitive ones.
+    rng = np.random.default_rng(2)
+    for _ in range(300):
+        n, m = rng.integers(0, 40, size=2)
+        match = rng.uniform(size=(n, m)) < rng.uniform()
+        assert lcs_length(match) == _lcs_reference(match)
+
+
+def test_match_matrix_agrees_with_term_by_term_distances_at_the_threshold() -> None:
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.0, 0.2, size=(60, 20))
+    # Frames placed exactly at, just inside and just outside the threshold from x's.
+    direction = rng.normal(size=(60, 20))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    radius = np.sqrt(D_MIN) * (1.0 + rng.choice([-1e-12, 0.0, 1e-12, -1e-3, 1e-3], size=(60, 1)))
+    y = x + direction * radius
+    diff = x[:, None, :] - y[None, :, :]
+    assert np.array_equal(match_matrix(x, y), np.sum(diff * diff, axis=2) < D_MIN)

@@ -39,11 +39,13 @@ def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
 
 def continuous(q: np.ndarray) -> np.ndarray:
     """Flip signs so that consecutive quaternions [n, ..., 4] lie in one hemisphere."""
-    out = q.copy()
-    for k in range(1, out.shape[0]):
-        flip = np.sum(out[k] * out[k - 1], axis=-1) < 0
-        out[k][flip] *= -1
-    return out
+    if q.shape[0] < 2:
+        return q.copy()
+    # Frame k flips when the sign changes an odd number of times up to k: the running
+    # product of the signs of consecutive dot products (a zero dot product keeps the sign).
+    step = np.where(np.sum(q[1:] * q[:-1], axis=-1) < 0, -1.0, 1.0)
+    sign = np.concatenate([np.ones((1, *step.shape[1:])), np.cumprod(step, axis=0)])
+    return q * sign[..., None]
 
 
 def euler_from_dof(dof: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from .objects import ObjectSpec
 from .reference import Reference, load_default_reference
 from .reward import SETTINGS, RewardInputs, RewardSetting, reward_terms
 from .scene import Scene, build_scene
-from .wrist import wrist_offset
+from .wrist import wrist_offsets
 
 INIT_NOISE_RAD = 0.02  # uniform +/- noise on the initial finger pose (about 1 degree)
 _SLOT_ROWS = np.array([s[0] for s in DOF_EULER_SLOT])
@@ -106,27 +106,37 @@ def _reference_tips(scene: Scene, name: str, dof_bytes: bytes) -> np.ndarray:
 
 
 def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
-    m = scene.model
-    tips_w = d.geom_xpos[scene.tip_geom]
-    fromto = np.zeros(6)
-    vec = np.empty((len(FINGERS), 3))
+    """Measure one control step. This runs every step of every episode (training and
+    serving alike), so it keeps to a handful of whole-array operations."""
+    m, og = scene.model, scene.object_geom
+    fromto = np.empty((len(FINGERS), 6))
     dist = np.empty(len(FINGERS))
-    for i, g in enumerate(scene.tip_geom):
-        dist[i] = mujoco.mj_geomDistance(m, d, int(g), scene.object_geom, _DISTMAX, fromto)
-        vec[i] = fromto[3:] - fromto[:3]
-    rot = d.xmat[scene.palm_body].reshape(3, 3)
+    for i, g in enumerate(scene.tip_geom.tolist()):
+        dist[i] = mujoco.mj_geomDistance(m, d, g, og, _DISTMAX, fromto[i])
+    palm = scene.palm_body
+    rot = d.xmat[palm].reshape(3, 3)
+    tips_w = d.geom_xpos[scene.tip_geom]
+    # Joint anchors and fingertips into the hand frame in one product.
+    local = (np.concatenate((d.xpos[scene.joint_body], tips_w)) - d.xpos[palm]) @ rot
     ncon = d.ncon
-    g1, g2 = d.contact.geom1[:ncon], d.contact.geom2[:ncon]
-    on_obj = (g1 == scene.object_geom) | (g2 == scene.object_geom)
-    other = np.where(g1 == scene.object_geom, g2, g1)
-    touching = np.array([bool(np.any(on_obj & (other == g))) for g in scene.tip_geom])
-    hand_obj = on_obj & np.isin(other, scene.hand_geoms)
-    pen = float(max(0.0, -np.min(d.contact.dist[:ncon][hand_obj]))) if np.any(hand_obj) else 0.0
+    touching = np.zeros(len(FINGERS), dtype=bool)
+    pen = 0.0
+    if ncon:
+        con = d.contact
+        geom = con.geom[:ncon]
+        g0, g1 = geom[:, 0], geom[:, 1]
+        # The geom touching the object in each contact, -1 (the lookups' "none") otherwise.
+        other = np.where(g0 == og, g1, np.where(g1 == og, g0, -1))
+        tip = scene.geom_tip[other]
+        touching[tip[tip >= 0]] = True
+        hand_obj = scene.geom_is_hand[other]
+        if hand_obj.any():
+            pen = max(0.0, -float(con.dist[:ncon][hand_obj].min()))
     centroid = (scene.tip_mass @ tips_w) / scene.tip_mass.sum()  # eq. 14
     return Sensed(
-        joint_pos=_to_hand(d, scene.palm_body, d.xpos[scene.joint_body]),
-        tips=_to_hand(d, scene.palm_body, tips_w),
-        tip_vec=vec @ rot,
+        joint_pos=local[:N_JOINTS],
+        tips=local[N_JOINTS:],
+        tip_vec=(fromto[:, 3:] - fromto[:, :3]) @ rot,
         tip_distance=dist,
         touching=touching,
         centroid_distance=float(np.linalg.norm(centroid - d.xpos[scene.object_body])),
@@ -134,27 +144,26 @@ def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
     )
 
 
+_S = obs_mod.SLICES
+# Flat observation indices of the DoFs' Euler slots (locked axes stay 0).
+_ANGLE_IDX = _S["joint_angle"].start + _SLOT_ROWS * 3 + _SLOT_COLS
+_RATE_IDX = _S["joint_ang_vel"].start + _SLOT_ROWS * 3 + _SLOT_COLS
+
+
 def observe(state: EnvState, s: Sensed, joint_vel: np.ndarray) -> np.ndarray:
+    """float64 [OBS_SIZE], laid out as observation.FIELDS."""
     d, sc = state.data, state.scene
-    q = d.qpos[sc.dof_qpos]
-    qd = d.qvel[sc.dof_qvel]
-    angle = np.zeros((N_JOINTS, 3))
-    angle[_SLOT_ROWS, _SLOT_COLS] = q
-    rate = np.zeros((N_JOINTS, 3))
-    rate[_SLOT_ROWS, _SLOT_COLS] = qd
-    return obs_mod.assemble(
-        {
-            "phase": np.array([state.phase]),
-            "scale": np.array([sc.obj.scale]),
-            "tip_distance_sum": np.array([np.sum(np.maximum(s.tip_distance, 0.0))]),
-            "centroid_distance": np.array([s.centroid_distance]),
-            "joint_pos": s.joint_pos,
-            "joint_angle": angle,
-            "joint_vel": joint_vel,
-            "joint_ang_vel": rate,
-            "tip_to_surface": s.tip_vec,
-        }
-    )
+    out = np.zeros(obs_mod.OBS_SIZE)
+    out[_S["phase"].start] = state.phase
+    out[_S["scale"].start] = sc.obj.scale
+    out[_S["tip_distance_sum"].start] = np.maximum(s.tip_distance, 0.0).sum()
+    out[_S["centroid_distance"].start] = s.centroid_distance
+    out[_S["joint_pos"]] = s.joint_pos.ravel()
+    out[_ANGLE_IDX] = d.qpos[sc.dof_qpos]
+    out[_S["joint_vel"]] = joint_vel.ravel()
+    out[_RATE_IDX] = d.qvel[sc.dof_qvel]
+    out[_S["tip_to_surface"]] = s.tip_vec.ravel()
+    return out
 
 
 def reset(
@@ -185,16 +194,21 @@ def reset(
     return state, observe(state, s, np.zeros((N_JOINTS, 3)))
 
 
-def step(state: EnvState, action: np.ndarray) -> StepResult:
-    """Apply DoF velocities float [20] rad/s (clipped to +/- MAX_DOF_SPEED) for one control step."""
-    if state.done:
-        raise InvalidInputError(f"the episode ended at step {state.reference.n_steps}; call reset")
+def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepResult:
+    """Apply DoF velocities float [20] rad/s (clipped to +/- MAX_DOF_SPEED) for one control step.
+
+    ``reward=False`` skips the reward (its terms come back empty and the reward as 0.0): a
+    caller that only needs the motion and its metrics, the server, saves that time.
+    """
+    ref = state.reference
+    if state.t >= ref.n_steps:
+        raise InvalidInputError(f"the episode ended at step {ref.n_steps}; call reset")
     a = np.asarray(action, dtype=np.float64)
-    if a.shape != (N_DOFS,) or not np.all(np.isfinite(a)):
+    if a.shape != (N_DOFS,) or not np.isfinite(a).all():
         raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
     sc, d = state.scene, state.data
     d.ctrl[sc.finger_act] = np.clip(a, -MAX_DOF_SPEED, MAX_DOF_SPEED)
-    d.ctrl[sc.wrist_act] = wrist_offset((state.t + 1) / state.reference.n_steps, state.reference.timeline)
+    d.ctrl[sc.wrist_act] = wrist_offsets(ref.timeline, ref.n_steps)[state.t + 1]
     resets = _bad_state_warnings(d)
     mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
     _check_divergence(d, state.t, resets)
@@ -202,14 +216,17 @@ def step(state: EnvState, action: np.ndarray) -> StepResult:
     s = sense(sc, d)
     joint_vel = (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * sc.model.opt.timestep)
     state.prev_joint_pos = s.joint_pos
+    obs = observe(state, s, joint_vel)
+    if not reward:
+        return StepResult(obs, 0.0, {}, s, state.done)
     k = state.t
     terms = reward_terms(
         RewardInputs(
             phase=state.phase,
             dof=d.qpos[sc.dof_qpos],
-            ref_dof=state.reference.dof[k],
+            ref_dof=ref.dof[k],
             dof_vel=d.qvel[sc.dof_qvel],
-            ref_dof_vel=state.reference.velocity[k],
+            ref_dof_vel=ref.velocity[k],
             tips=s.tips,
             ref_tips=state.ref_tips[k],
             tip_distance=s.tip_distance,
@@ -220,7 +237,7 @@ def step(state: EnvState, action: np.ndarray) -> StepResult:
         ),
         state.setting,
     )
-    return StepResult(observe(state, s, joint_vel), terms["total"], terms, s, state.done)
+    return StepResult(obs, terms["total"], terms, s, state.done)
 
 
 _BAD_STATE = (
@@ -230,8 +247,11 @@ _BAD_STATE = (
 )
 
 
+_BAD_STATE_IDX = np.array([int(w) for w in _BAD_STATE])
+
+
 def _bad_state_warnings(d: mujoco.MjData) -> int:
-    return sum(int(d.warning[w].number) for w in _BAD_STATE)
+    return int(d.warning.number[_BAD_STATE_IDX].sum())
 
 
 def _check_divergence(d: mujoco.MjData, t: int, resets_before: int) -> None:
@@ -239,8 +259,9 @@ def _check_divergence(d: mujoco.MjData, t: int, resets_before: int) -> None:
     # warning):
     # that reset is a divergence too, though the state it leaves is finite.
     reset = _bad_state_warnings(d) > resets_before
-    bad_state = reset or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
-    if bad_state or np.max(np.abs(d.qvel)) > MAX_QVEL:
+    # NaN fails every comparison, so one bound check also catches non-finite speeds.
+    fast = not float(np.abs(d.qvel).max()) <= MAX_QVEL
+    if reset or fast or not np.isfinite(d.qpos).all():
         raise SimulationDiverged(
             f"simulation diverged at control step {t + 1}: expected finite joint speeds below "
             f"{MAX_QVEL} rad/s, got max |qvel| = {np.max(np.abs(d.qvel)):.3g}"

@@ -21,19 +21,46 @@ SLIP_BOUND_MM = 10.0  # object drift in the hand during the 1 s hold that still 
 MIN_LIFT_FRACTION = 0.5  # the object must rise at least half the wrist's lift
 
 
+# Squared distances within this of d_min are recomputed term by term, so that the fast
+# expansion |x|^2 + |y|^2 - 2 x.y never decides a match its rounding could flip.
+_NEAR_THRESHOLD = 1e-9
+
+
+def match_matrix(x: np.ndarray, y: np.ndarray, d_min: float = D_MIN) -> np.ndarray:
+    """bool [n, m]: frame i of x matches frame j of y (squared DoF distance below d_min)."""
+    d2 = np.sum(x * x, axis=1)[:, None] + np.sum(y * y, axis=1)[None, :] - 2.0 * (x @ y.T)
+    near = np.nonzero(np.abs(d2 - d_min) < _NEAR_THRESHOLD * max(1.0, d_min))
+    if near[0].size:
+        diff = x[near[0]] - y[near[1]]
+        d2[near] = np.sum(diff * diff, axis=1)
+    return d2 < d_min
+
+
+def lcs_length(match: np.ndarray) -> int:
+    """Longest common subsequence of two sequences given their match matrix bool [n, m].
+
+    Bit-parallel (Allison and Dix 1986; Crochemore et al. 2001): one row of the dynamic
+    programme is one m-bit integer, updated in a few word operations. It relies only on
+    the recurrence L[i][j] = L[i-1][j-1] + 1 on a match and max(L[i-1][j], L[i][j-1])
+    otherwise, so it holds for any match relation, not only equality.
+    """
+    n, m = match.shape
+    if n == 0 or m == 0:
+        return 0
+    rows = np.packbits(match, axis=1, bitorder="little")
+    full = (1 << m) - 1
+    v = full
+    for row in rows:
+        u = v & int.from_bytes(row.tobytes(), "little")
+        v = ((v + u) | (v - u)) & full
+    return m - v.bit_count()
+
+
 def sequence_similarity(x: np.ndarray, y: np.ndarray, d_min: float = D_MIN) -> float:
     """eq. 15 for float [n, k] and [m, k] pose sequences (rad)."""
     if x.shape[0] == 0 or y.shape[0] == 0:
         return 0.0
-    diff = x[:, None, :] - y[None, :, :]
-    match = np.sum(diff * diff, axis=2) < d_min  # bool [n, m]
-    prev = np.zeros(y.shape[0] + 1, dtype=np.int64)
-    for i in range(x.shape[0]):
-        # LCS row: cur[j] = max(prev[j], cur[j-1], prev[j-1] + match). With
-        # cand[j] = max(prev[j], prev[j-1] + match[j-1]), cur is the running max of cand.
-        cand = np.maximum(prev[1:], prev[:-1] + match[i])
-        prev = np.concatenate([[0], np.maximum.accumulate(cand)])
-    return float(prev[-1]) / max(x.shape[0], y.shape[0])
+    return lcs_length(match_matrix(x, y, d_min)) / max(x.shape[0], y.shape[0])
 
 
 def centroid_offset_ratio(centroid_distance_m: float, object_size_m: float) -> float:

@@ -10,9 +10,12 @@ import numpy as np
 
 from . import env
 from .config import CONTROL_DT_S
+from .errors import InvalidInputError
 from .hand import HandSpec
+from .joints import FINGERS, N_DOFS
 from .metrics import GraspMetrics, TrajectoryView, grasp_metrics
 from .objects import ObjectSpec
+from .observation import OBS_SIZE
 from .reference import Reference, load_default_reference
 from .wrist import LIFT_HEIGHT_M
 
@@ -60,52 +63,62 @@ class RolloutResult:
 
     @property
     def episode_return(self) -> float:
+        if "total" not in self.trajectory.terms:
+            raise InvalidInputError("this rollout ran with reward=False: it has no return")
         return float(np.sum(self.trajectory.terms["total"]))
 
 
 class EpisodeRecorder:
-    """Collects one episode step by step and turns it into a Trajectory and its metrics.
-    The rollout below and the trainer's batched workers both record through it."""
+    """Collects one episode step by step, into arrays sized for it up front, and turns it
+    into a Trajectory and its metrics. The rollout below and the trainer's batched workers
+    both record through it."""
 
-    def __init__(self, record_obs: bool = False) -> None:
-        self.rows: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("dof", "palm", "opos", "oquat", "touch", "dc", "pen")
-        }
+    def __init__(self, n_steps: int, record_obs: bool = False) -> None:
+        n1 = n_steps + 1
+        self.k = 0
+        self.dof = np.empty((n1, N_DOFS))
+        self.palm = np.empty((n1, 3))
+        self.opos = np.empty((n1, 3))
+        self.oquat = np.empty((n1, 4))
+        self.touch = np.empty((n1, len(FINGERS)), dtype=bool)
+        self.dc = np.empty(n1)
+        self.pen = np.empty(n1)
         self.terms: dict[str, list[float]] = {}
-        self.obs: list[np.ndarray] | None = [] if record_obs else None
+        self.obs: np.ndarray | None = np.empty((n1, OBS_SIZE)) if record_obs else None
 
     def add(self, state: env.EnvState, sensed: env.Sensed, obs: np.ndarray) -> None:
-        d, sc = state.data, state.scene
-        r = self.rows
-        r["dof"].append(d.qpos[sc.dof_qpos].copy())
-        r["palm"].append(d.xpos[sc.palm_body].copy())
-        r["opos"].append(d.xpos[sc.object_body].copy())
-        r["oquat"].append(d.xquat[sc.object_body].copy())
-        r["touch"].append(sensed.touching)
-        r["dc"].append(np.array(sensed.centroid_distance))
-        r["pen"].append(np.array(sensed.penetration))
+        d, sc, k = state.data, state.scene, self.k
+        if k >= self.dof.shape[0]:
+            raise InvalidInputError(f"the recorder holds {self.dof.shape[0]} rows; the episode is longer")
+        self.dof[k] = d.qpos[sc.dof_qpos]
+        self.palm[k] = d.xpos[sc.palm_body]
+        self.opos[k] = d.xpos[sc.object_body]
+        self.oquat[k] = d.xquat[sc.object_body]
+        self.touch[k] = sensed.touching
+        self.dc[k] = sensed.centroid_distance
+        self.pen[k] = sensed.penetration
         if self.obs is not None:
-            self.obs.append(obs)
+            self.obs[k] = obs
+        self.k = k + 1
 
     def add_step(self, state: env.EnvState, res: env.StepResult) -> None:
         self.add(state, res.sensed, res.obs)
-        for k, v in res.terms.items():
-            self.terms.setdefault(k, []).append(v)
+        for key, v in res.terms.items():
+            self.terms.setdefault(key, []).append(v)
 
     def trajectory(self) -> Trajectory:
-        r = {k: np.array(v) for k, v in self.rows.items()}
-        n1 = r["dof"].shape[0]
+        n1 = self.k
         return Trajectory(
             time=np.arange(n1) * CONTROL_DT_S,
-            dof=r["dof"],
-            palm_pos=r["palm"],
-            object_pos=r["opos"],
-            object_quat=r["oquat"],
-            touching=r["touch"].astype(bool),
-            centroid_distance=r["dc"],
-            penetration=r["pen"],
-            terms={k: np.array(v) for k, v in self.terms.items()},
-            obs=None if self.obs is None else np.array(self.obs),
+            dof=self.dof[:n1],
+            palm_pos=self.palm[:n1],
+            object_pos=self.opos[:n1],
+            object_quat=self.oquat[:n1],
+            touching=self.touch[:n1],
+            centroid_distance=self.dc[:n1],
+            penetration=self.pen[:n1],
+            terms={key: np.array(v) for key, v in self.terms.items()},
+            obs=None if self.obs is None else self.obs[:n1],
         )
 
 
@@ -119,16 +132,20 @@ def rollout(
     setting: str = "ours",
     record_obs: bool = False,
     init_noise: float = env.INIT_NOISE_RAD,
+    reward: bool = True,
 ) -> RolloutResult:
-    """Run ``policy`` closed-loop for one episode; raise SimulationDiverged if physics breaks."""
+    """Run ``policy`` closed-loop for one episode; raise SimulationDiverged if physics breaks.
+
+    ``reward=False`` leaves the reward out (``trajectory.terms`` is empty): the motion and
+    every metric are the same, bit for bit."""
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
     state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise)
-    rec = EpisodeRecorder(record_obs)
+    rec = EpisodeRecorder(ref.n_steps, record_obs)
     rec.add(state, env.sense(state.scene, state.data), obs)
     policy.reset()
     while not state.done:
-        res = env.step(state, policy.act(obs))
+        res = env.step(state, policy.act(obs), reward=reward)
         obs = res.obs
         rec.add_step(state, res)
     traj = rec.trajectory()

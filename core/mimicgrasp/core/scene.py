@@ -41,6 +41,9 @@ class Scene:
     object_qpos: int  # address of the object's free joint (pos 3, quat 4)
     table_geom: int
     hand_geoms: np.ndarray  # int [n]: every collider of the hand
+    # Lookups by geom id, one extra last entry for "no geom" (index -1):
+    geom_tip: np.ndarray  # int [ngeom + 1]: finger index (0..4) of a fingertip geom, else -1
+    geom_is_hand: np.ndarray  # bool [ngeom + 1]: the geom is a collider of the hand
 
 
 def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
@@ -89,6 +92,11 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
     obj_body = oid(mujoco.mjtObj.mjOBJ_BODY, "object")
     tip_geom = np.array([oid(mujoco.mjtObj.mjOBJ_GEOM, f"{f}_tip") for f in FINGERS])
     hand_bodies = {palm} | {oid(mujoco.mjtObj.mjOBJ_BODY, n) for n in JOINT_NAMES}
+    hand_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in hand_bodies])
+    geom_tip = np.full(m.ngeom + 1, -1)
+    geom_tip[tip_geom] = np.arange(len(tip_geom))
+    geom_is_hand = np.zeros(m.ngeom + 1, dtype=bool)
+    geom_is_hand[hand_geoms] = True
     return Scene(
         hand=hand,
         obj=obj,
@@ -107,5 +115,7 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
         object_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "object"),
         object_qpos=int(m.jnt_qposadr[jid("object")]),
         table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table"),
-        hand_geoms=np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in hand_bodies]),
+        hand_geoms=hand_geoms,
+        geom_tip=geom_tip,
+        geom_is_hand=geom_is_hand,
     )

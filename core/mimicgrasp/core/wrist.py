@@ -8,6 +8,8 @@ servos; the palm hangs under it, palm down (hand Z, palmar, = world -Z; hand Y, 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .hand import PALM_HALF, HandSpec
@@ -58,3 +60,11 @@ def wrist_offset(phase: float, timeline: Timeline) -> np.ndarray:
     lift_span = timeline.lift_end - timeline.lift_start
     up = min_jerk((phase - timeline.lift_start) / lift_span) * LIFT_HEIGHT_M
     return np.array([0.0, 0.0, up - down])
+
+
+@functools.lru_cache(maxsize=64)
+def wrist_offsets(timeline: Timeline, n_steps: int) -> np.ndarray:
+    """float64 [n_steps + 1, 3], read-only: ``wrist_offset`` at every control step's phase."""
+    out = np.array([wrist_offset(k / n_steps, timeline) for k in range(n_steps + 1)])
+    out.setflags(write=False)
+    return out

@@ -105,12 +105,13 @@ def cache_key(req: GraspRequest, policy: OnnxPolicy, fmt: str) -> str:
 def simulate(req: GraspRequest, policy: OnnxPolicy) -> RolloutResult:
     x, y = req.object.position
     obj = ObjectSpec(req.object.shape, req.object.scale, offset=(x, y), yaw=req.object.yaw)
-    return rollout(policy, obj, HandSpec.from_scale(req.hand.finger_scale), seed=req.seed)
+    return rollout(policy, obj, HandSpec.from_scale(req.hand.finger_scale), seed=req.seed, reward=False)
 
 
-def _r(a: object, nd: int = 6) -> object:
-    """Round floats (nested lists) so that responses are compact and byte-stable."""
-    return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
+def _r(a: object, nd: int = 6) -> np.ndarray:
+    """Round floats so that responses are compact and byte-stable (orjson writes the array
+    as nested lists, the same bytes as Python floats would give)."""
+    return np.ascontiguousarray(np.round(np.asarray(a, dtype=np.float64), nd))
 
 
 def metrics_body(res: RolloutResult) -> dict[str, object]:
@@ -171,4 +172,4 @@ def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> byt
             "time": _r(t),
             "dof": _r(np.column_stack([np.interp(t, src, ref.dof[:, i]) for i in range(ref.dof.shape[1])])),
         }
-    return orjson.dumps(body)
+    return orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
