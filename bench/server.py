@@ -3,8 +3,11 @@
 - the physics floor: the same grasp's physics alone (the policy's recorded actions replayed
   open loop: same scene, same physics steps), no policy, no observation, no HTTP;
 - p50 latency of a default JSON /grasp on one worker (distinct seeds: no cache);
-- cache hits: repeated identical requests per second on one worker;
-- distinct requests: throughput of 2 workers over 1.
+- cache hits: repeated identical requests per second on one worker (bench/loadgen.py: httpx
+  alone would spend more CPU than the server);
+- distinct requests: throughput of 2 workers over 1, each worker running one rollout at a time
+  (one worker with several rollout threads already uses more than one core, since mj_step
+  releases the GIL; that figure is printed too).
 
 Run: .venv/bin/python bench/server.py [--policies policies]
 """
@@ -27,6 +30,7 @@ from pathlib import Path
 import httpx
 import mujoco
 import numpy as np
+import orjson
 
 from mimicgrasp.core import env
 from mimicgrasp.core.config import SUBSTEPS
@@ -35,9 +39,15 @@ from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import rollout
-from mimicgrasp.core.wrist import wrist_offset
+from mimicgrasp.core.wrist import wrist_offsets
+
+sys.path.insert(0, str(Path(__file__).parent))
+import loadgen  # a sibling script, not a package
 
 BODY = {"object": {"shape": "sphere", "scale": 0.75}}
+# Distinct requests in flight: enough that both workers always hold work when the kernel
+# hands connections to whichever worker accepts first (with 4, one sat idle a third of the time).
+CONNECTIONS = 8
 
 
 class _Recording:
@@ -55,25 +65,28 @@ class _Recording:
         return a
 
 
-def physics_floor(policies: Path, repeats: int = 10) -> float:
-    """Seconds for the physics of the benchmarked grasp alone: the default policy's own
-    actions replayed open loop (same scene, same 180 x 10 mj_step), no policy, no
+class PhysicsFloor:
+    """The physics of the benchmarked grasp alone: the default policy's own actions for the
+    request's seed replayed open loop (same scene, same 180 x 10 mj_step), no policy, no
     observation, no HTTP."""
-    rec = _Recording(OnnxPolicy(policies / "default.onnx"))
-    obj = ObjectSpec(BODY["object"]["shape"], BODY["object"]["scale"])  # type: ignore[index]
-    rollout(rec, obj, seed=0)
-    ref = load_default_reference()
-    times = []
-    for _ in range(repeats):
-        state, _ = env.reset(np.random.default_rng(0), obj)
+
+    def __init__(self, policies: Path, seed: int = 0) -> None:
+        self.rec = _Recording(OnnxPolicy(policies / "default.onnx"))
+        self.obj = ObjectSpec(BODY["object"]["shape"], BODY["object"]["scale"])  # type: ignore[index]
+        self.seed = seed
+        rollout(self.rec, self.obj, seed=seed)
+        self.ref = load_default_reference()
+
+    def once(self) -> float:
+        state, _ = env.reset(np.random.default_rng(self.seed), self.obj)
         m, d = state.scene.model, state.data
+        wrist = wrist_offsets(self.ref.timeline, self.ref.n_steps)
         t0 = time.perf_counter()
-        for t, action in enumerate(rec.actions):
+        for t, action in enumerate(self.rec.actions):
             d.ctrl[state.scene.finger_act] = action
-            d.ctrl[state.scene.wrist_act] = wrist_offset((t + 1) / ref.n_steps, ref.timeline)
+            d.ctrl[state.scene.wrist_act] = wrist[t + 1]
             mujoco.mj_step(m, d, nstep=SUBSTEPS)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        return time.perf_counter() - t0
 
 
 def _port() -> int:
@@ -83,21 +96,16 @@ def _port() -> int:
 
 
 @contextlib.contextmanager
-def server(policies: Path, workers: int) -> Iterator[str]:
+def server(
+    policies: Path, workers: int, concurrency: int | None = None, cache_entries: int = 4096
+) -> Iterator[str]:
     port = _port()
-    env_vars = {**os.environ, "MIMICGRASP_MAX_QUEUE": "64", "MIMICGRASP_CACHE_ENTRIES": "4096"}
+    env_vars = {**os.environ, "MIMICGRASP_MAX_QUEUE": "64", "MIMICGRASP_CACHE_ENTRIES": str(cache_entries)}
+    if concurrency is not None:
+        env_vars["MIMICGRASP_MAX_CONCURRENCY"] = str(concurrency)
+    cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port), "--workers", str(workers)]
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mimicgrasp.server.cli",
-            "--port",
-            str(port),
-            "--workers",
-            str(workers),
-            "--policies",
-            str(policies),
-        ],
+        [*cmd, "--policies", str(policies)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env=env_vars,
@@ -116,51 +124,85 @@ def server(policies: Path, workers: int) -> Iterator[str]:
         proc.wait(timeout=30)
 
 
-def latency(base: str, n: int) -> float:
+def latency(base: str, floor: PhysicsFloor, n: int) -> tuple[float, float]:
+    """p50 of a JSON /grasp (seed ``floor.seed``, against a server without a cache, so every
+    one is a rollout) and p50 of the physics floor, sampled alternately so that both see
+    the same machine: these 2 shared cores drift by tens of percent over a minute."""
+    body = {**BODY, "seed": floor.seed}
     with httpx.Client(base_url=base, timeout=60) as c:
-        c.post("/grasp", json={**BODY, "seed": 10_000})  # warm-up
-        ts = []
-        for k in range(n):
+        c.post("/grasp", json=body).raise_for_status()  # warm-up
+        served, physics = [], []
+        for _ in range(n):
+            physics.append(floor.once())
             t0 = time.perf_counter()
-            r = c.post("/grasp", json={**BODY, "seed": k})
-            ts.append(time.perf_counter() - t0)
+            r = c.post("/grasp", json=body)
+            served.append(time.perf_counter() - t0)
             r.raise_for_status()
-    return statistics.median(ts)
+    return statistics.median(served), statistics.median(physics)
 
 
-async def _load(base: str, bodies: list[dict[str, object]], concurrency: int) -> float:
-    sem = asyncio.Semaphore(concurrency)
-    limits = httpx.Limits(max_connections=concurrency)
-    async with httpx.AsyncClient(base_url=base, timeout=120, limits=limits) as c:
+def throughput(
+    base: str, bodies: list[dict[str, object]], concurrency: int, keep_alive: bool = True
+) -> float:
+    """Requests per second; any non-200 or lost answer fails the run."""
+    reqs = [loadgen.post_json("/grasp", orjson.dumps(b)) for b in bodies]
+    res = asyncio.run(loadgen.run(base, reqs, concurrency, keep_alive=keep_alive))
+    if res.errors or res.statuses() != {200: len(bodies)}:
+        raise RuntimeError(f"load run failed: {res.statuses()} {res.errors[:3]}")
+    return res.rate
 
-        async def one(body: dict[str, object]) -> None:
-            async with sem:
-                (await c.post("/grasp", json=body)).raise_for_status()
 
-        t0 = time.perf_counter()
-        await asyncio.gather(*(one(b) for b in bodies))
-        return len(bodies) / (time.perf_counter() - t0)
+def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[str, float]:
+    """Every service figure, side by side in one run. Ratios are sampled alternately (floor
+    and request; one worker and two, round by round) because these shared cores drift by
+    tens of percent within a minute. Distinct requests open a connection each (a rollout
+    takes ~100 ms, a loopback connect ~0.1 ms) so that the kernel spreads them over the
+    workers as a load balancer would."""
+    floor = PhysicsFloor(policies)
+    out: dict[str, float] = {}
+    with server(policies, 1) as base:
+        throughput(base, [BODY], 1)  # fill the cache
+        out["hits"] = throughput(base, [BODY] * hits, 16)
+        bodies = [{**BODY, "seed": 1000 + k} for k in range(requests)]
+        out["one_default"] = throughput(base, bodies, CONNECTIONS, False)
+    with (
+        server(policies, 1, concurrency=1, cache_entries=0) as one,
+        server(policies, 2, concurrency=1, cache_entries=0) as two,
+    ):
+        out["p50"], out["floor"] = latency(one, floor, requests)
+        throughput(two, [{**BODY, "seed": 9000 + k} for k in range(4)], 4, False)  # warm both workers
+        rates: dict[str, list[float]] = {"one": [], "two": []}
+        per_round = max(32, requests // rounds)
+        for r in range(rounds):
+            for name, base in (("one", one), ("two", two)):
+                bodies = [{**BODY, "seed": 2000 + 100 * r + k} for k in range(per_round)]
+                rates[name].append(throughput(base, bodies, CONNECTIONS, False))
+        out["one"], out["two"] = (statistics.mean(rates["one"]), statistics.mean(rates["two"]))
+    return out
+
+
+def report(f: dict[str, float]) -> list[str]:
+    return [
+        f"physics floor (one episode, no policy/observation/HTTP), p50: {f['floor'] * 1e3:.1f} ms",
+        f"p50 latency of JSON /grasp, 1 worker: {f['p50'] * 1e3:.1f} ms"
+        f" = {f['p50'] / f['floor']:.2f}x the physics floor",
+        f"cache hits, 1 worker, 16 connections: {f['hits']:.0f} req/s",
+        f"distinct requests, one rollout at a time per worker: 1 worker {f['one']:.2f} req/s, "
+        f"2 workers {f['two']:.2f} req/s = {f['two'] / f['one']:.2f}x",
+        f"distinct requests, 1 worker with the default {os.cpu_count()} rollout threads:"
+        f" {f['one_default']:.2f} req/s",
+    ]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", type=Path, default=Path("policies"))
     ap.add_argument("--requests", type=int, default=40)
+    ap.add_argument("--hits", type=int, default=5000)
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
-    floor = physics_floor(args.policies)
-    with server(args.policies, 1) as base:
-        p50 = latency(base, args.requests)
-        asyncio.run(_load(base, [BODY], 1))  # fill the cache
-        hits = asyncio.run(_load(base, [BODY] * 3000, 16))
-        one = asyncio.run(_load(base, [{**BODY, "seed": 1000 + k} for k in range(args.requests)], 4))
-    with server(args.policies, 2) as base:
-        latency(base, 2)
-        two = asyncio.run(_load(base, [{**BODY, "seed": 2000 + k} for k in range(args.requests)], 4))
-    print(f"physics floor (one episode, no policy/observation/HTTP): {floor * 1e3:.1f} ms")
-    print(f"p50 latency of JSON /grasp, 1 worker: {p50 * 1e3:.1f} ms = {p50 / floor:.2f}x the physics floor")
-    print(f"cache hits, 1 worker, 16 concurrent: {hits:.0f} req/s")
-    print(f"distinct requests: 1 worker {one:.2f} req/s, 2 workers {two:.2f} req/s = {two / one:.2f}x")
+    for line in report(measure(args.policies, args.requests, args.hits)):
+        print(line)
 
 
 if __name__ == "__main__":

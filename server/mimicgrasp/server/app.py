@@ -38,10 +38,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mimicgrasp.core.errors import MimicGraspError
+from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
 
 from . import errors
 from .errors import ServiceError
+from .hotpath import HotCache
 from .service import PolicyRegistry, ResponseCache, cache_key, grasp_glb, grasp_json, simulate
 from .settings import Settings
 
@@ -107,6 +109,7 @@ class State:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    one_blas_thread()  # parallelism is across requests (mimicgrasp.core.parallel)
     state = State(settings)
 
     @asynccontextmanager
@@ -130,6 +133,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(ServiceError, errors.service_handler)
     app.add_exception_handler(MimicGraspError, errors.domain_handler)
     app.add_exception_handler(StarletteHTTPException, errors.http_handler)
+    app.add_middleware(
+        HotCache,
+        entries=settings.cache_entries,
+        max_body_bytes=settings.max_body_bytes,
+        api_key=settings.api_key,
+        on_hit=state.metrics.cache_hits.inc,
+    )
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

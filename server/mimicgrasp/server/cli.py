@@ -22,9 +22,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--port", type=int, default=base.port)
     ap.add_argument("--workers", type=int, default=base.workers)
     ap.add_argument("--policies", type=Path, default=base.policies, help="folder of <name>.onnx policies")
+    ap.add_argument(
+        "--access-log",
+        action=argparse.BooleanOptionalAction,
+        default=base.access_log,
+        help="log every request (default: off; the proxy in front logs requests)",
+    )
     args = ap.parse_args(argv)
     # Workers are separate processes that build their app from the environment.
     os.environ["MIMICGRASP_POLICIES"] = str(args.policies)
+    os.environ["MIMICGRASP_WORKERS"] = str(args.workers)  # each worker's share of the cores
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     uvicorn.run(
         "mimicgrasp.server.app:create_app",
@@ -34,6 +41,7 @@ def main(argv: list[str] | None = None) -> None:
         workers=args.workers,
         timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         log_level="info",
+        access_log=args.access_log,
     )
 
 

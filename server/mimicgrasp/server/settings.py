@@ -20,7 +20,9 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
     policies: Path = Field(REPO_POLICIES, description="folder of <name>.onnx policies (+ <name>.md cards)")
     max_concurrency: int = Field(
-        default_factory=lambda: os.cpu_count() or 1, ge=1, description="rollouts at once"
+        default_factory=lambda data: max(1, (os.cpu_count() or 1) // data["workers"]),
+        ge=1,
+        description="rollouts at once in each worker (default: the cores shared among the workers)",
     )
     max_queue: int = Field(16, ge=0, description="requests waiting beyond the running ones; past it, 503")
     request_timeout_s: float = Field(30.0, gt=0, description="per-request time limit")
@@ -28,6 +30,9 @@ class Settings(BaseSettings):
     cache_entries: int = Field(256, ge=0, description="responses kept in the LRU cache")
     api_key: str | None = Field(None, description="if set, requests need X-API-Key (constant-time compare)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
+    access_log: bool = Field(
+        False, description="uvicorn's per-request access log (off: the proxy in front logs requests)"
+    )
     retry_after_s: int = Field(1, ge=1, description="Retry-After on 503")
     drain_s: float = Field(
         2.0,

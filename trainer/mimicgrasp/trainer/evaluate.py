@@ -21,6 +21,7 @@ import numpy as np
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
 from mimicgrasp.core.hand import HAND_PRESETS
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
+from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import Policy, rollout
 
@@ -96,7 +97,7 @@ def run_cells(cells: Sequence[Cell], episodes: int, workers: int) -> dict[Cell, 
     jobs = [(c, episodes) for c in cells]
     if workers <= 1:
         return {r.cell: r for r in map(run_cell, jobs)}
-    with mp.get_context("spawn").Pool(workers) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=one_blas_thread) as pool:
         return {r.cell: r for r in pool.imap_unordered(run_cell, jobs)}
 
 

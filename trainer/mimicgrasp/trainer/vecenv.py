@@ -20,6 +20,7 @@ from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE
+from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.reference import Reference, load_default_reference
 from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
 
@@ -115,6 +116,7 @@ class _Shard:
 
 
 def _worker(conn: Connection, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str) -> None:
+    one_blas_thread()  # the two workers must not steal each other's core (core/parallel.py)
     shard = _Shard(seeds, task, setting)
     while True:
         cmd, payload = conn.recv()

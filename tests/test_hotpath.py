@@ -1,0 +1,103 @@
+"""The cache-hit fast path answers exactly what the app answered, and nothing it should not."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import orjson
+import pytest
+from fastapi.testclient import TestClient
+
+from mimicgrasp.server.app import create_app
+from mimicgrasp.server.settings import Settings
+
+from .test_server import policy_dir  # noqa: F401  (fixture)
+
+BODY = orjson.dumps({"object": {"shape": "sphere", "scale": 0.6}, "seed": 11})
+JSON = {"Content-Type": "application/json"}
+
+
+def _hits(c: TestClient) -> float:
+    for line in c.get("/metrics").text.splitlines():
+        if line.startswith("mimicgrasp_cache_hits_total "):
+            return float(line.split()[1])
+    raise AssertionError("no cache-hit counter in /metrics")
+
+
+def _rollouts(c: TestClient) -> float:
+    for line in c.get("/metrics").text.splitlines():
+        if line.startswith("mimicgrasp_rollouts_total "):
+            return float(line.split()[1])
+    raise AssertionError("no rollout counter in /metrics")
+
+
+@pytest.fixture(scope="module")
+def app_client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
+    app = create_app(Settings(policies=policy_dir, cache_entries=4, cors_origins=["https://game.example"]))
+    with TestClient(app) as c:
+        yield c
+
+
+def test_a_hit_is_the_first_answer_byte_for_byte(app_client: TestClient) -> None:
+    first = app_client.post("/grasp", content=BODY, headers=JSON)
+    rollouts, hits = _rollouts(app_client), _hits(app_client)
+    again = app_client.post("/grasp", content=BODY, headers=JSON)
+    assert first.status_code == again.status_code == 200
+    assert again.content == first.content
+    for h in ("etag", "content-type", "vary", "cache-control", "content-length"):
+        assert again.headers[h] == first.headers[h], h
+    assert again.headers["x-request-id"] != first.headers["x-request-id"]
+    assert _rollouts(app_client) == rollouts and _hits(app_client) == hits + 1
+
+
+def test_conditional_hit_is_304(app_client: TestClient) -> None:
+    first = app_client.post("/grasp", content=BODY, headers=JSON)
+    r = app_client.post("/grasp", content=BODY, headers={**JSON, "If-None-Match": first.headers["etag"]})
+    assert r.status_code == 304 and r.content == b"" and r.headers["etag"] == first.headers["etag"]
+
+
+def test_accept_and_format_choose_separate_entries(app_client: TestClient) -> None:
+    js = app_client.post("/grasp", content=BODY, headers=JSON)
+    glb = app_client.post("/grasp", content=BODY, headers={**JSON, "Accept": "model/gltf-binary"})
+    glb2 = app_client.post("/grasp", content=BODY, headers={**JSON, "Accept": "model/gltf-binary"})
+    assert glb.headers["content-type"] == glb2.headers["content-type"] == "model/gltf-binary"
+    assert glb.content[:4] == b"glTF" and glb2.content == glb.content and js.content[:1] == b"{"
+    bad = app_client.post("/grasp", content=BODY, headers={**JSON, "Accept": "text/csv"})
+    assert bad.status_code == 406  # never cached, never served from the cache
+
+
+def test_errors_are_never_indexed(app_client: TestClient) -> None:
+    bad = orjson.dumps({"object": {"shape": "torus", "scale": 0.6}})
+    for _ in range(2):
+        r = app_client.post("/grasp", content=bad, headers=JSON)
+        assert r.status_code == 422 and "torus" in r.json()["detail"]
+
+
+def test_cors_headers_on_hits(app_client: TestClient) -> None:
+    origin = {"Origin": "https://game.example"}
+    for _ in range(2):
+        r = app_client.post("/grasp", content=BODY, headers={**JSON, **origin})
+        assert r.headers["access-control-allow-origin"] == "https://game.example"
+
+
+def test_the_index_is_bounded(app_client: TestClient) -> None:
+    for seed in range(6):  # more distinct requests than the 4 entries
+        app_client.post(
+            "/grasp",
+            content=orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": seed}),
+            headers=JSON,
+        )
+    hot = app_client.app.middleware_stack  # type: ignore[attr-defined]
+    while not hasattr(hot, "_hits"):
+        hot = hot.app
+    assert len(hot._hits) == 4
+
+
+def test_the_api_key_guards_hits(policy_dir: Path) -> None:  # noqa: F811
+    with TestClient(create_app(Settings(policies=policy_dir, api_key="s3cret"))) as c:
+        key = {**JSON, "X-API-Key": "s3cret"}
+        assert c.post("/grasp", content=BODY, headers=key).status_code == 200
+        assert c.post("/grasp", content=BODY, headers=key).status_code == 200  # a hit
+        assert c.post("/grasp", content=BODY, headers={**JSON, "X-API-Key": "wrong"}).status_code == 401
+        assert c.post("/grasp", content=BODY, headers=JSON).status_code == 401
