@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 WEB_STAMP := web/node_modules/.installed
 
-.PHONY: test test-slow lint serve clean
+.PHONY: test test-slow lint audit fuzz bench serve clean
 
 $(STAMP): pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,20 @@ lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m mypy
+	$(PY) -m bandit -q -r core client/mimicgrasp server trainer bench
+
+# Known vulnerabilities in the installed dependencies (needs PyPI's JSON API or OSV).
+audit: $(STAMP)
+	$(VENV)/bin/pip-audit --progress-spinner off --strict
+
+# The long schemathesis run against a live server (CI runs a bounded one in the tests).
+fuzz: $(STAMP)
+	$(PY) bench/fuzz.py --max-examples 300
+
+# Every benchmark figure in one run (minutes; not part of the tests).
+bench: $(STAMP)
+	$(PY) -m pip install --quiet -e '.[bench]'
+	$(PY) bench/all.py
 
 test: lint $(WEB_STAMP)
 	$(PY) -m pytest -n 2

@@ -28,7 +28,9 @@ class Request:
         lines = [f"{self.method} {self.path} HTTP/1.1", f"Host: {host}", f"Connection: {conn}"]
         lines += [f"{k}: {v}" for k, v in self.headers]
         if self.body or self.method == "POST":
-            lines += ["Content-Type: application/json", f"Content-Length: {len(self.body)}"]
+            if not any(k.lower() == "content-type" for k, _ in self.headers):
+                lines.append("Content-Type: application/json")
+            lines.append(f"Content-Length: {len(self.body)}")
         return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + self.body
 
 
@@ -103,7 +105,8 @@ async def _connection(
                 try:
                     if writer is None:
                         reader, writer = await asyncio.open_connection(host, port)
-                    assert reader is not None
+                    if reader is None:
+                        raise OSError("no connection")
                     t0 = time.perf_counter()
                     writer.write(req.encode(f"{host}:{port}", keep_alive))
                     status, headers, body = await asyncio.wait_for(_read_response(reader), timeout)

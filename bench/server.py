@@ -21,7 +21,7 @@ import os
 import platform
 import socket
 import statistics
-import subprocess
+import subprocess  # starts this project's own server  # nosec B404
 import sys
 import time
 from collections.abc import Iterator
@@ -104,7 +104,7 @@ def server(
     if concurrency is not None:
         env_vars["MIMICGRASP_MAX_CONCURRENCY"] = str(concurrency)
     cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port), "--workers", str(workers)]
-    proc = subprocess.Popen(
+    proc = subprocess.Popen(  # sys.executable and our own module, no shell  # nosec B603
         [*cmd, "--policies", str(policies)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

@@ -91,7 +91,8 @@ class GraspGymEnv:
         return obs.astype(np.float32), {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        assert self.state is not None
+        if self.state is None:
+            raise RuntimeError("call reset before step")
         res = env.step(self.state, np.asarray(action, dtype=np.float64))
         return res.obs.astype(np.float32), res.reward, res.done, False, {}
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import socket
 import subprocess
 import sys
@@ -23,8 +24,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(policies: Path, *extra: str) -> tuple[subprocess.Popen[str], str]:
-    """Start ``mimicgrasp-server`` on a free loopback port and wait until it is ready."""
+def start_server(
+    policies: Path, *extra: str, env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen[str], str]:
+    """Start ``mimicgrasp-server`` on a free loopback port and wait until it is ready
+    (``env``: extra MIMICGRASP_* settings)."""
     port = _free_port()
     cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(
@@ -32,6 +36,7 @@ def start_server(policies: Path, *extra: str) -> tuple[subprocess.Popen[str], st
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        env={**os.environ, **(env or {})},
     )
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 30
@@ -46,10 +51,10 @@ def start_server(policies: Path, *extra: str) -> tuple[subprocess.Popen[str], st
 
 
 @contextlib.contextmanager
-def running_server(policies: Path, *extra: str) -> Iterator[str]:
+def running_server(policies: Path, *extra: str, env: dict[str, str] | None = None) -> Iterator[str]:
     """A ready server until the block ends (then SIGTERM); the exit status and output land
     in ``_LAST_OUTPUT``."""
-    proc, base = start_server(policies, *extra)
+    proc, base = start_server(policies, *extra, env=env)
     try:
         yield base
     finally:

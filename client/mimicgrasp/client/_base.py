@@ -72,7 +72,7 @@ class BaseClient:
         self.api_key = api_key if api_key is not None else os.environ.get("MIMICGRASP_API_KEY")
         self.timeout = httpx.Timeout(read_timeout, connect=connect_timeout)
         self.max_retries = max_retries
-        self._rng = random.Random()
+        self._rng = random.Random()  # retry jitter, not a secret  # nosec B311
 
     def _headers(self) -> dict[str, str]:
         h = {"User-Agent": "mimicgrasp-client/0.1"}

@@ -11,7 +11,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 SHAPES = ("sphere", "cube", "cylinder")
 SCALE_MIN, SCALE_MAX = 0.25, 1.5
@@ -35,6 +35,17 @@ def _lax_float(v: object) -> object:
     if isinstance(v, int) and not isinstance(v, bool):
         return float(v)
     return v
+
+
+def _integral(v: object) -> object:
+    """JSON has one number type and JSON Schema counts 1.0 as an integer: accept a float
+    with no fractional part where an integer belongs (never a boolean, never 1.5)."""
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
+Integral = Annotated[int, BeforeValidator(_integral)]
 
 
 class ObjectRequest(BaseModel):
@@ -109,8 +120,10 @@ class GraspRequest(BaseModel):
     object: ObjectRequest
     hand: HandRequest = HandRequest()
     policy: str = Field("default", pattern=POLICY_NAME_PATTERN, description="A name from GET /policies.")
-    seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the initial pose noise.")
-    fps: int = Field(FPS_DEFAULT, ge=FPS_MIN, le=FPS_MAX, description="Output frame rate, frames per second.")
+    seed: Integral = Field(0, ge=0, le=SEED_MAX, description="Seed of the initial pose noise.")
+    fps: Integral = Field(
+        FPS_DEFAULT, ge=FPS_MIN, le=FPS_MAX, description="Output frame rate, frames per second."
+    )
     include_reference: bool = Field(False, description="Also return the reference sequence (JSON).")
     skeleton: Literal["native", "mixamo"] = Field(
         "native", description="GLB bone names: ours, or Mixamo's (mixamorigRightHandIndex1...)."

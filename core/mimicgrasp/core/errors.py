@@ -28,3 +28,8 @@ class ReferenceFormatError(InvalidInputError):
 
 class SimulationDiverged(MimicGraspError):
     """The physics produced NaN or exploding velocities; the rollout is not trustworthy."""
+
+
+class PolicyOutputError(MimicGraspError):
+    """A policy answered something other than 20 finite DoF velocities: the policy's fault,
+    not the caller's (the server answers 500, never 4xx)."""

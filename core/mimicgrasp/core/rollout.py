@@ -10,7 +10,7 @@ import numpy as np
 
 from . import env
 from .config import CONTROL_DT_S
-from .errors import InvalidInputError
+from .errors import InvalidInputError, PolicyOutputError
 from .hand import HandSpec
 from .joints import FINGERS, N_DOFS
 from .metrics import GraspMetrics, TrajectoryView, grasp_metrics
@@ -145,7 +145,13 @@ def rollout(
     rec.add(state, env.sense(state.scene, state.data), obs)
     policy.reset()
     while not state.done:
-        res = env.step(state, policy.act(obs), reward=reward)
+        action = policy.act(obs)
+        if np.shape(action) != (N_DOFS,) or not np.isfinite(action).all():
+            raise PolicyOutputError(
+                f"the policy produced non-finite or misshapen actions at control step {state.t + 1}: "
+                f"expected {N_DOFS} finite velocities, got {np.asarray(action)!r}"
+            )
+        res = env.step(state, action, reward=reward)
         obs = res.obs
         rec.add_step(state, res)
     traj = rec.trajectory()

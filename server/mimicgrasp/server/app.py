@@ -11,11 +11,11 @@ import signal
 import threading
 import time
 import uuid
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 from types import FrameType
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import anyio
 import orjson
@@ -37,13 +37,15 @@ from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from mimicgrasp import wire
 from mimicgrasp.core.errors import MimicGraspError
 from mimicgrasp.core.parallel import one_blas_thread
-from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
+from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList
 
 from . import errors
 from .errors import ServiceError
 from .hotpath import HotCache
+from .openapi import openapi_document
 from .service import PolicyRegistry, ResponseCache, cache_key, grasp_glb, grasp_json, simulate
 from .settings import Settings
 
@@ -126,8 +128,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         summary="Learned, physics-checked hand grasps for any object size.",
         lifespan=lifespan,
-        responses={422: {"model": Problem}, 503: {"model": Problem}},
     )
+    app.openapi = lambda: openapi_document(app)  # type: ignore[method-assign]
     app.state.mimicgrasp = state
     app.add_exception_handler(RequestValidationError, errors.validation_handler)
     app.add_exception_handler(ServiceError, errors.service_handler)
@@ -208,8 +210,9 @@ def _drain_on_sigterm(state: State) -> None:
     signal.signal(signal.SIGTERM, on_term)
 
 
-def _check_key(state: State) -> Callable[[Request], None]:
-    def check(request: Request) -> None:
+def _check_key(state: State) -> Callable[[Request], Awaitable[None]]:
+    # async: FastAPI would run a plain function in its thread pool, a thread hop per request.
+    async def check(request: Request) -> None:
         want = state.settings.api_key
         if want is None:
             return
@@ -221,6 +224,11 @@ def _check_key(state: State) -> Callable[[Request], None]:
 
 
 FORMATS = {"json": JSON, "glb": GLB}
+# Documented as an enum, checked by _negotiate: anything else is 406 (not 422), as the
+# format is content negotiation.
+FORMAT_QUERY = Query(
+    description="Response format; overrides Accept.", json_schema_extra={"enum": list(FORMATS)}
+)
 
 
 def _negotiate(request: Request, fmt: str | None) -> str:
@@ -273,9 +281,14 @@ async def _body(request: Request, state: State) -> GraspRequest:
         raise RequestValidationError(exc.errors()) from exc
 
 
+def _registry(state: State) -> PolicyRegistry:
+    if state.registry is None:  # only before the lifespan has loaded the policies
+        raise ServiceError(503, "Not ready", "policies are still loading", {"Retry-After": "1"})
+    return state.registry
+
+
 async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -> Response:
-    assert state.registry is not None
-    policy = state.registry.get(req.policy)
+    policy = _registry(state).get(req.policy)
     key = cache_key(req, policy, mime)
     etag = f'"{key[:32]}"'
     headers = {"ETag": etag, "Vary": "Accept", "Cache-Control": "public, max-age=3600"}
@@ -331,10 +344,13 @@ def _routes(app: FastAPI, state: State) -> None:
         response_model=GraspResponse,
         tags=["grasp"],
         openapi_extra={
-            "requestBody": {"required": True, "content": {JSON: {"schema": GraspRequest.model_json_schema()}}}
+            "requestBody": {
+                "required": True,
+                "content": {JSON: {"schema": {"$ref": "#/components/schemas/GraspRequest"}}},
+            }
         },
     )
-    async def post_grasp(request: Request, format: Annotated[str | None, Query()] = None) -> Response:
+    async def post_grasp(request: Request, format: Annotated[str | None, FORMAT_QUERY] = None) -> Response:
         """Run the policy closed-loop in MuJoCo; answer the joint-angle sequence and metrics."""
         mime = _negotiate(request, format)
         return await _grasp(request, state, await _body(request, state), mime)
@@ -342,14 +358,16 @@ def _routes(app: FastAPI, state: State) -> None:
     @app.get("/grasp", dependencies=auth, response_model=GraspResponse, tags=["grasp"])
     async def get_grasp(
         request: Request,
-        shape: Annotated[str, Query()],
-        scale: Annotated[float, Query()],
-        finger_scale: Annotated[float, Query()] = 1.0,
-        policy: Annotated[str, Query()] = "default",
-        seed: Annotated[int, Query()] = 0,
-        fps: Annotated[int, Query()] = 30,
-        skeleton: Annotated[str, Query()] = "native",
-        format: Annotated[str | None, Query()] = None,
+        shape: Annotated[Literal["sphere", "cube", "cylinder"], Query(description="Object primitive.")],
+        scale: Annotated[float, Query(ge=wire.SCALE_MIN, le=wire.SCALE_MAX, allow_inf_nan=False)],
+        finger_scale: Annotated[
+            float, Query(ge=wire.FINGER_SCALE_MIN, le=wire.FINGER_SCALE_MAX, allow_inf_nan=False)
+        ] = 1.0,
+        policy: Annotated[str, Query(pattern=wire.POLICY_NAME_PATTERN)] = "default",
+        seed: Annotated[int, Query(ge=0, le=wire.SEED_MAX)] = 0,
+        fps: Annotated[int, Query(ge=wire.FPS_MIN, le=wire.FPS_MAX)] = wire.FPS_DEFAULT,
+        skeleton: Annotated[Literal["native", "mixamo"], Query()] = "native",
+        format: Annotated[str | None, FORMAT_QUERY] = None,
     ) -> Response:
         """The same as POST, for loaders that fetch by URL."""
         mime = _negotiate(request, format)
@@ -366,6 +384,16 @@ def _routes(app: FastAPI, state: State) -> None:
         except ValidationError as exc:
             raise RequestValidationError(exc.errors()) from exc
         return await _grasp(request, state, req, mime)
+
+    @app.api_route("/grasp", methods=["PUT", "PATCH", "DELETE", "OPTIONS"], include_in_schema=False)
+    async def grasp_other_method(request: Request) -> Response:
+        # One resource, two routes (GET, POST): without this Starlette's 405 names only one.
+        raise ServiceError(
+            405,
+            "Method not allowed",
+            f"/grasp answers GET and POST, got {request.method}",
+            {"Allow": "GET, HEAD, POST"},
+        )
 
     @app.get("/", include_in_schema=False)
     async def viewer() -> FileResponse:
@@ -386,7 +414,7 @@ def _routes(app: FastAPI, state: State) -> None:
 
     @app.get("/policies", dependencies=auth, response_model=PolicyList, tags=["grasp"])
     async def policies() -> PolicyList:
-        assert state.registry is not None
+        registry = _registry(state)
         return PolicyList(
             policies=[
                 PolicyInfo(
@@ -396,7 +424,7 @@ def _routes(app: FastAPI, state: State) -> None:
                     metadata={k: v for k, v in p.policy.info.metadata.items() if k != "obs_layout"},
                     card=p.card,
                 )
-                for n, p in sorted(state.registry.policies.items())
+                for n, p in sorted(registry.policies.items())
             ]
         )
 

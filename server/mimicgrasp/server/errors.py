@@ -10,7 +10,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, SimulationDiverged
+from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, PolicyOutputError, SimulationDiverged
 from mimicgrasp.wire import describe_errors
 
 PROBLEM = "application/problem+json"
@@ -28,6 +28,7 @@ class ServiceError(Exception):
 STATUS_OF: tuple[tuple[type[Exception], int, str], ...] = (
     (InvalidInputError, 422, "Invalid input"),
     (SimulationDiverged, 500, "Simulation diverged"),
+    (PolicyOutputError, 500, "Policy error"),
     (MimicGraspError, 500, "Simulation error"),
 )
 

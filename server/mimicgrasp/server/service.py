@@ -15,6 +15,7 @@ import numpy as np
 import orjson
 
 from mimicgrasp.core import animation, gltf
+from mimicgrasp.core.errors import PolicyOutputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from mimicgrasp.core.objects import ObjectSpec
@@ -105,7 +106,10 @@ def cache_key(req: GraspRequest, policy: OnnxPolicy, fmt: str) -> str:
 def simulate(req: GraspRequest, policy: OnnxPolicy) -> RolloutResult:
     x, y = req.object.position
     obj = ObjectSpec(req.object.shape, req.object.scale, offset=(x, y), yaw=req.object.yaw)
-    return rollout(policy, obj, HandSpec.from_scale(req.hand.finger_scale), seed=req.seed, reward=False)
+    try:
+        return rollout(policy, obj, HandSpec.from_scale(req.hand.finger_scale), seed=req.seed, reward=False)
+    except PolicyOutputError as exc:
+        raise PolicyOutputError(f"policy {policy.info.name!r}: {exc}") from exc
 
 
 def _r(a: object, nd: int = 6) -> np.ndarray:

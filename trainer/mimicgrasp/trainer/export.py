@@ -4,7 +4,7 @@ a dynamic batch axis, and the metadata the core checks at load time."""
 from __future__ import annotations
 
 import json
-import subprocess
+import subprocess  # git rev-parse only, in code_version  # nosec B404
 import time
 from dataclasses import asdict
 from importlib import metadata as importlib_metadata
@@ -28,7 +28,7 @@ OPSET = 17
 def code_version() -> str:
     version = importlib_metadata.version("mimicgrasp")
     try:
-        rev = subprocess.run(
+        rev = subprocess.run(  # fixed argv, no shell  # nosec B603, B607
             ["git", "rev-parse", "--short", "HEAD"],
             capture_output=True,
             text=True,
@@ -76,7 +76,7 @@ def parity_error(model: ActorCritic, path: Path, obs: np.ndarray) -> float:
 def export_run(run: Path, cfg: TrainConfig) -> Path:
     """Export a finished run's checkpoint as ``<run>/<name>.onnx`` with a model card."""
     model = build_model(cfg)
-    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    ck = torch.load(run / "checkpoint.pt", weights_only=True)  # tensors and numbers only
     model.load_state_dict(ck["model"])
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
     extra = {

@@ -164,7 +164,7 @@ def train(cfg: TrainConfig) -> Path:
     n_updates = max(1, cfg.total_steps // (T * cfg.num_envs))
     start, steps, wall0 = 0, 0, 0.0
     if cfg.resume:
-        ck = torch.load(cfg.resume, weights_only=False)
+        ck = torch.load(cfg.resume, weights_only=True)  # tensors and numbers only: no pickled code
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         torch.set_rng_state(ck["torch_rng"])

@@ -1,0 +1,1 @@
+"""Benchmark scripts (run as scripts); loadgen is also used by the reliability tests."""
