@@ -16,6 +16,7 @@ import numpy as np
 
 from mimicgrasp.core import env
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
+from mimicgrasp.core.config import SUBSTEPS
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
@@ -54,6 +55,22 @@ def env_steps_per_second(episodes: int = 20) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def physics_steps_per_second(episodes: int = 20) -> float:
+    """The same control steps as env_steps_per_second, physics alone: 10 mj_step each, the
+    same constant action, no sensing, observation or reward (the environment's ceiling)."""
+    obj = ObjectSpec("sphere", 0.75)
+    steps = 0
+    t0 = time.perf_counter()
+    for k in range(episodes):
+        state, _ = env.reset(np.random.default_rng(k), obj)
+        m, d = state.scene.model, state.data
+        d.ctrl[state.scene.finger_act] = 0.5
+        for _ in range(state.reference.n_steps):
+            mujoco.mj_step(m, d, nstep=SUBSTEPS)
+            steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
 def compile_ms(repeats: int = 20) -> float:
     t0 = time.perf_counter()
     for k in range(repeats):
@@ -76,16 +93,30 @@ def baseline_table(episodes: int) -> None:
                 print(f"| {name} | {shape} | {lam} | {sim:.1%} | {eta:.1%} | {hold:.0%} | {pen:.1f} |")
 
 
+def figures() -> list[str]:
+    us, ncon = physics_in_contact()
+    # Alternate the two so that both see the same machine.
+    envs, phys = [], []
+    for _ in range(3):
+        envs.append(env_steps_per_second(7))
+        phys.append(physics_steps_per_second(7))
+    e, p = float(np.median(envs)), float(np.median(phys))
+    return [
+        f"scene compile: {compile_ms():.1f} ms",
+        f"mj_step with the hand in contact: {us:.1f} us ({ncon} contacts)",
+        f"environment, one core: {e:.0f} control steps/s (10 physics steps each)",
+        f"physics alone, same steps: {p:.0f} control steps/s; environment / physics: {e / p:.0%}",
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=10)
     args = ap.parse_args()
     cpu = platform.processor() or platform.machine()
     print(f"machine: {cpu}, {os.cpu_count()} cores, mujoco {mujoco.__version__}")
-    print(f"scene compile: {compile_ms():.1f} ms")
-    us, ncon = physics_in_contact()
-    print(f"mj_step with the hand in contact: {us:.1f} us ({ncon} contacts)")
-    print(f"environment, one core: {env_steps_per_second():.0f} control steps/s (10 physics steps each)")
+    for line in figures():
+        print(line)
     baseline_table(args.episodes)
 
 

@@ -133,36 +133,46 @@ def sb3(updates: int) -> float:
     return rate
 
 
+CEILING = "ceiling (2 worker processes, constant action)"
+OURS = "MimicGrasp PPO, end to end"
+SB3 = "Stable-Baselines3 PPO, SubprocVecEnv"
+
+
+def measure(updates: int) -> dict[str, float]:
+    import torch
+
+    torch.set_num_threads(1)
+    return {
+        CEILING: ceiling(updates),
+        "1 process, constant action": in_process(updates, 1),
+        "2 threads, constant action": in_process(updates, 2),
+        OURS: ours(updates),
+        SB3: sb3(updates),
+    }
+
+
+def report(rates: dict[str, float]) -> list[str]:
+    one = rates["1 process, constant action"]
+    lines = [f"{name:48s} {rate:8.0f} env-steps/s" for name, rate in rates.items()]
+    return [
+        f"{NUM_ENVS} environments, {T}-step episodes",
+        *lines,
+        f"MimicGrasp PPO / SB3 PPO: {rates[OURS] / rates[SB3]:.2f}x",
+        f"MimicGrasp PPO / simulation ceiling: {rates[OURS] / rates[CEILING]:.0%}",
+        f"2 threads / 1 process: {rates['2 threads, constant action'] / one:.2f}x;"
+        f" 2 processes / 1 process: {rates[CEILING] / one:.2f}x",
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--updates", type=int, default=4, help="updates (episodes per environment) per measurement"
     )
     args = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(1)
-    print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores; {NUM_ENVS} environments, {T}-step episodes"
-    )
-    rates = {
-        "ceiling (2 worker processes, constant action)": ceiling(args.updates),
-        "1 process, constant action": in_process(args.updates, 1),
-        "2 threads, constant action": in_process(args.updates, 2),
-        "MimicGrasp PPO, end to end": ours(args.updates),
-        "Stable-Baselines3 PPO, SubprocVecEnv": sb3(args.updates),
-    }
-    for name, rate in rates.items():
-        print(f"{name:48s} {rate:8.0f} env-steps/s")
-    top = rates["ceiling (2 worker processes, constant action)"]
-    mine = rates["MimicGrasp PPO, end to end"]
-    print(f"MimicGrasp PPO / SB3 PPO: {mine / rates['Stable-Baselines3 PPO, SubprocVecEnv']:.2f}x")
-    print(f"MimicGrasp PPO / simulation ceiling: {mine / top:.0%}")
-    one = rates["1 process, constant action"]
-    print(
-        f"2 threads / 1 process: {rates['2 threads, constant action'] / one:.2f}x;"
-        f" 2 processes / 1 process: {top / one:.2f}x"
-    )
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
+    for line in report(measure(args.updates)):
+        print(line)
 
 
 if __name__ == "__main__":

@@ -226,3 +226,29 @@ def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) 
             assert elapsed < 0.1  # refused at once, not after a wait
         else:
             assert r.json()["metrics"]["sim"] >= 0.0  # complete, parseable
+
+
+def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
+    """A grasp past request_timeout_s is a 503 + Retry-After, and its rollout thread stops at
+    the deadline instead of running on: the slot is free for the next request."""
+    import time
+
+    app = create_app(
+        Settings(policies=policy_dir, request_timeout_s=0.02, cache_entries=0, max_concurrency=1)
+    )
+    with TestClient(app) as c:
+        t0 = time.perf_counter()
+        r = c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}})
+        elapsed = time.perf_counter() - t0
+        assert r.status_code == 503 and r.json()["title"] == "Timed out"
+        assert r.headers["retry-after"] == "1" and "0.02 s" in r.json()["detail"]
+        metrics = c.get("/metrics").text
+        assert "mimicgrasp_rollouts_in_flight 0.0" in metrics
+        assert "mimicgrasp_rollouts_total 0.0" in metrics
+    # A whole episode is 180 control steps; stopping at the deadline takes a few of them.
+    full = Settings(policies=policy_dir, cache_entries=0)
+    with TestClient(create_app(full)) as c:
+        t0 = time.perf_counter()
+        assert c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}}).status_code == 200
+        whole = time.perf_counter() - t0
+    assert elapsed < whole, (elapsed, whole)

@@ -33,3 +33,7 @@ class SimulationDiverged(MimicGraspError):
 class PolicyOutputError(MimicGraspError):
     """A policy answered something other than 20 finite DoF velocities: the policy's fault,
     not the caller's (the server answers 500, never 4xx)."""
+
+
+class RolloutTimeout(MimicGraspError):
+    """A rollout passed the deadline its caller gave it (the server's per-request limit)."""

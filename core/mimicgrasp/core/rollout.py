@@ -3,6 +3,7 @@ runs a policy through the environment here and gets the trajectory and all metri
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from . import env
 from .config import CONTROL_DT_S
-from .errors import InvalidInputError, PolicyOutputError
+from .errors import InvalidInputError, PolicyOutputError, RolloutTimeout
 from .hand import HandSpec
 from .joints import FINGERS, N_DOFS
 from .metrics import GraspMetrics, TrajectoryView, grasp_metrics
@@ -133,11 +134,14 @@ def rollout(
     record_obs: bool = False,
     init_noise: float = env.INIT_NOISE_RAD,
     reward: bool = True,
+    deadline: float | None = None,
 ) -> RolloutResult:
     """Run ``policy`` closed-loop for one episode; raise SimulationDiverged if physics breaks.
 
     ``reward=False`` leaves the reward out (``trajectory.terms`` is empty): the motion and
-    every metric are the same, bit for bit."""
+    every metric are the same, bit for bit. ``deadline`` (``time.monotonic()`` seconds): past
+    it, raise RolloutTimeout (checked every 10 control steps), so that a caller's time limit
+    stops the work, not only the wait for it."""
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
     state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise)
@@ -145,6 +149,10 @@ def rollout(
     rec.add(state, env.sense(state.scene, state.data), obs)
     policy.reset()
     while not state.done:
+        if deadline is not None and state.t % 10 == 0 and time.monotonic() > deadline:
+            raise RolloutTimeout(
+                f"the rollout passed its time limit at control step {state.t} of {ref.n_steps}"
+            )
         action = policy.act(obs)
         if np.shape(action) != (N_DOFS,) or not np.isfinite(action).all():
             raise PolicyOutputError(

@@ -38,7 +38,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mimicgrasp import wire
-from mimicgrasp.core.errors import MimicGraspError
+from mimicgrasp.core.errors import MimicGraspError, RolloutTimeout
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList
 
@@ -306,12 +306,16 @@ async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -
             "too many grasps in flight; retry later",
             {"Retry-After": str(state.settings.retry_after_s)},
         )
+    limit = state.settings.request_timeout_s
+    # The deadline stops a running rollout (the thread checks it); fail_after stops the wait
+    # for a rollout slot. Either way the answer is 503 and the slot is free again.
+    deadline = time.monotonic() + limit
     try:
-        with anyio.fail_after(state.settings.request_timeout_s):
+        with anyio.fail_after(limit):
             body = await anyio.to_thread.run_sync(
-                _compute, state.gate, req, policy, mime, limiter=state.gate.limiter
+                _compute, state.gate, req, policy, mime, deadline, limiter=state.gate.limiter
             )
-    except TimeoutError as exc:
+    except (TimeoutError, RolloutTimeout) as exc:
         raise ServiceError(
             503,
             "Timed out",
@@ -325,11 +329,11 @@ async def _grasp(request: Request, state: State, req: GraspRequest, mime: str) -
     return Response(body, media_type=mime, headers=headers)
 
 
-def _compute(gate: Gate, req: GraspRequest, policy: Any, mime: str) -> bytes:
+def _compute(gate: Gate, req: GraspRequest, policy: Any, mime: str, deadline: float) -> bytes:
     gate.running += 1  # under the limiter: never above max_concurrency
     gate.peak_running = max(gate.peak_running, gate.running)
     try:
-        res = simulate(req, policy)
+        res = simulate(req, policy, deadline)
         return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
     finally:
         gate.running -= 1

@@ -103,11 +103,12 @@ def cache_key(req: GraspRequest, policy: OnnxPolicy, fmt: str) -> str:
     return hashlib.sha256(f"{fmt}|{policy.info.sha256}|{canon}".encode()).hexdigest()
 
 
-def simulate(req: GraspRequest, policy: OnnxPolicy) -> RolloutResult:
+def simulate(req: GraspRequest, policy: OnnxPolicy, deadline: float | None = None) -> RolloutResult:
     x, y = req.object.position
     obj = ObjectSpec(req.object.shape, req.object.scale, offset=(x, y), yaw=req.object.yaw)
     try:
-        return rollout(policy, obj, HandSpec.from_scale(req.hand.finger_scale), seed=req.seed, reward=False)
+        hand = HandSpec.from_scale(req.hand.finger_scale)
+        return rollout(policy, obj, hand, seed=req.seed, reward=False, deadline=deadline)
     except PolicyOutputError as exc:
         raise PolicyOutputError(f"policy {policy.info.name!r}: {exc}") from exc
 

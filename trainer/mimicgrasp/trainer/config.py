@@ -87,6 +87,9 @@ class TrainConfig:
     """Updates between checkpoints."""
     resume: str = ""
     """Checkpoint to resume from."""
+    init_from: str = ""
+    """Checkpoint whose network (weights and observation normaliser) this run starts from: the
+    earlier stage of a curriculum. The optimiser, step count and log start afresh."""
     torch_threads: int = 1
     """Torch intra-op threads in the learner."""
     progress: bool = True
@@ -107,7 +110,16 @@ ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "ours": (
         "The default policy: all shapes, wide scales, randomised hands, eq. 5 weights.",
-        TrainConfig(name="ours", setting="ours", task=OURS_TASK, total_steps=1_900_000, max_minutes=30.0),
+        # Stage 2 of a curriculum: stage 1 is the paper-ours run (spheres, 8 min), whose
+        # grasp this run widens to every shape, size and hand within the 30-minute budget.
+        TrainConfig(
+            name="ours",
+            setting="ours",
+            task=OURS_TASK,
+            total_steps=2_000_000,
+            max_minutes=22.0,
+            init_from="runs/paper-ours/checkpoint.pt",
+        ),
     ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",

@@ -290,6 +290,13 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) ->
         f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
         f"randomised hands {task.get('hand_randomisation', 0):.0%} of episodes",
         f"- code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')}",
+    ]
+    if cfg.get("init_from"):
+        lines.append(
+            f"- curriculum: this run started from `{cfg['init_from']}` (the earlier stage, trained on"
+            " its own card's task); the steps and time above are this stage's alone"
+        )
+    lines += [
         "",
         "Results (mimicgrasp-eval, 10 episodes a cell unless the report says otherwise):",
         "",

@@ -163,6 +163,13 @@ def train(cfg: TrainConfig) -> Path:
     T = load_default_reference().n_steps
     n_updates = max(1, cfg.total_steps // (T * cfg.num_envs))
     start, steps, wall0 = 0, 0, 0.0
+    if cfg.init_from and not cfg.resume:
+        if not Path(cfg.init_from).exists():
+            raise FileNotFoundError(
+                f"init_from {cfg.init_from!r} does not exist: train the curriculum's earlier stage first "
+                "(for the ours preset: mimicgrasp-train paper-ours), or pass --init-from ''"
+            )
+        model.load_state_dict(torch.load(cfg.init_from, weights_only=True)["model"])
     if cfg.resume:
         ck = torch.load(cfg.resume, weights_only=True)  # tensors and numbers only: no pickled code
         model.load_state_dict(ck["model"])
