@@ -3,11 +3,12 @@ app is created, never at import."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from mimicgrasp.core.parallel import available_cores
 
 REPO_POLICIES = Path(__file__).resolve().parents[3] / "policies"
 
@@ -20,7 +21,7 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
     policies: Path = Field(REPO_POLICIES, description="folder of <name>.onnx policies (+ <name>.md cards)")
     max_concurrency: int = Field(
-        default_factory=lambda data: max(1, (os.cpu_count() or 1) // data["workers"]),
+        default_factory=lambda data: max(1, available_cores() // data["workers"]),
         ge=1,
         description="rollouts at once in each worker (default: the cores shared among the workers)",
     )
