@@ -148,3 +148,45 @@ async def run(
 
 def post_json(path: str, body: bytes, *headers: tuple[str, str]) -> Request:
     return Request("POST", path, body, tuple(headers))
+
+
+async def run_balanced(
+    bases: list[str], requests: list[Request], concurrency: int, timeout: float = 60.0
+) -> Result:
+    """Like ``run`` with a new connection per request, but over several servers, each
+    request to the one with the fewest in flight (a least-connections balancer, as nginx's
+    ``least_conn`` in front of the replicas)."""
+    queue: asyncio.Queue[tuple[int, Request]] = asyncio.Queue()
+    for item in enumerate(requests):
+        queue.put_nowait(item)
+    out: list[Response | None] = [None] * len(requests)
+    errors: list[str] = []
+    in_flight = dict.fromkeys(bases, 0)
+
+    async def client() -> None:
+        while True:
+            try:
+                i, req = queue.get_nowait()
+            except asyncio.QueueEmpty:
+                return
+            base = min(bases, key=lambda b: in_flight[b])
+            url = urlsplit(base)
+            host, port = url.hostname or "127.0.0.1", url.port or 80
+            in_flight[base] += 1
+            writer: asyncio.StreamWriter | None = None
+            try:
+                reader, writer = await asyncio.open_connection(host, port)
+                t0 = time.perf_counter()
+                writer.write(req.encode(f"{host}:{port}", keep_alive=False))
+                status, headers, body = await asyncio.wait_for(_read_response(reader), timeout)
+                out[i] = Response(status, headers, body, time.perf_counter() - t0)
+            except (OSError, asyncio.IncompleteReadError, TimeoutError) as exc:
+                errors.append(f"request {i} to {base}: {type(exc).__name__}: {exc}")
+            finally:
+                in_flight[base] -= 1
+                if writer is not None:
+                    writer.close()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client() for _ in range(concurrency)))
+    return Result([r for r in out if r is not None], errors, time.perf_counter() - t0)

@@ -168,16 +168,27 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
     with (
         server(policies, 1, concurrency=1, cache_entries=0) as one,
         server(policies, 2, concurrency=1, cache_entries=0) as two,
+        server(policies, 1, concurrency=1, cache_entries=0) as one_b,
     ):
         out["p50"], out["floor"] = latency(one, floor, requests)
         throughput(two, [{**BODY, "seed": 9000 + k} for k in range(4)], 4, False)  # warm both workers
-        rates: dict[str, list[float]] = {"one": [], "two": []}
+        throughput(one_b, [{**BODY, "seed": 9000 + k} for k in range(2)], 2, False)
+        rates: dict[str, list[float]] = {"one": [], "two": [], "pair": []}
         per_round = max(32, requests // rounds)
         for r in range(rounds):
-            for name, base in (("one", one), ("two", two)):
+            for name in rates:
                 bodies = [{**BODY, "seed": 2000 + 100 * r + k} for k in range(per_round)]
-                rates[name].append(throughput(base, bodies, CONNECTIONS, False))
-        out["one"], out["two"] = (statistics.mean(rates["one"]), statistics.mean(rates["two"]))
+                if name == "pair":  # two single-worker processes, a least-connections balancer
+                    reqs = [loadgen.post_json("/grasp", orjson.dumps(b)) for b in bodies]
+                    res = asyncio.run(loadgen.run_balanced([one, one_b], reqs, CONNECTIONS))
+                    if res.errors or res.statuses() != {200: len(bodies)}:
+                        raise RuntimeError(f"load run failed: {res.statuses()} {res.errors[:3]}")
+                    rates[name].append(res.rate)
+                else:
+                    base = one if name == "one" else two
+                    rates[name].append(throughput(base, bodies, CONNECTIONS, False))
+        for name, values in rates.items():
+            out[name] = statistics.mean(values)
     return out
 
 
@@ -189,6 +200,8 @@ def report(f: dict[str, float]) -> list[str]:
         f"cache hits, 1 worker, 16 connections: {f['hits']:.0f} req/s",
         f"distinct requests, one rollout at a time per worker: 1 worker {f['one']:.2f} req/s, "
         f"2 workers {f['two']:.2f} req/s = {f['two'] / f['one']:.2f}x",
+        f"distinct requests, 2 single-worker processes behind a least-connections balancer: "
+        f"{f['pair']:.2f} req/s = {f['pair'] / f['one']:.2f}x of 1 worker",
         f"distinct requests, 1 worker with the default {os.cpu_count()} rollout threads:"
         f" {f['one_default']:.2f} req/s",
     ]
