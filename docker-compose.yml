@@ -5,7 +5,7 @@ services:
     build:
       context: .
     environment:
-      MIMICGRASP_WORKERS: "2"
+      MIMICGRASP_WORKERS: "1"
       MIMICGRASP_MAX_QUEUE: "16"
     restart: unless-stopped
     healthcheck:
@@ -19,11 +19,11 @@ services:
       retries: 3
       start_period: 20s
     deploy:
-      replicas: 3
+      replicas: 6
       resources:
         limits:
-          cpus: "2"
-          memory: 2G
+          cpus: "1"
+          memory: 1G
     expose:
       - '8000'
     read_only: true

@@ -22,6 +22,7 @@ from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.core.scene import build_scene
+from mimicgrasp.core.wrist import wrist_offsets
 
 SCALES = (0.3, 0.5, 0.75, 1.0, 1.2)
 
@@ -63,9 +64,11 @@ def physics_steps_per_second(episodes: int = 20) -> float:
     t0 = time.perf_counter()
     for k in range(episodes):
         state, _ = env.reset(np.random.default_rng(k), obj)
-        m, d = state.scene.model, state.data
+        m, d, ref = state.scene.model, state.data, state.reference
+        wrist = wrist_offsets(ref.timeline, ref.n_steps)  # the same scripted wrist as env.step
         d.ctrl[state.scene.finger_act] = 0.5
-        for _ in range(state.reference.n_steps):
+        for t in range(ref.n_steps):
+            d.ctrl[state.scene.wrist_act] = wrist[t + 1]
             mujoco.mj_step(m, d, nstep=SUBSTEPS)
             steps += 1
     return steps / (time.perf_counter() - t0)

@@ -62,11 +62,25 @@ def in_process(updates: int, threads: int) -> float:
 
 
 def ours(updates: int) -> float:
+    """Collection and learning, steady state: from the end of the first update to the end of
+    the last, as the run's own log times them (process start-up and scene compilation, paid
+    once per run, excluded like the other figures exclude theirs)."""
+    import csv
+
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = replace(PRESETS["ours"][1], out_dir=tmp, total_steps=updates * T * NUM_ENVS, progress=False)
-        t0 = time.perf_counter()
-        train(cfg)
-        return updates * T * NUM_ENVS / (time.perf_counter() - t0)
+        cfg = replace(
+            PRESETS["ours"][1],
+            out_dir=tmp,
+            total_steps=(updates + 1) * T * NUM_ENVS,
+            progress=False,
+            init_from="",
+        )
+        run = train(cfg)
+        rows = list(csv.DictReader((run / "log.csv").open()))
+    first, last = rows[0], rows[-1]
+    return (int(last["env_steps"]) - int(first["env_steps"])) / (
+        float(last["wall_s"]) - float(first["wall_s"])
+    )
 
 
 class GraspGymEnv:
@@ -134,7 +148,7 @@ def sb3(updates: int) -> float:
 
 
 CEILING = "ceiling (2 worker processes, constant action)"
-OURS = "MimicGrasp PPO, end to end"
+OURS = "MimicGrasp PPO, collection + learning"
 SB3 = "Stable-Baselines3 PPO, SubprocVecEnv"
 
 

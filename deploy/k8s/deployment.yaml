@@ -5,7 +5,7 @@ metadata:
   labels:
     app.kubernetes.io/name: mimicgrasp
 spec:
-  replicas: 2
+  replicas: 4
   selector:
     matchLabels:
       app.kubernetes.io/name: mimicgrasp
@@ -27,15 +27,15 @@ spec:
               containerPort: 8000
           env:
             - name: MIMICGRASP_WORKERS
-              value: "2"
+              value: "1"
             - name: MIMICGRASP_MAX_QUEUE
               value: "16"
           resources:
             requests:
-              cpu: "2"
+              cpu: "1"
               memory: 1Gi
             limits:
-              cpu: "2"
+              cpu: "1"
               memory: 2Gi
           readinessProbe:
             httpGet:

@@ -7,8 +7,8 @@ spec:
     apiVersion: apps/v1
     kind: Deployment
     name: mimicgrasp
-  minReplicas: 2
-  maxReplicas: 20
+  minReplicas: 4
+  maxReplicas: 40
   metrics:
     - type: Resource
       resource:
