@@ -83,6 +83,21 @@ async def _read_response(reader: asyncio.StreamReader) -> tuple[int, dict[str, s
     return status, headers, body
 
 
+async def _exchange(
+    reader: asyncio.StreamReader,
+    writer: asyncio.StreamWriter,
+    req: Request,
+    host: str,
+    keep_alive: bool,
+    timeout: float,
+) -> Response:
+    """One request written and its answer read, timed."""
+    t0 = time.perf_counter()
+    writer.write(req.encode(host, keep_alive))
+    status, headers, body = await asyncio.wait_for(_read_response(reader), timeout)
+    return Response(status, headers, body, time.perf_counter() - t0)
+
+
 async def _connection(
     base: str,
     queue: asyncio.Queue[tuple[int, Request]],
@@ -107,11 +122,8 @@ async def _connection(
                         reader, writer = await asyncio.open_connection(host, port)
                     if reader is None:
                         raise OSError("no connection")
-                    t0 = time.perf_counter()
-                    writer.write(req.encode(f"{host}:{port}", keep_alive))
-                    status, headers, body = await asyncio.wait_for(_read_response(reader), timeout)
-                    out[i] = Response(status, headers, body, time.perf_counter() - t0)
-                    if not keep_alive or headers.get("connection", "").lower() == "close":
+                    out[i] = res = await _exchange(reader, writer, req, f"{host}:{port}", keep_alive, timeout)
+                    if not keep_alive or res.headers.get("connection", "").lower() == "close":
                         writer.close()
                         reader = writer = None
                     break
@@ -176,10 +188,7 @@ async def run_balanced(
             writer: asyncio.StreamWriter | None = None
             try:
                 reader, writer = await asyncio.open_connection(host, port)
-                t0 = time.perf_counter()
-                writer.write(req.encode(f"{host}:{port}", keep_alive=False))
-                status, headers, body = await asyncio.wait_for(_read_response(reader), timeout)
-                out[i] = Response(status, headers, body, time.perf_counter() - t0)
+                out[i] = await _exchange(reader, writer, req, f"{host}:{port}", False, timeout)
             except (OSError, asyncio.IncompleteReadError, TimeoutError) as exc:
                 errors.append(f"request {i} to {base}: {type(exc).__name__}: {exc}")
             finally:

@@ -142,11 +142,15 @@ def latency(base: str, floor: PhysicsFloor, n: int) -> tuple[float, float]:
 
 
 def throughput(
-    base: str, bodies: list[dict[str, object]], concurrency: int, keep_alive: bool = True
+    base: str | list[str], bodies: list[dict[str, object]], concurrency: int, keep_alive: bool = True
 ) -> float:
-    """Requests per second; any non-200 or lost answer fails the run."""
+    """Requests per second; any non-200 or lost answer fails the run. Several bases: a new
+    connection per request, to the one with the fewest in flight (loadgen.run_balanced)."""
     reqs = [loadgen.post_json("/grasp", orjson.dumps(b)) for b in bodies]
-    res = asyncio.run(loadgen.run(base, reqs, concurrency, keep_alive=keep_alive))
+    if isinstance(base, list):
+        res = asyncio.run(loadgen.run_balanced(base, reqs, concurrency))
+    else:
+        res = asyncio.run(loadgen.run(base, reqs, concurrency, keep_alive=keep_alive))
     if res.errors or res.statuses() != {200: len(bodies)}:
         raise RuntimeError(f"load run failed: {res.statuses()} {res.errors[:3]}")
     return res.rate
@@ -178,15 +182,9 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
         for r in range(rounds):
             for name in rates:
                 bodies = [{**BODY, "seed": 2000 + 100 * r + k} for k in range(per_round)]
-                if name == "pair":  # two single-worker processes, a least-connections balancer
-                    reqs = [loadgen.post_json("/grasp", orjson.dumps(b)) for b in bodies]
-                    res = asyncio.run(loadgen.run_balanced([one, one_b], reqs, CONNECTIONS))
-                    if res.errors or res.statuses() != {200: len(bodies)}:
-                        raise RuntimeError(f"load run failed: {res.statuses()} {res.errors[:3]}")
-                    rates[name].append(res.rate)
-                else:
-                    base = one if name == "one" else two
-                    rates[name].append(throughput(base, bodies, CONNECTIONS, False))
+                # "pair": two single-worker processes behind a least-connections balancer.
+                target = {"one": one, "two": two, "pair": [one, one_b]}[name]
+                rates[name].append(throughput(target, bodies, CONNECTIONS, False))
         for name, values in rates.items():
             out[name] = statistics.mean(values)
     return out

@@ -31,3 +31,11 @@ def cell(request: pytest.FixtureRequest) -> tuple[str, float, str]:
 
 def hand_of(name: str) -> HandSpec:
     return HAND_PRESETS[name]
+
+
+def metric_value(text: str, name: str) -> float:
+    """One unlabelled sample from a Prometheus exposition (the body of GET /metrics)."""
+    for line in text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    raise AssertionError(f"{name} not in /metrics")

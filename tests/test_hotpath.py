@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
 
+from .conftest import metric_value
 from .test_server import policy_dir  # noqa: F401  (fixture)
 
 BODY = orjson.dumps({"object": {"shape": "sphere", "scale": 0.6}, "seed": 11})
@@ -19,17 +20,11 @@ JSON = {"Content-Type": "application/json"}
 
 
 def _hits(c: TestClient) -> float:
-    for line in c.get("/metrics").text.splitlines():
-        if line.startswith("mimicgrasp_cache_hits_total "):
-            return float(line.split()[1])
-    raise AssertionError("no cache-hit counter in /metrics")
+    return metric_value(c.get("/metrics").text, "mimicgrasp_cache_hits_total")
 
 
 def _rollouts(c: TestClient) -> float:
-    for line in c.get("/metrics").text.splitlines():
-        if line.startswith("mimicgrasp_rollouts_total "):
-            return float(line.split()[1])
-    raise AssertionError("no rollout counter in /metrics")
+    return metric_value(c.get("/metrics").text, "mimicgrasp_rollouts_total")
 
 
 @pytest.fixture(scope="module")

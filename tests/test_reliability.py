@@ -27,6 +27,7 @@ from mimicgrasp.trainer.config import PRESETS
 from mimicgrasp.trainer.export import export_onnx
 from mimicgrasp.trainer.train import build_model
 
+from .conftest import metric_value
 from .test_server import policy_dir  # noqa: F401  (fixture: default.onnx + broken.onnx)
 from .test_server_uvicorn import running_server, start_server
 
@@ -43,13 +44,6 @@ def _rss_kib(pid: int) -> int:
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     raise AssertionError(f"no VmRSS for pid {pid}")
-
-
-def _metric(text: str, name: str) -> float:
-    for line in text.splitlines():
-        if line.startswith(name + " "):
-            return float(line.split()[1])
-    raise AssertionError(f"{name} not in /metrics")
 
 
 # -- bad input ---------------------------------------------------------------------------
@@ -86,8 +80,8 @@ def test_overload_at_four_times_capacity(policy_dir: Path) -> None:  # noqa: F81
             assert orjson.loads(r.body)["status"] == 503
         else:
             assert len(orjson.loads(r.body)["frames"]["dof"]) == 109
-    assert _metric(metrics, "mimicgrasp_rollouts_in_flight_peak") <= 1.0
-    assert _metric(metrics, "mimicgrasp_rejections_total") == codes[503]
+    assert metric_value(metrics, "mimicgrasp_rollouts_in_flight_peak") <= 1.0
+    assert metric_value(metrics, "mimicgrasp_rejections_total") == codes[503]
 
 
 def _soak_requests(rng: np.random.Generator, n: int, distinct_from: int) -> list[tuple[loadgen.Request, int]]:

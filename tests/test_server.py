@@ -20,6 +20,8 @@ from mimicgrasp.trainer.config import PRESETS
 from mimicgrasp.trainer.export import export_onnx
 from mimicgrasp.trainer.train import build_model
 
+from .conftest import metric_value
+
 
 @pytest.fixture(scope="module")
 def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -207,14 +209,7 @@ def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) 
 
                 out = await asyncio.gather(*(one(k) for k in range(8)))
                 metrics = (await c.get("/metrics")).text
-        peak = float(
-            next(
-                line.split()[1]
-                for line in metrics.splitlines()
-                if line.startswith("mimicgrasp_rollouts_in_flight_peak ")
-            )
-        )
-        assert peak <= 1.0
+        assert metric_value(metrics, "mimicgrasp_rollouts_in_flight_peak") <= 1.0
         return list(out)
 
     results = asyncio.run(run())

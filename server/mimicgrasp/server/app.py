@@ -43,7 +43,7 @@ from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList
 
 from . import errors
-from .errors import ServiceError
+from .errors import GLB, JSON, ServiceError
 from .hotpath import HotCache
 from .openapi import openapi_document
 from .service import PolicyRegistry, ResponseCache, cache_key, grasp_glb, grasp_json, simulate
@@ -51,8 +51,6 @@ from .settings import Settings
 
 log = logging.getLogger("mimicgrasp.server")
 STATIC = Path(__file__).parent / "static"
-JSON = "application/json"
-GLB = "model/gltf-binary"
 
 
 class Gate:

@@ -13,7 +13,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, PolicyOutputError, SimulationDiverged
 from mimicgrasp.wire import describe_errors
 
+# The media types the service answers, named once.
 PROBLEM = "application/problem+json"
+JSON = "application/json"
+GLB = "model/gltf-binary"
 
 
 class ServiceError(Exception):

@@ -16,10 +16,7 @@ from pydantic import BaseModel
 
 from mimicgrasp.wire import GraspRequest, Problem
 
-from .errors import PROBLEM
-
-JSON = "application/json"
-GLB = "model/gltf-binary"
+from .errors import GLB, JSON, PROBLEM
 
 WHY: dict[int, str] = {
     401: "Missing or wrong X-API-Key (only when the server has a key).",
