@@ -67,7 +67,11 @@ def _check_terms(terms: dict[str, np.ndarray], setting: RewardSetting) -> None:
     adaptive = WEIGHTS.w_rho * terms["r_rho"] + WEIGHTS.w_c * terms["r_c"] + WEIGHTS.w_a * terms["r_a"]
     assert np.array_equal(imitation, terms["imitation"])
     assert np.array_equal(adaptive, terms["adaptive"])
-    assert np.array_equal(terms["w_imitation"] * imitation + terms["w_adaptive"] * adaptive, terms["total"])
+    hold = terms["w_hold"] * terms["r_h"]
+    assert np.array_equal(
+        terms["w_imitation"] * imitation + terms["w_adaptive"] * adaptive + hold, terms["total"]
+    )
+    assert np.all(terms["w_hold"] == setting.w_hold)
 
 
 def test_reward_terms_in_range_and_total_is_weighted_sum(cell: tuple[str, float, str]) -> None:
@@ -90,6 +94,7 @@ def test_every_setting_weights(setting: str) -> None:
         "adaptation": (np.zeros_like(phase), np.ones_like(phase)),
         "deepmimic": (np.ones_like(phase), np.ones_like(phase)),
         "ours": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),  # eq. 5
+        "ours-hold": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),
     }[setting]
     assert np.allclose(terms["w_imitation"], expected[0])
     assert np.allclose(terms["w_adaptive"], expected[1])
@@ -194,3 +199,19 @@ def test_reward_off_gives_the_same_motion() -> None:
     assert without.trajectory.terms == {}
     with pytest.raises(InvalidInputError, match="reward=False"):
         _ = without.episode_return
+
+
+def test_hold_term_is_the_slip_metric_as_a_reward() -> None:
+    """r_h reads the object's drift in the palm frame since lift start, as slip_mm does."""
+    from mimicgrasp.core.baselines import CurlUntilContactPolicy
+    from mimicgrasp.core.rollout import rollout
+
+    res = rollout(CurlUntilContactPolicy(), ObjectSpec("cube", 0.75), setting="ours-hold")
+    terms, ref = res.trajectory.terms, res.reference
+    k_lift = int(np.ceil(ref.timeline.lift_start * ref.n_steps - 1e-9))
+    assert np.all(terms["r_h"][: k_lift - 1] == 0.0)  # terms[k - 1] belongs to step k
+    assert np.any(terms["r_h"][k_lift:] < 0.0)
+    drift_m = -terms["r_h"][-1] * WEIGHTS.hold_drift_cap
+    assert drift_m == pytest.approx(res.metrics.slip_mm / 1000.0, abs=1e-9)
+    total = terms["imitation"] + terms["w_adaptive"] * terms["adaptive"] + 0.5 * terms["r_h"]
+    assert np.allclose(terms["total"], total)

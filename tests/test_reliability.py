@@ -29,7 +29,7 @@ from mimicgrasp.trainer.train import build_model
 
 from .conftest import metric_value
 from .test_server import policy_dir  # noqa: F401  (fixture: default.onnx + broken.onnx)
-from .test_server_uvicorn import running_server, start_server
+from .test_server_uvicorn import listening_workers, running_server, start_server, worker_pids
 
 GRASP = {"object": {"shape": "sphere", "scale": 0.7}}
 
@@ -144,27 +144,31 @@ def test_soak_5000_requests_memory_flat(policy_dir: Path) -> None:  # noqa: F811
     assert growth < 0.10, (before, after)
 
 
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True)
-    kids = [int(x) for x in out.stdout.split()]
-    # uvicorn also starts multiprocessing's resource tracker; workers are the spawn children.
-    return [k for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
 
 
 def test_a_dead_worker_is_replaced_and_the_others_keep_serving(policy_dir: Path) -> None:  # noqa: F811
     proc, base = start_server(policy_dir, "--workers", "2")
     try:
+        # Both serving first: the test is that the other one keeps serving.
+        workers = listening_workers(proc, int(base.rsplit(":", 1)[1]), 2)
         deadline = time.monotonic() + 30
-        while len(workers := _children(proc.pid)) < 2 and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert len(workers) == 2, workers
         os.kill(workers[0], signal.SIGKILL)
+        # Once it has exited, its listening socket is closed (a connection still waiting in
+        # a dying worker's accept queue is reset: docs/DEPLOY.md).
+        while _alive(workers[0]) and time.monotonic() < deadline:
+            time.sleep(0.01)
         # Right away, while the supervisor notices and restarts it: every request answered.
         reqs = [_post({**GRASP, "seed": 7}) for _ in range(40)] + [loadgen.Request("GET", "/healthz")] * 40
         res = asyncio.run(loadgen.run(base, reqs, 4, timeout=60, keep_alive=False))
         assert not res.errors and res.statuses() == {200: 80}, (res.statuses(), res.errors[:3])
         while time.monotonic() < deadline + 30:
-            now = _children(proc.pid)
+            now = worker_pids(proc.pid)
             if len(now) == 2 and workers[0] not in now:
                 break
             time.sleep(0.2)

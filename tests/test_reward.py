@@ -85,3 +85,13 @@ def test_eq5_ramp(phase: float, w_g: float) -> None:
     t = reward_terms(_inputs(phase=phase, centroid_distance=0.1), SETTINGS["ours"])
     assert t["w_adaptive"] == pytest.approx(w_g)
     assert t["total"] == pytest.approx(t["imitation"] + w_g * t["adaptive"])
+
+
+@pytest.mark.parametrize(("drift", "r_h"), [(0.0, 0.0), (0.01, -0.1), (0.05, -0.5), (0.3, -1.0)])
+def test_hold_term_scales_the_drift_by_the_lift_height_and_caps(drift: float, r_h: float) -> None:
+    held = reward_terms(_inputs(object_drift=drift), SETTINGS["ours-hold"])
+    assert held["r_h"] == pytest.approx(r_h)
+    assert held["total"] == pytest.approx(held["imitation"] + held["adaptive"] + 0.5 * r_h)
+    # The paper's settings weigh it 0: their total stays eq. 4.
+    paper = reward_terms(_inputs(object_drift=drift), SETTINGS["ours"])
+    assert paper["total"] == pytest.approx(paper["imitation"] + paper["adaptive"])

@@ -43,6 +43,7 @@ class EnvState:
     ref_tips: np.ndarray = field(default_factory=lambda: np.zeros((0, 5, 3)))
     prev_joint_pos: np.ndarray = field(default_factory=lambda: np.zeros((N_JOINTS, 3)))
     finger_length: np.ndarray = field(default_factory=lambda: np.zeros(len(FINGERS)))
+    lift_rel: np.ndarray | None = None  # object minus palm position at lift start (reward r_h)
 
     @property
     def phase(self) -> float:
@@ -220,6 +221,15 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     if not reward:
         return StepResult(obs, 0.0, {}, s, state.done)
     k = state.t
+    # r_h: the object's drift in the palm frame since lift start, read as metrics.py reads
+    # slip (the palm only translates, so world differences are palm-frame differences).
+    drift = 0.0
+    k_lift = _lift_step(ref.timeline.lift_start, ref.n_steps)
+    if k >= k_lift:
+        rel = d.xpos[sc.object_body] - d.xpos[sc.palm_body]
+        if k == k_lift or state.lift_rel is None:
+            state.lift_rel = rel
+        drift = float(np.linalg.norm(rel - state.lift_rel))
     terms = reward_terms(
         RewardInputs(
             phase=state.phase,
@@ -234,10 +244,17 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
             centroid_distance=s.centroid_distance,
             finger_length=state.finger_length,
             object_size=sc.obj.size,
+            object_drift=drift,
         ),
         state.setting,
     )
     return StepResult(obs, terms["total"], terms, s, state.done)
+
+
+@functools.lru_cache(maxsize=16)
+def _lift_step(lift_start: float, n_steps: int) -> int:
+    """The first control step at or past lift start, as metrics.grasp_metrics finds it."""
+    return int(np.searchsorted(np.arange(n_steps + 1) / n_steps, lift_start))
 
 
 _BAD_STATE = (

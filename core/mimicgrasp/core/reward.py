@@ -29,16 +29,21 @@ class RewardWeights:
     phi_trans: float = 0.4  # eq. 5, section 5
     hang_phase: float = 0.6  # eq. 12
     hang_penalty: float = 0.2  # eq. 12, per fingertip
+    hold_drift_cap: float = 0.10  # m, r_h normaliser: the wrist's lift height (wrist.py)
 
 
 @dataclass(frozen=True)
 class RewardSetting:
-    """How w^I and w^G of eq. 4 are set: constants, or w^G by the ramp of eq. 5."""
+    """How w^I and w^G of eq. 4 are set: constants, or w^G by the ramp of eq. 5.
+
+    ``w_hold`` weighs the hold term r_h (beyond the paper, docs/DESIGN.md "Reward"); the
+    paper's four settings leave it at 0, so their total is eq. 4 exactly."""
 
     name: str
     w_imitation: float
     w_adaptive: float
     adaptive_schedule: Literal["constant", "ramp"] = "constant"
+    w_hold: float = 0.0
 
     def weights(self, phase: float, w: RewardWeights) -> tuple[float, float]:
         if self.adaptive_schedule == "constant":
@@ -52,7 +57,11 @@ SETTINGS: dict[str, RewardSetting] = {
     "adaptation": RewardSetting("adaptation", 0.0, 1.0),
     "deepmimic": RewardSetting("deepmimic", 1.0, 1.0),
     "ours": RewardSetting("ours", 1.0, 1.0, "ramp"),
+    # The product's: ours plus the hold term, which rewards the physical check the paper
+    # does not make (the object must stay in the hand while the wrist lifts it).
+    "ours-hold": RewardSetting("ours-hold", 1.0, 1.0, "ramp", w_hold=0.5),
 }
+PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours")
 WEIGHTS = RewardWeights()
 
 # Start of each joint's DoFs in the 20-vector, for per-joint norms by np.add.reduceat.
@@ -96,10 +105,15 @@ class RewardInputs:
     centroid_distance: float
     finger_length: np.ndarray
     object_size: float
+    object_drift: float = 0.0
+    """m: the object's displacement in the palm frame since the lift began (0 before)."""
 
 
 def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEIGHTS) -> dict[str, float]:
-    """Named terms of eq. 4-13; ``total`` = w_I * R_I + w_G * R_G exactly."""
+    """Named terms of eq. 4-13; ``total`` = w_I * R_I + w_G * R_G (+ w_hold * r_h) exactly.
+
+    r_h (beyond the paper): -(object drift in the palm frame since lift start) / 10 cm,
+    capped at -1: the hold check of metrics.py as a dense reward."""
     r_p = max(0.0, 1.0 - _per_joint_norm(x.dof - x.ref_dof) / MAX_POSE_DEV)  # eq. 7
     r_v = max(0.0, 1.0 - _per_joint_norm(x.dof_vel - x.ref_dof_vel) / MAX_VEL_DEV)  # eq. 8
     tip_err = np.linalg.norm(x.tips - x.ref_tips, axis=1)
@@ -116,6 +130,7 @@ def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEI
     r_imitation = w.w_p * r_p + w.w_v * r_v + w.w_e * r_e  # eq. 6
     r_adaptive = w.w_rho * r_rho + w.w_c * r_c + w.w_a * r_a  # eq. 10
     w_i, w_g = setting.weights(x.phase, w)  # eq. 5
+    r_h = -min(x.object_drift, w.hold_drift_cap) / w.hold_drift_cap
     return {
         "r_p": r_p,
         "r_v": r_v,
@@ -127,7 +142,9 @@ def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEI
         "adaptive": r_adaptive,
         "w_imitation": w_i,
         "w_adaptive": w_g,
-        "total": w_i * r_imitation + w_g * r_adaptive,  # eq. 4
+        "r_h": r_h,
+        "w_hold": setting.w_hold,
+        "total": w_i * r_imitation + w_g * r_adaptive + setting.w_hold * r_h,  # eq. 4 (+ hold)
     }
 
 
@@ -142,5 +159,7 @@ TERM_RANGES: dict[str, tuple[float, float]] = {
     "adaptive": (-1.0, 0.0),
     "w_imitation": (0.0, 1.0),
     "w_adaptive": (0.0, 1.0),
-    "total": (-1.0, 1.0),
+    "r_h": (-1.0, 0.0),
+    "w_hold": (0.0, 1.0),
+    "total": (-2.0, 1.0),
 }

@@ -10,9 +10,17 @@ from pathlib import Path
 import uvicorn
 
 from .settings import Settings
+from .supervisor import Supervisor
 
 # In-flight grasps get this long to finish after SIGTERM; orchestrators must wait longer.
 GRACEFUL_SHUTDOWN_S = 20
+# The supervisor waits this long for its workers (drain, then the graceful shutdown).
+STOP_TIMEOUT_S = GRACEFUL_SHUTDOWN_S + 10
+
+
+def configure_logging() -> None:
+    """The service's own log lines (policies loaded, SIGTERM drain), in every process."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -32,17 +40,23 @@ def main(argv: list[str] | None = None) -> None:
     # Workers are separate processes that build their app from the environment.
     os.environ["MIMICGRASP_POLICIES"] = str(args.policies)
     os.environ["MIMICGRASP_WORKERS"] = str(args.workers)  # each worker's share of the cores
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    uvicorn.run(
-        "mimicgrasp.server.app:create_app",
-        factory=True,
-        host=args.host,
-        port=args.port,
-        workers=args.workers,
-        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
-        log_level="info",
-        access_log=args.access_log,
-    )
+    configure_logging()
+    options = {
+        "timeout_graceful_shutdown": GRACEFUL_SHUTDOWN_S,
+        "log_level": "info",
+        "access_log": args.access_log,
+    }
+    if args.workers == 1:
+        uvicorn.run(
+            "mimicgrasp.server.app:create_app", factory=True, host=args.host, port=args.port, **options
+        )
+        return
+    # Several workers: a socket each (SO_REUSEPORT), not uvicorn's one shared socket.
+    try:
+        sup = Supervisor(args.host, args.port, args.workers, STOP_TIMEOUT_S, options)
+    except OSError as exc:
+        raise SystemExit(f"mimicgrasp-server: cannot bind {args.host}:{args.port}: {exc}") from exc
+    raise SystemExit(sup.run())
 
 
 if __name__ == "__main__":

@@ -18,7 +18,12 @@ class Settings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
-    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
+    workers: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="worker processes (more than 1: one SO_REUSEPORT socket each, server/supervisor.py)",
+    )
     policies: Path = Field(REPO_POLICIES, description="folder of <name>.onnx policies (+ <name>.md cards)")
     max_concurrency: int = Field(
         default_factory=lambda data: max(1, available_cores() // data["workers"]),

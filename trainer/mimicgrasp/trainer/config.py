@@ -63,7 +63,8 @@ class TrainConfig:
     name: str = "ours"
     """Run name: the folder under ``out_dir`` and the exported policy's name."""
     setting: str = "ours"
-    """Reward setting: imitation, adaptation, deepmimic or ours (reward.SETTINGS)."""
+    """Reward setting: imitation, adaptation, deepmimic, ours (the paper's four) or ours-hold
+    (ours plus the hold term; reward.SETTINGS)."""
     task: TaskConfig = field(default_factory=TaskConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     num_envs: int = 32
