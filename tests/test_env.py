@@ -10,6 +10,7 @@ import pytest
 
 from mimicgrasp.core import env, observation
 from mimicgrasp.core.errors import InvalidInputError, SimulationDiverged
+from mimicgrasp.core.hand import MAX_DOF_SPEED
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.reward import SETTINGS, TERM_RANGES, WEIGHTS, RewardSetting
@@ -116,6 +117,13 @@ def test_bad_actions_are_refused() -> None:
         env.step(state, np.zeros(N_DOFS - 1))
     with pytest.raises(InvalidInputError, match="finite"):
         env.step(state, np.full(N_DOFS, math.nan))
+    one_inf = np.zeros(N_DOFS)
+    one_inf[7] = -math.inf
+    with pytest.raises(InvalidInputError, match="finite"):
+        env.step(state, one_inf)
+    # Finite but huge: accepted, and clipped to MAX_DOF_SPEED.
+    env.step(state, np.full(N_DOFS, 1e308))
+    assert np.all(state.data.ctrl[state.scene.finger_act] == MAX_DOF_SPEED)
     while not state.done:
         env.step(state, np.zeros(N_DOFS))
     with pytest.raises(InvalidInputError, match="episode ended"):
@@ -213,5 +221,6 @@ def test_hold_term_is_the_slip_metric_as_a_reward() -> None:
     assert np.any(terms["r_h"][k_lift:] < 0.0)
     drift_m = -terms["r_h"][-1] * WEIGHTS.hold_drift_cap
     assert drift_m == pytest.approx(res.metrics.slip_mm / 1000.0, abs=1e-9)
-    total = terms["imitation"] + terms["w_adaptive"] * terms["adaptive"] + 0.5 * terms["r_h"]
+    w_hold = SETTINGS["ours-hold"].w_hold
+    total = terms["imitation"] + terms["w_adaptive"] * terms["adaptive"] + w_hold * terms["r_h"]
     assert np.allclose(terms["total"], total)

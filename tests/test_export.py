@@ -48,6 +48,21 @@ def test_checker_passes_and_metadata_is_there(exported: tuple[ActorCritic, Path]
     assert json.loads(meta[PREFIX + "obs_layout"])["size"] == OBS_SIZE
 
 
+def test_act_from_many_threads_equals_the_batch(exported: tuple[ActorCritic, Path]) -> None:
+    """act() runs through per-thread bound buffers: concurrent callers never see each
+    other's observations, and each answer is act_batch's."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    policy = OnnxPolicy(exported[1])
+    obs = np.random.default_rng(3).normal(size=(64, OBS_SIZE))
+    expected = policy.act_batch(obs)
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda k: (k, [policy.act(obs[k]) for _ in range(20)]), range(64)))
+    for k, answers in got:
+        for a in answers:
+            assert a.dtype == np.float64 and np.array_equal(a, expected[k]), k
+
+
 def test_dynamic_batch_axis(exported: tuple[ActorCritic, Path]) -> None:
     _, path = exported
     pol = OnnxPolicy(path)

@@ -91,7 +91,8 @@ def test_eq5_ramp(phase: float, w_g: float) -> None:
 def test_hold_term_scales_the_drift_by_the_lift_height_and_caps(drift: float, r_h: float) -> None:
     held = reward_terms(_inputs(object_drift=drift), SETTINGS["ours-hold"])
     assert held["r_h"] == pytest.approx(r_h)
-    assert held["total"] == pytest.approx(held["imitation"] + held["adaptive"] + 0.5 * r_h)
+    w_hold = SETTINGS["ours-hold"].w_hold
+    assert held["total"] == pytest.approx(held["imitation"] + held["adaptive"] + w_hold * r_h)
     # The paper's settings weigh it 0: their total stays eq. 4.
     paper = reward_terms(_inputs(object_drift=drift), SETTINGS["ours"])
     assert paper["total"] == pytest.approx(paper["imitation"] + paper["adaptive"])

@@ -9,6 +9,7 @@ bit for bit. The only randomness is the initial finger pose noise drawn in ``res
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -44,6 +45,7 @@ class EnvState:
     prev_joint_pos: np.ndarray = field(default_factory=lambda: np.zeros((N_JOINTS, 3)))
     finger_length: np.ndarray = field(default_factory=lambda: np.zeros(len(FINGERS)))
     lift_rel: np.ndarray | None = None  # object minus palm position at lift start (reward r_h)
+    wrist: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # wrist_offsets, per step
 
     @property
     def phase(self) -> float:
@@ -54,13 +56,15 @@ class EnvState:
         return self.t >= self.reference.n_steps
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Sensed:
     """What one control step measures; the observation, reward and metrics read it.
 
     tips: float [5, 3] m hand frame. tip_vec: float [5, 3] m, fingertip surface to nearest
     object point, hand frame. tip_distance: float [5] m (negative when penetrating).
     touching: bool [5]. centroid_distance: m. penetration: m, deepest hand-object contact.
+    Read-only by convention (not frozen: a frozen dataclass costs microseconds to build,
+    and one is built every control step).
     """
 
     joint_pos: np.ndarray
@@ -72,8 +76,8 @@ class Sensed:
     penetration: float
 
 
-@dataclass(frozen=True)
-class StepResult:
+@dataclass(slots=True)
+class StepResult:  # read-only by convention, as Sensed
     obs: np.ndarray  # float64 [OBS_SIZE]
     reward: float
     terms: dict[str, float]
@@ -112,35 +116,36 @@ def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
     m, og = scene.model, scene.object_geom
     fromto = np.empty((len(FINGERS), 6))
     dist = np.empty(len(FINGERS))
-    for i, g in enumerate(scene.tip_geom.tolist()):
+    for i, g in enumerate(scene.tip_geom_ids):
         dist[i] = mujoco.mj_geomDistance(m, d, g, og, _DISTMAX, fromto[i])
     palm = scene.palm_body
+    xpos = d.xpos
     rot = d.xmat[palm].reshape(3, 3)
     tips_w = d.geom_xpos[scene.tip_geom]
     # Joint anchors and fingertips into the hand frame in one product.
-    local = (np.concatenate((d.xpos[scene.joint_body], tips_w)) - d.xpos[palm]) @ rot
+    local = (np.concatenate((xpos[scene.joint_body], tips_w)) - xpos[palm]) @ rot
     ncon = d.ncon
     touching = np.zeros(len(FINGERS), dtype=bool)
     pen = 0.0
     if ncon:
         con = d.contact
-        geom = con.geom[:ncon]
-        g0, g1 = geom[:, 0], geom[:, 1]
-        # The geom touching the object in each contact, -1 (the lookups' "none") otherwise.
-        other = np.where(g0 == og, g1, np.where(g1 == og, g0, -1))
-        tip = scene.geom_tip[other]
+        # One lookup per contact pair: which fingertip touches the object, and whether the
+        # pair is the hand on the object (scene.pair_tip, scene.pair_hand_object).
+        pair = con.geom[:ncon] @ scene.pair_stride
+        tip = scene.pair_tip[pair]
         touching[tip[tip >= 0]] = True
-        hand_obj = scene.geom_is_hand[other]
+        hand_obj = scene.pair_hand_object[pair]
         if hand_obj.any():
             pen = max(0.0, -float(con.dist[:ncon][hand_obj].min()))
-    centroid = (scene.tip_mass @ tips_w) / scene.tip_mass.sum()  # eq. 14
+    centroid = (scene.tip_mass @ tips_w) / scene.tip_mass_sum  # eq. 14
+    dc = centroid - xpos[scene.object_body]
     return Sensed(
         joint_pos=local[:N_JOINTS],
         tips=local[N_JOINTS:],
         tip_vec=(fromto[:, 3:] - fromto[:, :3]) @ rot,
         tip_distance=dist,
         touching=touching,
-        centroid_distance=float(np.linalg.norm(centroid - d.xpos[scene.object_body])),
+        centroid_distance=math.sqrt(dc.dot(dc)),  # = np.linalg.norm, bit for bit
         penetration=pen,
     )
 
@@ -190,6 +195,7 @@ def reset(
     mujoco.mj_forward(scene.model, d)
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
+    state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
     s = sense(scene, d)
     state.prev_joint_pos = s.joint_pos
     return state, observe(state, s, np.zeros((N_JOINTS, 3)))
@@ -208,8 +214,8 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     if a.shape != (N_DOFS,) or not np.isfinite(a).all():
         raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
     sc, d = state.scene, state.data
-    d.ctrl[sc.finger_act] = np.clip(a, -MAX_DOF_SPEED, MAX_DOF_SPEED)
-    d.ctrl[sc.wrist_act] = wrist_offsets(ref.timeline, ref.n_steps)[state.t + 1]
+    d.ctrl[sc.finger_act] = a.clip(-MAX_DOF_SPEED, MAX_DOF_SPEED)
+    d.ctrl[sc.wrist_act] = state.wrist[state.t + 1]
     resets = _bad_state_warnings(d)
     mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
     _check_divergence(d, state.t, resets)
@@ -264,11 +270,12 @@ _BAD_STATE = (
 )
 
 
-_BAD_STATE_IDX = np.array([int(w) for w in _BAD_STATE])
+_BAD_STATE_IDX = tuple(int(w) for w in _BAD_STATE)
 
 
 def _bad_state_warnings(d: mujoco.MjData) -> int:
-    return int(d.warning.number[_BAD_STATE_IDX].sum())
+    n = d.warning.number
+    return sum(int(n[i]) for i in _BAD_STATE_IDX)
 
 
 def _check_divergence(d: mujoco.MjData, t: int, resets_before: int) -> None:
@@ -277,7 +284,8 @@ def _check_divergence(d: mujoco.MjData, t: int, resets_before: int) -> None:
     # that reset is a divergence too, though the state it leaves is finite.
     reset = _bad_state_warnings(d) > resets_before
     # NaN fails every comparison, so one bound check also catches non-finite speeds.
-    fast = not float(np.abs(d.qvel).max()) <= MAX_QVEL
+    qvel = d.qvel
+    fast = not (float(qvel.max()) <= MAX_QVEL and float(qvel.min()) >= -MAX_QVEL)
     if reset or fast or not np.isfinite(d.qpos).all():
         raise SimulationDiverged(
             f"simulation diverged at control step {t + 1}: expected finite joint speeds below "

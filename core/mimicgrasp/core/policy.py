@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,6 +102,8 @@ class OnnxPolicy:
         self._check_io(p.name)
         # The file name is the policy's name (what requests use); the metadata keeps the run's.
         self.info = PolicyInfo(p.stem, str(p), file_sha256(p), found)
+        self._ort = ort
+        self._local = threading.local()  # each thread's bound buffers for act()
 
     def _check_io(self, name: str) -> None:
         ins, outs = self._session.get_inputs(), self._session.get_outputs()
@@ -125,7 +128,27 @@ class OnnxPolicy:
         return np.asarray(out, dtype=np.float64)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.act_batch(obs)[0]
+        """float [199] -> float64 [20] rad/s; the same numbers as ``act_batch``.
+
+        One observation per control step is the closed loop's hot path, so it runs through
+        an I/O binding onto preallocated buffers (9 us of the 25 a step in session.run's
+        argument handling). The buffers belong to the calling thread: the server runs
+        rollouts of one policy in several threads."""
+        bound = getattr(self._local, "bound", None)
+        if bound is None:
+            bound = self._local.bound = self._bind()
+        x, out, binding = bound
+        x[0] = obs
+        self._session.run_with_iobinding(binding)
+        return out[0].astype(np.float64)
+
+    def _bind(self) -> tuple[np.ndarray, np.ndarray, Any]:
+        x = np.zeros((1, OBS_SIZE), dtype=np.float32)
+        out = np.zeros((1, N_DOFS), dtype=np.float32)
+        binding = self._session.io_binding()
+        binding.bind_ortvalue_input(INPUT_NAME, self._ort.OrtValue.ortvalue_from_numpy(x))
+        binding.bind_ortvalue_output(OUTPUT_NAME, self._ort.OrtValue.ortvalue_from_numpy(out))
+        return x, out, binding
 
 
 def _check_contract(name: str, found: dict[str, str], expected: dict[str, str]) -> None:

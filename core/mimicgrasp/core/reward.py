@@ -59,7 +59,7 @@ SETTINGS: dict[str, RewardSetting] = {
     "ours": RewardSetting("ours", 1.0, 1.0, "ramp"),
     # The product's: ours plus the hold term, which rewards the physical check the paper
     # does not make (the object must stay in the hand while the wrist lifts it).
-    "ours-hold": RewardSetting("ours-hold", 1.0, 1.0, "ramp", w_hold=0.5),
+    "ours-hold": RewardSetting("ours-hold", 1.0, 1.0, "ramp", w_hold=0.1),
 }
 PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours")
 WEIGHTS = RewardWeights()

@@ -44,6 +44,14 @@ class Scene:
     # Lookups by geom id, one extra last entry for "no geom" (index -1):
     geom_tip: np.ndarray  # int [ngeom + 1]: finger index (0..4) of a fingertip geom, else -1
     geom_is_hand: np.ndarray  # bool [ngeom + 1]: the geom is a collider of the hand
+    # The same by contact pair, index geom1 * (ngeom + 1) + geom2 (env.sense reads a contact
+    # list with one lookup): the finger whose tip touches the object, else -1; whether the
+    # pair is the object and a collider of the hand.
+    pair_tip: np.ndarray  # int [(ngeom + 1) ** 2]
+    pair_hand_object: np.ndarray  # bool [(ngeom + 1) ** 2]
+    tip_mass_sum: float
+    pair_stride: np.ndarray  # int [2]: (ngeom + 1, 1), contact geom pair -> pair index
+    tip_geom_ids: tuple[int, ...]  # tip_geom as Python ints (mj_geomDistance's arguments)
 
 
 def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
@@ -97,6 +105,12 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
     geom_tip[tip_geom] = np.arange(len(tip_geom))
     geom_is_hand = np.zeros(m.ngeom + 1, dtype=bool)
     geom_is_hand[hand_geoms] = True
+    og, g1 = oid(mujoco.mjtObj.mjOBJ_GEOM, "object"), m.ngeom + 1
+    pair_tip = np.full((g1, g1), -1)
+    pair_tip[og, :], pair_tip[:, og] = geom_tip, geom_tip
+    pair_hand_object = np.zeros((g1, g1), dtype=bool)
+    pair_hand_object[og, :], pair_hand_object[:, og] = geom_is_hand, geom_is_hand
+    tip_mass = np.array([m.body_mass[m.geom_bodyid[g]] for g in tip_geom])
     return Scene(
         hand=hand,
         obj=obj,
@@ -109,13 +123,18 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
         joint_body=np.array([oid(mujoco.mjtObj.mjOBJ_BODY, n) for n in JOINT_NAMES]),
         tip_geom=tip_geom,
         tip_site=np.array([oid(mujoco.mjtObj.mjOBJ_SITE, f"{f}_tip") for f in FINGERS]),
-        tip_mass=np.array([m.body_mass[m.geom_bodyid[g]] for g in tip_geom]),
+        tip_mass=tip_mass,
         palm_body=palm,
         object_body=obj_body,
-        object_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "object"),
+        object_geom=og,
         object_qpos=int(m.jnt_qposadr[jid("object")]),
         table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table"),
         hand_geoms=hand_geoms,
         geom_tip=geom_tip,
         geom_is_hand=geom_is_hand,
+        pair_tip=pair_tip.ravel(),
+        pair_hand_object=pair_hand_object.ravel(),
+        tip_mass_sum=float(tip_mass.sum()),
+        pair_stride=np.array([g1, 1], dtype=np.int32),
+        tip_geom_ids=tuple(int(g) for g in tip_geom),
     )
