@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from dataclasses import dataclass, field
+from types import ModuleType
+from typing import cast
 
 import mujoco
 import numpy as np
@@ -46,6 +49,8 @@ class EnvState:
     finger_length: np.ndarray = field(default_factory=lambda: np.zeros(len(FINGERS)))
     lift_rel: np.ndarray | None = None  # object minus palm position at lift start (reward r_h)
     wrist: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # wrist_offsets, per step
+    sensed: Sensed | None = None  # what the last reset or step measured
+    kernel: Kernel | None = None  # the compiled sense + observe, where it is built
 
     @property
     def phase(self) -> float:
@@ -150,6 +155,123 @@ def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
     )
 
 
+# -- the compiled sense + observe (_step.c) -------------------------------------------------
+
+_KERNEL_ENV = "MIMICGRASP_PURE_PYTHON"  # set to 1: sense and observe in numpy only
+
+
+def _load_kernel() -> ModuleType | None:
+    """The C extension, where it was built against this MuJoCo; else None (numpy path)."""
+    try:
+        from . import _step  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    lay = _step.layout()
+    expected = {"n_tips": len(FINGERS), "n_joints": N_JOINTS, "n_dofs": N_DOFS, "mj_version": mujoco.mj_version()}
+    if any(lay[k] != v for k, v in expected.items()):
+        return None
+    return cast(ModuleType, _step)
+
+
+def _use_kernel() -> bool:
+    return os.environ.get(_KERNEL_ENV, "") not in ("1", "true", "yes")
+
+
+class Kernel:
+    """One episode's plan for ``_step.sense``: the addresses of its MjModel, MjData and
+    buffers, and the scene's indices, in the layout _step.c defines. It keeps every array
+    it points at alive for as long as the episode's state holds it."""
+
+    __slots__ = ("_addr", "_keep", "_obs", "_out", "_sense")
+
+    def __init__(self, state: EnvState) -> None:
+        assert _KERNEL is not None  # noqa: S101  # nosec B101  (callers check first)
+        lay = _KERNEL.layout()
+        sc, d = state.scene, state.data
+        self._out = np.zeros(lay["out_size"])
+        self._obs = np.zeros(obs_mod.OBS_SIZE)
+        prev = np.zeros(N_JOINTS * 3)
+        pair_tip = np.ascontiguousarray(sc.pair_tip, dtype=np.int64)
+        pair_hand = np.ascontiguousarray(sc.pair_hand_object, dtype=np.uint8)
+        tip_mass = np.ascontiguousarray(sc.tip_mass, dtype=np.float64)
+        reals = np.array([sc.tip_mass_sum, sc.obj.scale, SUBSTEPS * sc.model.opt.timestep])
+        plan = np.zeros(lay["plan_size"], dtype=np.int64)
+        head = [
+            sc.model._address,
+            d._address,
+            self._out.ctypes.data,
+            self._obs.ctypes.data,
+            prev.ctypes.data,
+            pair_tip.ctypes.data,
+            pair_hand.ctypes.data,
+            tip_mass.ctypes.data,
+            reals.ctypes.data,
+            state.reference.n_steps,
+            sc.palm_body,
+            sc.object_body,
+            sc.object_geom,
+            sc.model.ngeom + 1,
+            *(_S[f].start for f in _KERNEL_OFFSETS),
+            obs_mod.OBS_SIZE,
+        ]
+        plan[: len(head)] = head
+        for key, values in (
+            ("tip_geom", sc.tip_geom),
+            ("joint_body", sc.joint_body),
+            ("dof_qpos", sc.dof_qpos),
+            ("dof_qvel", sc.dof_qvel),
+            ("angle_idx", _ANGLE_IDX),
+            ("rate_idx", _RATE_IDX),
+        ):
+            plan[lay[key] : lay[key] + len(values)] = values
+        self._keep = (plan, prev, pair_tip, pair_hand, tip_mass, reals, sc.model, d)
+        self._addr = plan.ctypes.data
+        self._sense = _KERNEL.sense
+
+    def run(self, t: int, first: bool = False) -> tuple[Sensed, np.ndarray]:
+        """Sense and observe control step ``t`` (``first``: joint velocities 0, as reset)."""
+        self._sense(self._addr, t, first)
+        o = self._out.copy()  # the Sensed outlives this step; the buffer does not
+        return (
+            Sensed(
+                joint_pos=o[_O_JOINT_POS].reshape(N_JOINTS, 3),
+                tips=o[_O_TIPS].reshape(len(FINGERS), 3),
+                tip_vec=o[_O_TIP_VEC].reshape(len(FINGERS), 3),
+                tip_distance=o[_O_TIP_DIST],
+                touching=o[_O_TOUCHING] > 0.5,
+                centroid_distance=float(o[_O_CENTROID]),
+                penetration=float(o[_O_PEN]),
+            ),
+            self._obs.copy(),
+        )
+
+
+# The observation fields whose offsets the plan carries, in _step.c's order (P_OFF_*).
+_KERNEL_OFFSETS = (
+    "phase",
+    "scale",
+    "tip_distance_sum",
+    "centroid_distance",
+    "joint_pos",
+    "joint_vel",
+    "tip_to_surface",
+)
+_KERNEL = _load_kernel()
+if _KERNEL is not None:
+    _L = _KERNEL.layout()
+    _O_JOINT_POS = slice(_L["out_joint_pos"], _L["out_joint_pos"] + 3 * N_JOINTS)
+    _O_TIPS = slice(_L["out_tips"], _L["out_tips"] + 3 * len(FINGERS))
+    _O_TIP_VEC = slice(_L["out_tip_vec"], _L["out_tip_vec"] + 3 * len(FINGERS))
+    _O_TIP_DIST = slice(_L["out_tip_distance"], _L["out_tip_distance"] + len(FINGERS))
+    _O_TOUCHING = slice(_L["out_touching"], _L["out_touching"] + len(FINGERS))
+    _O_CENTROID, _O_PEN = _L["out_centroid"], _L["out_penetration"]
+
+
+def kernel_available() -> bool:
+    """Whether sense and observe run compiled (the C extension was built and matches)."""
+    return _KERNEL is not None and _use_kernel()
+
+
 _S = obs_mod.SLICES
 # Flat observation indices of the DoFs' Euler slots (locked axes stay 0).
 _ANGLE_IDX = _S["joint_angle"].start + _SLOT_ROWS * 3 + _SLOT_COLS
@@ -196,9 +318,15 @@ def reset(
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
     state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
-    s = sense(scene, d)
+    if _KERNEL is not None and _use_kernel():
+        state.kernel = Kernel(state)
+        s, obs = state.kernel.run(0, first=True)
+    else:
+        s = sense(scene, d)
+        obs = observe(state, s, np.zeros((N_JOINTS, 3)))
     state.prev_joint_pos = s.joint_pos
-    return state, observe(state, s, np.zeros((N_JOINTS, 3)))
+    state.sensed = s
+    return state, obs
 
 
 def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepResult:
@@ -220,10 +348,14 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
     _check_divergence(d, state.t, resets)
     state.t += 1
-    s = sense(sc, d)
-    joint_vel = (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * sc.model.opt.timestep)
+    if state.kernel is not None:
+        s, obs = state.kernel.run(state.t)
+    else:
+        s = sense(sc, d)
+        joint_vel = (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * sc.model.opt.timestep)
+        obs = observe(state, s, joint_vel)
     state.prev_joint_pos = s.joint_pos
-    obs = observe(state, s, joint_vel)
+    state.sensed = s
     if not reward:
         return StepResult(obs, 0.0, {}, s, state.done)
     k = state.t

@@ -146,7 +146,7 @@ def rollout(
     ref = reference or load_default_reference()
     state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise)
     rec = EpisodeRecorder(ref.n_steps, record_obs)
-    rec.add(state, env.sense(state.scene, state.data), obs)
+    rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
     policy.reset()
     while not state.done:
         if deadline is not None and state.t % 10 == 0 and time.monotonic() > deadline:

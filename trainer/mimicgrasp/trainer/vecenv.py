@@ -69,7 +69,7 @@ class _Shard:
         obj, hand = sample_task(self.rngs[i], self.task)
         state, obs = env.reset(self.rngs[i], obj, hand, self.ref, self.setting)
         rec = EpisodeRecorder(state.reference.n_steps)
-        rec.add(state, env.sense(state.scene, state.data), obs)
+        rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
         if i < len(self.states):
             self.states[i], self.recorders[i], self.specs[i] = state, rec, (obj, hand)
         else:

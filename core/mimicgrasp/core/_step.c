@@ -1,0 +1,178 @@
+/* The per-control-step sensing and observation of env.py (env.sense + env.observe), in C.
+ *
+ * env.py keeps the definition in numpy and is the reference: tests/test_kernel.py checks
+ * that both give the same numbers (to 1e-12; the order of floating-point sums may differ).
+ * This exists for speed only: a control step calls numpy some 40 times, and each call costs
+ * microseconds with the caches cold after 10 physics steps, which made a served grasp 1.4x
+ * its bare physics (docs/RELIABILITY.md "Performance").
+ *
+ * One function, sense(plan_address, t, first). `plan` is an int64 array that env.Kernel
+ * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
+ * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
+ * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+#define N_TIPS 5
+#define N_JOINTS 15
+#define N_DOFS 20
+#define DISTMAX 0.5 /* m: env._DISTMAX */
+
+/* plan layout (int64 entries) */
+enum {
+  P_MODEL = 0, P_DATA, P_OUT, P_OBS, P_PREV, P_PAIR_TIP, P_PAIR_HAND, P_TIP_MASS, P_REALS,
+  P_N_STEPS, P_PALM, P_OBJECT_BODY, P_OBJECT_GEOM, P_STRIDE,
+  P_OFF_PHASE, P_OFF_SCALE, P_OFF_TIPSUM, P_OFF_CENTROID, P_OFF_JOINT_POS, P_OFF_JOINT_VEL,
+  P_OFF_TIP_TO_SURFACE, P_OBS_SIZE,
+  P_TIP_GEOM,                              /* 5 */
+  P_JOINT_BODY = P_TIP_GEOM + N_TIPS,      /* 15 */
+  P_DOF_QPOS = P_JOINT_BODY + N_JOINTS,    /* 20 */
+  P_DOF_QVEL = P_DOF_QPOS + N_DOFS,        /* 20 */
+  P_ANGLE_IDX = P_DOF_QVEL + N_DOFS,       /* 20 */
+  P_RATE_IDX = P_ANGLE_IDX + N_DOFS,       /* 20 */
+  P_SIZE = P_RATE_IDX + N_DOFS
+};
+
+/* out layout (doubles): what env.Sensed holds */
+enum {
+  O_JOINT_POS = 0,                     /* 15 x 3 */
+  O_TIPS = O_JOINT_POS + 3 * N_JOINTS, /* 5 x 3 */
+  O_TIP_VEC = O_TIPS + 3 * N_TIPS,     /* 5 x 3 */
+  O_TIP_DIST = O_TIP_VEC + 3 * N_TIPS, /* 5 */
+  O_TOUCHING = O_TIP_DIST + N_TIPS,    /* 5, 0 or 1 */
+  O_CENTROID = O_TOUCHING + N_TIPS,    /* 1 */
+  O_PENETRATION,                       /* 1 */
+  O_SIZE
+};
+
+/* reals layout (doubles): tip_mass_sum, scale, joint-velocity interval (s) */
+enum { R_TIP_MASS_SUM = 0, R_SCALE, R_DT };
+
+/* out = (x - origin) expressed in the frame whose rotation (row-major, world from frame) is
+ * rot: out_j = sum_i (x_i - origin_i) rot[3 i + j], as numpy's (x - origin) @ rot. */
+static inline void to_frame(const mjtNum* x, const mjtNum* origin, const mjtNum* rot, double* out) {
+  double v0 = x[0] - origin[0], v1 = x[1] - origin[1], v2 = x[2] - origin[2];
+  for (int j = 0; j < 3; j++) out[j] = v0 * rot[j] + v1 * rot[3 + j] + v2 * rot[6 + j];
+}
+
+static PyObject* sense(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 3) {
+    PyErr_SetString(PyExc_TypeError, "sense(plan_address, t, first) takes 3 arguments");
+    return NULL;
+  }
+  const int64_t* p = (const int64_t*)PyLong_AsVoidPtr(args[0]);
+  long t = PyLong_AsLong(args[1]);
+  int first = PyObject_IsTrue(args[2]);
+  if (PyErr_Occurred()) return NULL;
+  if (p == NULL) {
+    PyErr_SetString(PyExc_ValueError, "sense: null plan");
+    return NULL;
+  }
+
+  const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
+  mjData* d = (mjData*)(intptr_t)p[P_DATA];
+  double* out = (double*)(intptr_t)p[P_OUT];
+  double* obs = (double*)(intptr_t)p[P_OBS];
+  double* prev = (double*)(intptr_t)p[P_PREV];
+  const int64_t* pair_tip = (const int64_t*)(intptr_t)p[P_PAIR_TIP];
+  const uint8_t* pair_hand = (const uint8_t*)(intptr_t)p[P_PAIR_HAND];
+  const double* tip_mass = (const double*)(intptr_t)p[P_TIP_MASS];
+  const double* reals = (const double*)(intptr_t)p[P_REALS];
+  const int palm = (int)p[P_PALM], obj_body = (int)p[P_OBJECT_BODY], og = (int)p[P_OBJECT_GEOM];
+  const int64_t stride = p[P_STRIDE];
+
+  /* fingertip-to-object distances and the nearest points, as env.sense */
+  mjtNum fromto[6 * N_TIPS];
+  double* dist = out + O_TIP_DIST;
+  for (int i = 0; i < N_TIPS; i++) {
+    dist[i] = mj_geomDistance(m, d, (int)p[P_TIP_GEOM + i], og, DISTMAX, fromto + 6 * i);
+  }
+  const mjtNum* rot = d->xmat + 9 * palm;
+  const mjtNum* origin = d->xpos + 3 * palm;
+  for (int k = 0; k < N_JOINTS; k++) {
+    to_frame(d->xpos + 3 * p[P_JOINT_BODY + k], origin, rot, out + O_JOINT_POS + 3 * k);
+  }
+  double centroid[3] = {0.0, 0.0, 0.0};
+  for (int i = 0; i < N_TIPS; i++) {
+    const mjtNum* tw = d->geom_xpos + 3 * p[P_TIP_GEOM + i];
+    to_frame(tw, origin, rot, out + O_TIPS + 3 * i);
+    for (int j = 0; j < 3; j++) centroid[j] += tip_mass[i] * tw[j];
+    mjtNum vec[3] = {fromto[6 * i + 3] - fromto[6 * i], fromto[6 * i + 4] - fromto[6 * i + 1],
+                     fromto[6 * i + 5] - fromto[6 * i + 2]};
+    const mjtNum zero[3] = {0.0, 0.0, 0.0};
+    to_frame(vec, zero, rot, out + O_TIP_VEC + 3 * i);
+  }
+
+  /* contacts: which fingertips touch the object, the deepest hand-object contact */
+  double* touching = out + O_TOUCHING;
+  for (int i = 0; i < N_TIPS; i++) touching[i] = 0.0;
+  double deepest = 0.0;
+  for (int c = 0; c < d->ncon; c++) {
+    const mjContact* con = d->contact + c;
+    int64_t idx = (int64_t)con->geom[0] * stride + con->geom[1];
+    int64_t tip = pair_tip[idx];
+    if (tip >= 0) touching[tip] = 1.0;
+    if (pair_hand[idx] && -con->dist > deepest) deepest = -con->dist;
+  }
+  out[O_PENETRATION] = deepest;
+
+  /* eq. 14 centroid to the object's centre */
+  const mjtNum* oc = d->xpos + 3 * obj_body;
+  double dc0 = centroid[0] / reals[R_TIP_MASS_SUM] - oc[0];
+  double dc1 = centroid[1] / reals[R_TIP_MASS_SUM] - oc[1];
+  double dc2 = centroid[2] / reals[R_TIP_MASS_SUM] - oc[2];
+  out[O_CENTROID] = sqrt(dc0 * dc0 + dc1 * dc1 + dc2 * dc2);
+
+  /* the observation, laid out as observation.FIELDS (env.observe) */
+  memset(obs, 0, sizeof(double) * (size_t)p[P_OBS_SIZE]);
+  obs[p[P_OFF_PHASE]] = (double)t / (double)p[P_N_STEPS];
+  obs[p[P_OFF_SCALE]] = reals[R_SCALE];
+  double tipsum = 0.0;
+  for (int i = 0; i < N_TIPS; i++) tipsum += dist[i] > 0.0 ? dist[i] : 0.0;
+  obs[p[P_OFF_TIPSUM]] = tipsum;
+  obs[p[P_OFF_CENTROID]] = out[O_CENTROID];
+  const double* local = out + O_JOINT_POS;
+  double* jp = obs + p[P_OFF_JOINT_POS];
+  double* jv = obs + p[P_OFF_JOINT_VEL];
+  for (int k = 0; k < 3 * N_JOINTS; k++) {
+    jp[k] = local[k];
+    jv[k] = first ? 0.0 : (local[k] - prev[k]) / reals[R_DT];
+    prev[k] = local[k];
+  }
+  for (int i = 0; i < N_DOFS; i++) {
+    obs[p[P_ANGLE_IDX + i]] = d->qpos[p[P_DOF_QPOS + i]];
+    obs[p[P_RATE_IDX + i]] = d->qvel[p[P_DOF_QVEL + i]];
+  }
+  memcpy(obs + p[P_OFF_TIP_TO_SURFACE], out + O_TIP_VEC, sizeof(double) * 3 * N_TIPS);
+  Py_RETURN_NONE;
+}
+
+static PyObject* layout(PyObject* self, PyObject* unused) {
+  (void)self;
+  (void)unused;
+  return Py_BuildValue("{s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i}",
+                       "plan_size", P_SIZE, "out_size", O_SIZE, "tip_geom", P_TIP_GEOM, "joint_body",
+                       P_JOINT_BODY, "dof_qpos", P_DOF_QPOS, "dof_qvel", P_DOF_QVEL, "angle_idx",
+                       P_ANGLE_IDX, "rate_idx", P_RATE_IDX, "out_joint_pos", O_JOINT_POS, "out_tips",
+                       O_TIPS, "out_tip_vec", O_TIP_VEC, "out_tip_distance", O_TIP_DIST,
+                       "out_touching", O_TOUCHING, "out_centroid", O_CENTROID, "out_penetration",
+                       O_PENETRATION, "mj_version", mjVERSION_HEADER, "n_tips", N_TIPS, "n_joints",
+                       N_JOINTS, "n_dofs", N_DOFS);
+}
+
+static PyMethodDef methods[] = {
+    {"sense", (PyCFunction)(void (*)(void))sense, METH_FASTCALL,
+     "sense(plan_address, t, first): env.sense and env.observe of control step t into the plan's buffers."},
+    {"layout", layout, METH_NOARGS, "The plan and output layouts this module was built with."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_step", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__step(void) { return PyModule_Create(&module); }

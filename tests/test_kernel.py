@@ -1,0 +1,72 @@
+"""The compiled sense + observe (core/_step.c) against env.py's numpy definition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mimicgrasp.core import env
+from mimicgrasp.core.baselines import CurlUntilContactPolicy
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.joints import N_DOFS
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.rollout import rollout
+
+CELLS = [("sphere", 0.75, 1.0), ("cube", 0.5, 0.8), ("cylinder", 1.2, (0.7, 1.0, 1.3, 1.0, 0.9))]
+
+
+def test_the_extension_is_built_and_used() -> None:
+    # The build makes it optional (no compiler: numpy); this project's install must build it.
+    assert env.kernel_available()
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    assert state.kernel is not None
+
+
+@pytest.mark.parametrize(("shape", "scale", "fingers"), CELLS)
+def test_compiled_step_equals_the_numpy_definition(shape: str, scale: float, fingers: object) -> None:
+    """Every value of every step, closing on the object and opening again: the same to
+    1e-12 (the order of a few sums differs), contacts exactly."""
+    state, obs = env.reset(np.random.default_rng(2), ObjectSpec(shape, scale), HandSpec.from_scale(fingers))
+    s0 = env.sense(state.scene, state.data)
+    assert np.allclose(obs, env.observe(state, s0, np.zeros((15, 3))), rtol=0, atol=1e-12)
+    actions = np.random.default_rng(3).uniform(-1.0, 2.5, size=(state.reference.n_steps, N_DOFS))
+    actions[120:] *= -1.0
+    prev = s0.joint_pos
+    touched = 0
+    for a in actions:
+        res = env.step(state, a, reward=False)
+        s = env.sense(state.scene, state.data)
+        joint_vel = (s.joint_pos - prev) / (env.SUBSTEPS * state.scene.model.opt.timestep)
+        prev = res.sensed.joint_pos
+        k = res.sensed
+        for name in ("joint_pos", "tips", "tip_vec", "tip_distance"):
+            assert np.allclose(getattr(k, name), getattr(s, name), rtol=0, atol=1e-12), name
+        assert np.array_equal(k.touching, s.touching)
+        assert k.centroid_distance == pytest.approx(s.centroid_distance, abs=1e-12)
+        assert k.penetration == pytest.approx(s.penetration, abs=1e-12)
+        assert np.allclose(res.obs, env.observe(state, s, joint_vel), rtol=0, atol=1e-12)
+        touched += int(k.touching.any())
+    assert touched > 20, "the test needs steps with fingertips on the object"
+
+
+def test_a_step_result_is_not_overwritten_by_the_next_step() -> None:
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    first = env.step(state, np.full(N_DOFS, 2.0), reward=False)
+    kept = (first.obs.copy(), first.sensed.joint_pos.copy(), first.sensed.tip_distance.copy())
+    env.step(state, np.full(N_DOFS, -2.0), reward=False)
+    assert np.array_equal(first.obs, kept[0])
+    assert np.array_equal(first.sensed.joint_pos, kept[1])
+    assert np.array_equal(first.sensed.tip_distance, kept[2])
+
+
+def test_pure_python_switch_gives_the_same_episode(monkeypatch: pytest.MonkeyPatch) -> None:
+    obj = ObjectSpec("cube", 0.75)
+    compiled = rollout(CurlUntilContactPolicy(), obj, seed=4)
+    monkeypatch.setenv("MIMICGRASP_PURE_PYTHON", "1")
+    state, _ = env.reset(np.random.default_rng(0), obj)
+    assert state.kernel is None and not env.kernel_available()
+    numpy_only = rollout(CurlUntilContactPolicy(), obj, seed=4)
+    assert np.allclose(compiled.trajectory.dof, numpy_only.trajectory.dof, rtol=0, atol=1e-9)
+    assert compiled.metrics.hold_success == numpy_only.metrics.hold_success
+    assert compiled.metrics.sim == pytest.approx(numpy_only.metrics.sim, abs=1e-9)
+    assert np.allclose(compiled.trajectory.terms["total"], numpy_only.trajectory.terms["total"], atol=1e-9)
