@@ -1,12 +1,19 @@
 # syntax=docker/dockerfile:1
 # The grasp service for production: only the server's dependencies (no torch, no build
-# tools in the final stage), the shipped policies baked in, a non-root numeric user.
+# tools in the final stage), the shipped policies baked in, a non-root numeric user. The
+# apt packages are left unpinned (DL3008) on purpose: the compiler only builds, and the
+# slim image's own Debian release decides which gcc that is.
 # The install commands below are the ones tests/test_deploy.py runs in a fresh venv.
 
 FROM python:3.11-slim AS build
 WORKDIR /src
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY pyproject.toml README.md ./
+# A C compiler for the core's one extension (mimicgrasp.core._step); the final stage has none.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
+COPY pyproject.toml setup.py README.md ./
 COPY client ./client
 COPY core ./core
 COPY server ./server

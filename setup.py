@@ -24,7 +24,11 @@ setup(
             extra_compile_args=["-O2", "-ffp-contract=off", "-std=c11"],
             # libmujoco is the one `import mujoco` loads (env.py imports it first); the rpath
             # also finds it from an installed (non-editable) package.
-            extra_link_args=[f"-L{_MUJOCO}", f"-l:{os.path.basename(_LIBS[0])}", "-Wl,-rpath,$ORIGIN/../../mujoco"]
+            extra_link_args=[
+                f"-L{_MUJOCO}",
+                f"-l:{os.path.basename(_LIBS[0])}",
+                "-Wl,-rpath,$ORIGIN/../../mujoco",
+            ]
             if _LIBS
             else [],
             optional=True,

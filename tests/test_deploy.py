@@ -170,3 +170,12 @@ def test_image_install_steps_in_a_fresh_venv(tmp_path: Path) -> None:
     out = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"  # the server's image has no torch
     assert (tmp_path / "venv" / "bin" / "mimicgrasp-server").exists()
+    # The compiled step is built and used there (from site-packages, not this tree).
+    probe = "from mimicgrasp.core import env, _step; print(env.kernel_available(), _step.__file__)"
+    out = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, check=True, cwd=tmp_path)
+    available, where = out.stdout.split()
+    assert available == "True" and where.startswith(str(tmp_path / "venv")), out.stdout
+    # Every file that install reads is copied into the build stage.
+    copied = " ".join(re.findall(r"^COPY (?!--from)(.*)$", text, re.M))
+    for needed in ("pyproject.toml", "setup.py", "README.md", "client", "core", "server", "trainer"):
+        assert needed in copied.split(), needed

@@ -167,7 +167,12 @@ def _load_kernel() -> ModuleType | None:
     except ImportError:
         return None
     lay = _step.layout()
-    expected = {"n_tips": len(FINGERS), "n_joints": N_JOINTS, "n_dofs": N_DOFS, "mj_version": mujoco.mj_version()}
+    expected = {
+        "n_tips": len(FINGERS),
+        "n_joints": N_JOINTS,
+        "n_dofs": N_DOFS,
+        "mj_version": mujoco.mj_version(),
+    }
     if any(lay[k] != v for k, v in expected.items()):
         return None
     return cast(ModuleType, _step)
@@ -185,7 +190,7 @@ class Kernel:
     __slots__ = ("_addr", "_keep", "_obs", "_out", "_sense")
 
     def __init__(self, state: EnvState) -> None:
-        assert _KERNEL is not None  # noqa: S101  # nosec B101  (callers check first)
+        assert _KERNEL is not None  # nosec B101  (callers check first)
         lay = _KERNEL.layout()
         sc, d = state.scene, state.data
         self._out = np.zeros(lay["out_size"])
