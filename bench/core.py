@@ -65,6 +65,10 @@ def physics_steps_per_second(episodes: int = 20) -> float:
     for k in range(episodes):
         state, _ = env.reset(np.random.default_rng(k), obj)
         m, d, ref = state.scene.model, state.data, state.reference
+        if state.kernel is not None:  # stepped as env.step steps it (in C)
+            state.kernel.replay(np.full((ref.n_steps, N_DOFS), 0.5))
+            steps += ref.n_steps
+            continue
         wrist = wrist_offsets(ref.timeline, ref.n_steps)  # the same scripted wrist as env.step
         d.ctrl[state.scene.finger_act] = 0.5
         for t in range(ref.n_steps):

@@ -79,6 +79,14 @@ class PhysicsFloor:
 
     def once(self) -> float:
         state, _ = env.reset(np.random.default_rng(self.seed), self.obj)
+        if state.kernel is not None:
+            # Stepped in C, exactly as the served rollout steps it (env.Kernel.advance):
+            # mujoco.mj_step through the Python binding costs some 10% more for the same
+            # physics, which would flatter the ratio.
+            actions = np.asarray(self.rec.actions)
+            t0 = time.perf_counter()
+            state.kernel.replay(actions)
+            return time.perf_counter() - t0
         m, d = state.scene.model, state.data
         wrist = wrist_offsets(self.ref.timeline, self.ref.n_steps)
         t0 = time.perf_counter()
@@ -97,14 +105,21 @@ def _port() -> int:
 
 @contextlib.contextmanager
 def server(
-    policies: Path, workers: int, concurrency: int | None = None, cache_entries: int = 4096
+    policies: Path,
+    workers: int,
+    concurrency: int | None = None,
+    cache_entries: int = 4096,
+    core: int | None = None,
 ) -> Iterator[str]:
+    """A server process until the block ends; ``core``: pinned to that CPU."""
     port = _port()
     env_vars = {**os.environ, "MIMICGRASP_MAX_QUEUE": "64", "MIMICGRASP_CACHE_ENTRIES": str(cache_entries)}
     if concurrency is not None:
         env_vars["MIMICGRASP_MAX_CONCURRENCY"] = str(concurrency)
     cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port), "--workers", str(workers)]
-    proc = subprocess.Popen(  # sys.executable and our own module, no shell  # nosec B603
+    if core is not None:
+        cmd = ["taskset", "--cpu-list", str(core), *cmd]
+    proc = subprocess.Popen(  # sys.executable and our own module, no shell  # nosec B603 B607
         [*cmd, "--policies", str(policies)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -124,11 +139,22 @@ def server(
         proc.wait(timeout=30)
 
 
-def latency(base: str, floor: PhysicsFloor, n: int) -> tuple[float, float]:
+def latency(base: str, floor: PhysicsFloor, n: int, core: int) -> tuple[float, float]:
     """p50 of a JSON /grasp (seed ``floor.seed``, against a server without a cache, so every
     one is a rollout) and p50 of the physics floor, sampled alternately so that both see
-    the same machine: these 2 shared cores drift by tens of percent over a minute."""
+    the same machine (these 2 shared cores drift by tens of percent over a minute), on the
+    same core: the server is pinned to ``core`` and so is this process while it measures
+    (the client waits while the server computes, so the two never run at once)."""
     body = {**BODY, "seed": floor.seed}
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {core})
+    try:
+        return _alternate(base, body, floor, n)
+    finally:
+        os.sched_setaffinity(0, allowed)
+
+
+def _alternate(base: str, body: dict[str, object], floor: PhysicsFloor, n: int) -> tuple[float, float]:
     with httpx.Client(base_url=base, timeout=60) as c:
         c.post("/grasp", json=body).raise_for_status()  # warm-up
         served, physics = [], []
@@ -169,12 +195,14 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
         out["hits"] = throughput(base, [BODY] * hits, 16)
         bodies = [{**BODY, "seed": 1000 + k} for k in range(requests)]
         out["one_default"] = throughput(base, bodies, CONNECTIONS, False)
+    core = min(os.sched_getaffinity(0))
+    with server(policies, 1, concurrency=1, cache_entries=0, core=core) as pinned:
+        out["p50"], out["floor"] = latency(pinned, floor, requests, core)
     with (
         server(policies, 1, concurrency=1, cache_entries=0) as one,
         server(policies, 2, concurrency=1, cache_entries=0) as two,
         server(policies, 1, concurrency=1, cache_entries=0) as one_b,
     ):
-        out["p50"], out["floor"] = latency(one, floor, requests)
         throughput(two, [{**BODY, "seed": 9000 + k} for k in range(4)], 4, False)  # warm both workers
         throughput(one_b, [{**BODY, "seed": 9000 + k} for k in range(2)], 2, False)
         rates: dict[str, list[float]] = {"one": [], "two": [], "pair": []}
@@ -192,8 +220,10 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
 
 def report(f: dict[str, float]) -> list[str]:
     return [
-        f"physics floor (one episode, no policy/observation/HTTP), p50: {f['floor'] * 1e3:.1f} ms",
-        f"p50 latency of JSON /grasp, 1 worker: {f['p50'] * 1e3:.1f} ms"
+        f"physics floor (one episode, no policy/observation/HTTP, stepped "
+        f"{'in C as the served rollout' if env.kernel_available() else 'by mujoco.mj_step'}),"
+        f" p50: {f['floor'] * 1e3:.1f} ms",
+        f"p50 latency of JSON /grasp, 1 worker (server and floor on one core): {f['p50'] * 1e3:.1f} ms"
         f" = {f['p50'] / f['floor']:.2f}x the physics floor",
         f"cache hits, 1 worker, 16 connections: {f['hits']:.0f} req/s",
         f"distinct requests, one rollout at a time per worker: 1 worker {f['one']:.2f} req/s, "

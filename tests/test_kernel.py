@@ -70,3 +70,40 @@ def test_pure_python_switch_gives_the_same_episode(monkeypatch: pytest.MonkeyPat
     assert compiled.metrics.hold_success == numpy_only.metrics.hold_success
     assert compiled.metrics.sim == pytest.approx(numpy_only.metrics.sim, abs=1e-9)
     assert np.allclose(compiled.trajectory.terms["total"], numpy_only.trajectory.terms["total"], atol=1e-9)
+
+
+def test_a_bad_action_changes_nothing_in_the_compiled_step() -> None:
+    from mimicgrasp.core.errors import InvalidInputError
+
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    env.step(state, np.full(N_DOFS, 1.0))
+    ctrl, qpos, t = state.data.ctrl.copy(), state.data.qpos.copy(), state.t
+    bad = np.full(N_DOFS, 0.5)
+    bad[19] = np.nan
+    with pytest.raises(InvalidInputError, match="finite"):
+        env.step(state, bad)
+    assert state.t == t
+    assert np.array_equal(state.data.ctrl, ctrl) and np.array_equal(state.data.qpos, qpos)
+
+
+def test_replay_steps_the_physics_as_mujoco_mj_step_does() -> None:
+    """The benchmark's physics floor in C: the same end state, bit for bit, as the same
+    actions through mujoco.mj_step."""
+    import mujoco
+
+    obj = ObjectSpec("sphere", 0.75)
+    actions = np.random.default_rng(5).uniform(-2.0, 3.0, size=(120, N_DOFS))
+    compiled, _ = env.reset(np.random.default_rng(1), obj)
+    assert compiled.kernel is not None
+    compiled.kernel.replay(actions)
+    ref, _ = env.reset(np.random.default_rng(1), obj)
+    for t, a in enumerate(actions):
+        ref.data.ctrl[ref.scene.finger_act] = a
+        ref.data.ctrl[ref.scene.wrist_act] = ref.wrist[t + 1]
+        mujoco.mj_step(ref.scene.model, ref.data, nstep=env.SUBSTEPS)
+    assert np.array_equal(compiled.data.qpos, ref.data.qpos)
+    assert np.array_equal(compiled.data.qvel, ref.data.qvel)
+    from mimicgrasp.core.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="one episode"):
+        compiled.kernel.replay(np.zeros((500, N_DOFS)))

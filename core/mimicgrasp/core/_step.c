@@ -6,7 +6,8 @@
  * microseconds with the caches cold after 10 physics steps, which made a served grasp 1.4x
  * its bare physics (docs/RELIABILITY.md "Performance").
  *
- * One function, sense(plan_address, t, first). `plan` is an int64 array that env.Kernel
+ * Two functions: sense(plan_address, t, first), and advance(plan_address, t, 0), which is
+ * env.step's physics and checks followed by sense. `plan` is an int64 array that env.Kernel
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
  * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
  * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.
@@ -30,6 +31,7 @@ enum {
   P_N_STEPS, P_PALM, P_OBJECT_BODY, P_OBJECT_GEOM, P_STRIDE,
   P_OFF_PHASE, P_OFF_SCALE, P_OFF_TIPSUM, P_OFF_CENTROID, P_OFF_JOINT_POS, P_OFF_JOINT_VEL,
   P_OFF_TIP_TO_SURFACE, P_OBS_SIZE,
+  P_ACTION, P_WRIST, P_FINGER_ACT_START, P_WRIST_ACT_START, P_SUBSTEPS,
   P_TIP_GEOM,                              /* 5 */
   P_JOINT_BODY = P_TIP_GEOM + N_TIPS,      /* 15 */
   P_DOF_QPOS = P_JOINT_BODY + N_JOINTS,    /* 20 */
@@ -51,8 +53,9 @@ enum {
   O_SIZE
 };
 
-/* reals layout (doubles): tip_mass_sum, scale, joint-velocity interval (s) */
-enum { R_TIP_MASS_SUM = 0, R_SCALE, R_DT };
+/* reals layout (doubles): tip_mass_sum, scale, joint-velocity interval (s), the action
+ * bound (rad/s), the joint-speed bound of the divergence check (rad/s) */
+enum { R_TIP_MASS_SUM = 0, R_SCALE, R_DT, R_MAX_DOF_SPEED, R_MAX_QVEL };
 
 /* out = (x - origin) expressed in the frame whose rotation (row-major, world from frame) is
  * rot: out_j = sum_i (x_i - origin_i) rot[3 i + j], as numpy's (x - origin) @ rot. */
@@ -61,21 +64,7 @@ static inline void to_frame(const mjtNum* x, const mjtNum* origin, const mjtNum*
   for (int j = 0; j < 3; j++) out[j] = v0 * rot[j] + v1 * rot[3 + j] + v2 * rot[6 + j];
 }
 
-static PyObject* sense(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
-  (void)self;
-  if (nargs != 3) {
-    PyErr_SetString(PyExc_TypeError, "sense(plan_address, t, first) takes 3 arguments");
-    return NULL;
-  }
-  const int64_t* p = (const int64_t*)PyLong_AsVoidPtr(args[0]);
-  long t = PyLong_AsLong(args[1]);
-  int first = PyObject_IsTrue(args[2]);
-  if (PyErr_Occurred()) return NULL;
-  if (p == NULL) {
-    PyErr_SetString(PyExc_ValueError, "sense: null plan");
-    return NULL;
-  }
-
+static void sense_observe(const int64_t* p, long t, int first) {
   const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
   mjData* d = (mjData*)(intptr_t)p[P_DATA];
   double* out = (double*)(intptr_t)p[P_OUT];
@@ -151,25 +140,162 @@ static PyObject* sense(PyObject* self, PyObject* const* args, Py_ssize_t nargs) 
     obs[p[P_RATE_IDX + i]] = d->qvel[p[P_DOF_QVEL + i]];
   }
   memcpy(obs + p[P_OFF_TIP_TO_SURFACE], out + O_TIP_VEC, sizeof(double) * 3 * N_TIPS);
+}
+
+static const int64_t* plan_arg(PyObject* const* args, Py_ssize_t nargs, long* t, int* flag, const char* name) {
+  if (nargs != 3) {
+    PyErr_Format(PyExc_TypeError, "%s(plan_address, t, flag) takes 3 arguments", name);
+    return NULL;
+  }
+  const int64_t* p = (const int64_t*)PyLong_AsVoidPtr(args[0]);
+  *t = PyLong_AsLong(args[1]);
+  *flag = PyObject_IsTrue(args[2]);
+  if (PyErr_Occurred()) return NULL;
+  if (p == NULL) {
+    PyErr_Format(PyExc_ValueError, "%s: null plan", name);
+    return NULL;
+  }
+  return p;
+}
+
+static PyObject* sense(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  long t;
+  int first;
+  const int64_t* p = plan_arg(args, nargs, &t, &first, "sense");
+  if (p == NULL) return NULL;
+  sense_observe(p, t, first);
   Py_RETURN_NONE;
 }
 
+static int bad_state_warnings(const mjData* d) {
+  return d->warning[mjWARN_BADQPOS].number + d->warning[mjWARN_BADQVEL].number +
+         d->warning[mjWARN_BADQACC].number;
+}
+
+/* env.step's physics for control step t -> t + 1: the plan's action buffer (20 DoF
+ * velocities, rad/s) clipped into the finger servos, the wrist's targets for step t + 1,
+ * SUBSTEPS physics steps (the GIL released, as mujoco.mj_step does), the divergence check of
+ * env._check_divergence, then sense_observe. Returns 0; 1 if the action is not finite
+ * (nothing was changed); 2 if the simulation diverged. */
+static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  long t;
+  int unused;
+  const int64_t* p = plan_arg(args, nargs, &t, &unused, "advance");
+  if (p == NULL) return NULL;
+  const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
+  mjData* d = (mjData*)(intptr_t)p[P_DATA];
+  const double* action = (const double*)(intptr_t)p[P_ACTION];
+  const double* wrist = (const double*)(intptr_t)p[P_WRIST];
+  const double* reals = (const double*)(intptr_t)p[P_REALS];
+  for (int i = 0; i < N_DOFS; i++) {
+    if (!isfinite(action[i])) return PyLong_FromLong(1);
+  }
+  const double bound = reals[R_MAX_DOF_SPEED];
+  mjtNum* ctrl = d->ctrl + p[P_FINGER_ACT_START];
+  for (int i = 0; i < N_DOFS; i++) {
+    double a = action[i];
+    ctrl[i] = a < -bound ? -bound : (a > bound ? bound : a);
+  }
+  for (int j = 0; j < 3; j++) d->ctrl[p[P_WRIST_ACT_START] + j] = wrist[3 * (t + 1) + j];
+  int before = bad_state_warnings(d);
+  const int64_t substeps = p[P_SUBSTEPS];
+  Py_BEGIN_ALLOW_THREADS
+  for (int64_t k = 0; k < substeps; k++) mj_step(m, d);
+  Py_END_ALLOW_THREADS
+  int diverged = bad_state_warnings(d) > before;
+  const double max_qvel = reals[R_MAX_QVEL];
+  for (int i = 0; i < m->nv && !diverged; i++) {
+    if (!(d->qvel[i] <= max_qvel && d->qvel[i] >= -max_qvel)) diverged = 1; /* NaN too */
+  }
+  for (int i = 0; i < m->nq && !diverged; i++) {
+    if (!isfinite(d->qpos[i])) diverged = 1;
+  }
+  if (diverged) return PyLong_FromLong(2);
+  sense_observe(p, t + 1, 0);
+  return PyLong_FromLong(0);
+}
+
+/* The physics floor of the benchmark (bench/server.py): env.step's servo targets and
+ * SUBSTEPS physics steps for control steps t = 0 .. n - 1, with the actions given (float64
+ * [n, 20], rad/s, already within bounds), and nothing else: no checks, no sensing. It steps
+ * the physics exactly as advance() does, so the two time the same mj_step calls. */
+static PyObject* replay(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 3) {
+    PyErr_SetString(PyExc_TypeError, "replay(plan_address, actions_address, n) takes 3 arguments");
+    return NULL;
+  }
+  const int64_t* p = (const int64_t*)PyLong_AsVoidPtr(args[0]);
+  const double* actions = (const double*)PyLong_AsVoidPtr(args[1]);
+  long n = PyLong_AsLong(args[2]);
+  if (PyErr_Occurred()) return NULL;
+  if (p == NULL || actions == NULL) {
+    PyErr_SetString(PyExc_ValueError, "replay: null address");
+    return NULL;
+  }
+  const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
+  mjData* d = (mjData*)(intptr_t)p[P_DATA];
+  const double* wrist = (const double*)(intptr_t)p[P_WRIST];
+  const int64_t substeps = p[P_SUBSTEPS];
+  Py_BEGIN_ALLOW_THREADS
+  for (long t = 0; t < n; t++) {
+    memcpy(d->ctrl + p[P_FINGER_ACT_START], actions + N_DOFS * t, sizeof(double) * N_DOFS);
+    for (int j = 0; j < 3; j++) d->ctrl[p[P_WRIST_ACT_START] + j] = wrist[3 * (t + 1) + j];
+    for (int64_t k = 0; k < substeps; k++) mj_step(m, d);
+  }
+  Py_END_ALLOW_THREADS
+  Py_RETURN_NONE;
+}
+
+/* The layouts, by name, for env.Kernel: plan entries, output offsets, sizes. */
 static PyObject* layout(PyObject* self, PyObject* unused) {
   (void)self;
   (void)unused;
-  return Py_BuildValue("{s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i,s:i}",
-                       "plan_size", P_SIZE, "out_size", O_SIZE, "tip_geom", P_TIP_GEOM, "joint_body",
-                       P_JOINT_BODY, "dof_qpos", P_DOF_QPOS, "dof_qvel", P_DOF_QVEL, "angle_idx",
-                       P_ANGLE_IDX, "rate_idx", P_RATE_IDX, "out_joint_pos", O_JOINT_POS, "out_tips",
-                       O_TIPS, "out_tip_vec", O_TIP_VEC, "out_tip_distance", O_TIP_DIST,
-                       "out_touching", O_TOUCHING, "out_centroid", O_CENTROID, "out_penetration",
-                       O_PENETRATION, "mj_version", mjVERSION_HEADER, "n_tips", N_TIPS, "n_joints",
-                       N_JOINTS, "n_dofs", N_DOFS);
+  static const struct {
+    const char* name;
+    int value;
+  } entries[] = {
+      {"model", P_MODEL}, {"data", P_DATA}, {"out", P_OUT}, {"obs", P_OBS}, {"prev", P_PREV},
+      {"pair_tip", P_PAIR_TIP}, {"pair_hand", P_PAIR_HAND}, {"tip_mass", P_TIP_MASS},
+      {"reals", P_REALS}, {"n_steps", P_N_STEPS}, {"palm", P_PALM}, {"object_body", P_OBJECT_BODY},
+      {"object_geom", P_OBJECT_GEOM}, {"stride", P_STRIDE}, {"off_phase", P_OFF_PHASE},
+      {"off_scale", P_OFF_SCALE}, {"off_tip_distance_sum", P_OFF_TIPSUM},
+      {"off_centroid_distance", P_OFF_CENTROID}, {"off_joint_pos", P_OFF_JOINT_POS},
+      {"off_joint_vel", P_OFF_JOINT_VEL}, {"off_tip_to_surface", P_OFF_TIP_TO_SURFACE},
+      {"obs_size", P_OBS_SIZE}, {"action", P_ACTION}, {"wrist", P_WRIST},
+      {"finger_act_start", P_FINGER_ACT_START}, {"wrist_act_start", P_WRIST_ACT_START},
+      {"substeps", P_SUBSTEPS}, {"tip_geom", P_TIP_GEOM}, {"joint_body", P_JOINT_BODY},
+      {"dof_qpos", P_DOF_QPOS}, {"dof_qvel", P_DOF_QVEL}, {"angle_idx", P_ANGLE_IDX},
+      {"rate_idx", P_RATE_IDX}, {"plan_size", P_SIZE}, {"out_joint_pos", O_JOINT_POS},
+      {"out_tips", O_TIPS}, {"out_tip_vec", O_TIP_VEC}, {"out_tip_distance", O_TIP_DIST},
+      {"out_touching", O_TOUCHING}, {"out_centroid", O_CENTROID},
+      {"out_penetration", O_PENETRATION}, {"out_size", O_SIZE}, {"reals_size", R_MAX_QVEL + 1},
+      {"mj_version", mjVERSION_HEADER}, {"n_tips", N_TIPS}, {"n_joints", N_JOINTS},
+      {"n_dofs", N_DOFS},
+  };
+  PyObject* out = PyDict_New();
+  if (out == NULL) return NULL;
+  for (size_t i = 0; i < sizeof(entries) / sizeof(entries[0]); i++) {
+    PyObject* v = PyLong_FromLong(entries[i].value);
+    if (v == NULL || PyDict_SetItemString(out, entries[i].name, v) < 0) {
+      Py_XDECREF(v);
+      Py_DECREF(out);
+      return NULL;
+    }
+    Py_DECREF(v);
+  }
+  return out;
 }
 
 static PyMethodDef methods[] = {
     {"sense", (PyCFunction)(void (*)(void))sense, METH_FASTCALL,
      "sense(plan_address, t, first): env.sense and env.observe of control step t into the plan's buffers."},
+    {"advance", (PyCFunction)(void (*)(void))advance, METH_FASTCALL,
+     "advance(plan_address, t, unused): env.step's physics and checks, then sense; 0, 1 (bad action) or 2 (diverged)."},
+    {"replay", (PyCFunction)(void (*)(void))replay, METH_FASTCALL,
+     "replay(plan_address, actions_address, n): the physics of n control steps alone (the benchmark's floor)."},
     {"layout", layout, METH_NOARGS, "The plan and output layouts this module was built with."},
     {NULL, NULL, 0, NULL}};
 

@@ -183,43 +183,58 @@ def _use_kernel() -> bool:
 
 
 class Kernel:
-    """One episode's plan for ``_step.sense``: the addresses of its MjModel, MjData and
-    buffers, and the scene's indices, in the layout _step.c defines. It keeps every array
-    it points at alive for as long as the episode's state holds it."""
+    """One episode's plan for the compiled step (_step.c): the addresses of its MjModel,
+    MjData and buffers, and the scene's indices, in the layout the extension reports. It
+    keeps every array it points at alive for as long as the episode's state holds it."""
 
-    __slots__ = ("_addr", "_keep", "_obs", "_out", "_sense")
+    __slots__ = ("_action", "_addr", "_advance", "_keep", "_obs", "_out", "_sense")
 
     def __init__(self, state: EnvState) -> None:
-        assert _KERNEL is not None  # nosec B101  (callers check first)
+        if _KERNEL is None:
+            raise RuntimeError("the compiled step (mimicgrasp.core._step) is not available")
         lay = _KERNEL.layout()
         sc, d = state.scene, state.data
         self._out = np.zeros(lay["out_size"])
         self._obs = np.zeros(obs_mod.OBS_SIZE)
+        self._action = np.zeros(N_DOFS)
         prev = np.zeros(N_JOINTS * 3)
         pair_tip = np.ascontiguousarray(sc.pair_tip, dtype=np.int64)
         pair_hand = np.ascontiguousarray(sc.pair_hand_object, dtype=np.uint8)
         tip_mass = np.ascontiguousarray(sc.tip_mass, dtype=np.float64)
-        reals = np.array([sc.tip_mass_sum, sc.obj.scale, SUBSTEPS * sc.model.opt.timestep])
+        wrist = np.ascontiguousarray(state.wrist, dtype=np.float64)
+        reals = np.array(
+            [sc.tip_mass_sum, sc.obj.scale, SUBSTEPS * sc.model.opt.timestep, MAX_DOF_SPEED, MAX_QVEL]
+        )
+        if reals.size != lay["reals_size"]:
+            raise RuntimeError(
+                f"the compiled step expects {lay['reals_size']} reals, env.py has {reals.size}"
+            )
         plan = np.zeros(lay["plan_size"], dtype=np.int64)
-        head = [
-            sc.model._address,
-            d._address,
-            self._out.ctypes.data,
-            self._obs.ctypes.data,
-            prev.ctypes.data,
-            pair_tip.ctypes.data,
-            pair_hand.ctypes.data,
-            tip_mass.ctypes.data,
-            reals.ctypes.data,
-            state.reference.n_steps,
-            sc.palm_body,
-            sc.object_body,
-            sc.object_geom,
-            sc.model.ngeom + 1,
-            *(_S[f].start for f in _KERNEL_OFFSETS),
-            obs_mod.OBS_SIZE,
-        ]
-        plan[: len(head)] = head
+        scalars = {
+            "model": sc.model._address,
+            "data": d._address,
+            "out": self._out.ctypes.data,
+            "obs": self._obs.ctypes.data,
+            "prev": prev.ctypes.data,
+            "pair_tip": pair_tip.ctypes.data,
+            "pair_hand": pair_hand.ctypes.data,
+            "tip_mass": tip_mass.ctypes.data,
+            "reals": reals.ctypes.data,
+            "action": self._action.ctypes.data,
+            "wrist": wrist.ctypes.data,
+            "n_steps": state.reference.n_steps,
+            "palm": sc.palm_body,
+            "object_body": sc.object_body,
+            "object_geom": sc.object_geom,
+            "stride": sc.model.ngeom + 1,
+            "finger_act_start": int(sc.finger_act[0]),
+            "wrist_act_start": int(sc.wrist_act[0]),
+            "substeps": SUBSTEPS,
+            "obs_size": obs_mod.OBS_SIZE,
+            **{f"off_{f}": _S[f].start for f in _KERNEL_OFFSETS},
+        }
+        for key, value in scalars.items():
+            plan[lay[key]] = value
         for key, values in (
             ("tip_geom", sc.tip_geom),
             ("joint_body", sc.joint_body),
@@ -229,13 +244,43 @@ class Kernel:
             ("rate_idx", _RATE_IDX),
         ):
             plan[lay[key] : lay[key] + len(values)] = values
-        self._keep = (plan, prev, pair_tip, pair_hand, tip_mass, reals, sc.model, d)
+        self._keep = (plan, prev, pair_tip, pair_hand, tip_mass, wrist, reals, sc.model, d)
         self._addr = plan.ctypes.data
-        self._sense = _KERNEL.sense
+        self._sense, self._advance = _KERNEL.sense, _KERNEL.advance
 
-    def run(self, t: int, first: bool = False) -> tuple[Sensed, np.ndarray]:
+    @staticmethod
+    def fits(scene: Scene) -> bool:
+        """The compiled step writes the servos as two runs of actuators: fingers, wrist."""
+        fingers, wrist = scene.finger_act, scene.wrist_act
+        return bool(
+            np.array_equal(fingers, np.arange(fingers[0], fingers[0] + N_DOFS))
+            and np.array_equal(wrist, np.arange(wrist[0], wrist[0] + 3))
+        )
+
+    def sense(self, t: int, first: bool = False) -> tuple[Sensed, np.ndarray]:
         """Sense and observe control step ``t`` (``first``: joint velocities 0, as reset)."""
         self._sense(self._addr, t, first)
+        return self.result()
+
+    def advance(self, action: np.ndarray, t: int) -> int:
+        """env.step's servo targets, physics and divergence check from step ``t``, then
+        sense and observe: 0, or 1 (a non-finite action; nothing changed) or 2 (diverged)."""
+        self._action[:] = action
+        code: int = self._advance(self._addr, t, False)
+        return code
+
+    def replay(self, actions: np.ndarray) -> None:
+        """The physics alone of ``len(actions)`` control steps from step 0, stepped exactly as
+        ``advance`` steps it (float [n, 20] rad/s, within bounds): the benchmark's floor."""
+        a = np.ascontiguousarray(actions, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != N_DOFS or a.shape[0] > len(self._keep[5]) - 1:
+            raise InvalidInputError(
+                f"replay takes at most one episode of [n, {N_DOFS}] actions, got {a.shape}"
+            )
+        _KERNEL.replay(self._addr, a.ctypes.data, a.shape[0])  # type: ignore[union-attr]
+
+    def result(self) -> tuple[Sensed, np.ndarray]:
+        """What the last sense or advance measured, and the observation."""
         o = self._out.copy()  # the Sensed outlives this step; the buffer does not
         return (
             Sensed(
@@ -251,7 +296,7 @@ class Kernel:
         )
 
 
-# The observation fields whose offsets the plan carries, in _step.c's order (P_OFF_*).
+# The observation fields whose offsets the plan carries (as off_<field>).
 _KERNEL_OFFSETS = (
     "phase",
     "scale",
@@ -270,6 +315,7 @@ if _KERNEL is not None:
     _O_TIP_DIST = slice(_L["out_tip_distance"], _L["out_tip_distance"] + len(FINGERS))
     _O_TOUCHING = slice(_L["out_touching"], _L["out_touching"] + len(FINGERS))
     _O_CENTROID, _O_PEN = _L["out_centroid"], _L["out_penetration"]
+    del _L
 
 
 def kernel_available() -> bool:
@@ -323,9 +369,9 @@ def reset(
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
     state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
-    if _KERNEL is not None and _use_kernel():
+    if _KERNEL is not None and _use_kernel() and Kernel.fits(scene):
         state.kernel = Kernel(state)
-        s, obs = state.kernel.run(0, first=True)
+        s, obs = state.kernel.sense(0, first=True)
     else:
         s = sense(scene, d)
         obs = observe(state, s, np.zeros((N_JOINTS, 3)))
@@ -344,18 +390,24 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     if state.t >= ref.n_steps:
         raise InvalidInputError(f"the episode ended at step {ref.n_steps}; call reset")
     a = np.asarray(action, dtype=np.float64)
-    if a.shape != (N_DOFS,) or not np.isfinite(a).all():
-        raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
     sc, d = state.scene, state.data
-    d.ctrl[sc.finger_act] = a.clip(-MAX_DOF_SPEED, MAX_DOF_SPEED)
-    d.ctrl[sc.wrist_act] = state.wrist[state.t + 1]
-    resets = _bad_state_warnings(d)
-    mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
-    _check_divergence(d, state.t, resets)
-    state.t += 1
-    if state.kernel is not None:
-        s, obs = state.kernel.run(state.t)
+    if state.kernel is not None and a.shape == (N_DOFS,):
+        code = state.kernel.advance(a, state.t)
+        if code == 1:
+            raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
+        if code == 2:
+            _check_divergence(d, state.t, -1)  # raises, with the message of the numpy path
+        state.t += 1
+        s, obs = state.kernel.result()
     else:
+        if a.shape != (N_DOFS,) or not np.isfinite(a).all():
+            raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
+        d.ctrl[sc.finger_act] = a.clip(-MAX_DOF_SPEED, MAX_DOF_SPEED)
+        d.ctrl[sc.wrist_act] = state.wrist[state.t + 1]
+        resets = _bad_state_warnings(d)
+        mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
+        _check_divergence(d, state.t, resets)
+        state.t += 1
         s = sense(sc, d)
         joint_vel = (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * sc.model.opt.timestep)
         obs = observe(state, s, joint_vel)
