@@ -1,13 +1,16 @@
 """Grasp-service figures, measured side by side in one run on loopback:
 
 - the physics floor: the same grasp's physics alone (the policy's recorded actions replayed
-  open loop: same scene, same physics steps), no policy, no observation, no HTTP;
-- p50 latency of a default JSON /grasp on one worker (distinct seeds: no cache);
+  open loop: same scene, same physics steps, stepped in C as the served rollout is), no
+  policy, no observation, no HTTP;
+- p50 latency of a default JSON /grasp on one worker (no cache), alternating with the floor,
+  the server and this process on one core;
 - cache hits: repeated identical requests per second on one worker (bench/loadgen.py: httpx
   alone would spend more CPU than the server);
 - distinct requests: throughput of 2 workers over 1, each worker running one rollout at a time
   (one worker with several rollout threads already uses more than one core, since mj_step
-  releases the GIL; that figure is printed too).
+  releases the GIL; that figure is printed too), and what 2 processes of bare physics give
+  over 1 on this machine, the ceiling of those ratios.
 
 Run: .venv/bin/python bench/server.py [--policies policies]
 """
@@ -95,6 +98,29 @@ class PhysicsFloor:
             d.ctrl[state.scene.wrist_act] = wrist[t + 1]
             mujoco.mj_step(m, d, nstep=SUBSTEPS)
         return time.perf_counter() - t0
+
+
+def _floor_rate(args: tuple[Path, int]) -> float:
+    """Bare-physics episodes per second in this process (a pool worker)."""
+    policies, episodes = args
+    floor = PhysicsFloor(policies)
+    t0 = time.perf_counter()
+    for _ in range(episodes):
+        floor.once()
+    return episodes / (time.perf_counter() - t0)
+
+
+def physics_scaling(policies: Path, episodes: int = 30) -> float:
+    """What 2 processes of bare physics give over 1 on this machine: the ceiling of any
+    2-worker figure here (shared caches, memory and the hypervisor's cores)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        one = pool.map(_floor_rate, [(policies, episodes)])[0]
+    with ctx.Pool(2) as pool:
+        two = sum(pool.map(_floor_rate, [(policies, episodes)] * 2))
+    return two / one
 
 
 def _port() -> int:
@@ -215,6 +241,7 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
                 rates[name].append(throughput(target, bodies, CONNECTIONS, False))
         for name, values in rates.items():
             out[name] = statistics.mean(values)
+    out["physics_scaling"] = physics_scaling(policies)
     return out
 
 
@@ -227,9 +254,11 @@ def report(f: dict[str, float]) -> list[str]:
         f" = {f['p50'] / f['floor']:.2f}x the physics floor",
         f"cache hits, 1 worker, 16 connections: {f['hits']:.0f} req/s",
         f"distinct requests, one rollout at a time per worker: 1 worker {f['one']:.2f} req/s, "
-        f"2 workers {f['two']:.2f} req/s = {f['two'] / f['one']:.2f}x",
+        f"2 workers (a SO_REUSEPORT socket each) {f['two']:.2f} req/s = {f['two'] / f['one']:.2f}x",
         f"distinct requests, 2 single-worker processes behind a least-connections balancer: "
         f"{f['pair']:.2f} req/s = {f['pair'] / f['one']:.2f}x of 1 worker",
+        f"bare physics, 2 processes over 1 (this machine's ceiling for the two above): "
+        f"{f['physics_scaling']:.2f}x",
         f"distinct requests, 1 worker with the default {os.cpu_count()} rollout threads:"
         f" {f['one_default']:.2f} req/s",
     ]
