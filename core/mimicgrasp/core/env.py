@@ -9,6 +9,7 @@ bit for bit. The only randomness is the initial finger pose noise drawn in ``res
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import os
 from dataclasses import dataclass, field
@@ -162,18 +163,22 @@ _KERNEL_ENV = "MIMICGRASP_PURE_PYTHON"  # set to 1: sense and observe in numpy o
 
 def _load_kernel() -> ModuleType | None:
     """The C extension, where it was built against this MuJoCo; else None (numpy path)."""
+    log = logging.getLogger(__name__)
     try:
         from . import _step  # type: ignore[attr-defined]
-    except ImportError:
+    except ImportError as exc:
+        log.warning("the compiled step is not built (%s): sense and observe run in numpy", exc)
         return None
     lay = _step.layout()
     expected = {
         "n_tips": len(FINGERS),
         "n_joints": N_JOINTS,
         "n_dofs": N_DOFS,
-        "mj_version": mujoco.mj_version(),
+        "mj_version": mujoco.mj_version(),  # built against this MuJoCo's headers
     }
-    if any(lay[k] != v for k, v in expected.items()):
+    wrong = {k: (lay[k], v) for k, v in expected.items() if lay[k] != v}
+    if wrong:
+        log.warning("the compiled step does not match (built, running: %s): numpy instead", wrong)
         return None
     return cast(ModuleType, _step)
 
