@@ -53,3 +53,23 @@ def test_same_seed_same_training(tmp_path: Path) -> None:
         logs.append(next(csv.DictReader((run / "log.csv").open())))
     for key in ("episode/return", "loss/policy", "loss/value", "reward/total"):
         assert logs[0][key] == logs[1][key], key
+
+
+def test_against_compares_candidates_on_the_target_cells(capsys: object) -> None:
+    """mimicgrasp-eval POLICY --against OTHER: one row a policy, one column a target group,
+    the numbers those cells give (here the two baselines, one episode a cell)."""
+    import pytest
+
+    from mimicgrasp.trainer.evaluate import TARGET_GROUPS, main
+
+    main(["replay", "--against", "curl", "--episodes", "1", "--workers", "2"])
+    out = capsys.readouterr().out.strip().splitlines()  # type: ignore[attr-defined]
+    assert len(out) == 4 and out[0].count("Sim / hold") == len(TARGET_GROUPS)
+    rows = {line.split("|")[1].strip(): line for line in out[2:]}
+    assert set(rows) == {"`replay`", "`curl`"}
+    # Replay ignores the object: Sim 100% on every cell's reference, holds little.
+    replay = rows["`replay`"].split("|")[2].strip()
+    sim, hold = (float(v.strip().rstrip("%")) for v in replay.split("/"))
+    assert sim == pytest.approx(100.0, abs=20.0) and 0.0 <= hold <= 100.0
+    with pytest.raises(Exception, match="cannot load"):
+        main(["replay", "--against", "/nonexistent.onnx"])

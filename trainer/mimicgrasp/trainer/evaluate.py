@@ -31,6 +31,7 @@ PAPER_TABLE3 = {"cube": (0.8377, 0.0189), "cylinder": (0.8208, 0.0169), "sphere"
 PAPER_TABLE4 = {0.3: (0.7421, 0.0752), 1.2: (0.6796, 0.0673), 0.75: (0.8588, 0.0130)}
 ABLATION = ("paper-imitation", "paper-adaptation", "paper-deepmimic", "paper-ours")
 TRAIN_SCALES = (0.5, 0.75, 1.0)
+HANDS = ("short", "long", "mixed")  # the retargeted presets of hand.HAND_PRESETS
 
 
 @dataclass(frozen=True)
@@ -169,7 +170,7 @@ def report(
                 )
             )
     out += ["", "## Retargeted hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", HEADER]
-    for hand in ("short", "long", "mixed"):
+    for hand in HANDS:
         for label, pol in pols.items():
             out.append(_row(f"{hand} hand, {label}", _mean(results, pol, SHAPES, TRAIN_SCALES, hand)))
     return out
@@ -179,12 +180,36 @@ def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
     cells: list[Cell] = []
     for pol in (default, "replay", "curl"):
         cells += [Cell(pol, s, lam) for s in SHAPES for lam in (0.3, 0.5, 0.75, 1.0, 1.2)]
-        cells += [
-            Cell(pol, s, lam, h) for h in ("short", "long", "mixed") for s in SHAPES for lam in TRAIN_SCALES
-        ]
+        cells += [Cell(pol, s, lam, h) for h in HANDS for s in SHAPES for lam in TRAIN_SCALES]
     for path in ablation.values():
         cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
     return list(dict.fromkeys(cells))
+
+
+# The cells a new default is chosen on (the targets of the trainer's issue), by group.
+TARGET_GROUPS: dict[str, list[tuple[str, float, str]]] = {
+    "lambda 0.5-1.0": [(s, lam, "normal") for s in SHAPES for lam in TRAIN_SCALES],
+    "lambda 0.3": [(s, 0.3, "normal") for s in SHAPES],
+    "lambda 1.2": [(s, 1.2, "normal") for s in SHAPES],
+    **{f"{h} hand": [(s, lam, h) for s in SHAPES for lam in TRAIN_SCALES] for h in HANDS},
+}
+
+
+def target_summary(policies: Sequence[str], episodes: int, workers: int) -> list[str]:
+    """A markdown table: each policy's mean Sim / hold success (and worst penetration) per
+    target group, side by side, to choose between candidates."""
+    cells = [Cell(p, *c) for p in policies for cells in TARGET_GROUPS.values() for c in cells]
+    results = run_cells(cells, episodes, workers)
+    head = "| policy | " + " | ".join(f"{g}: Sim / hold" for g in TARGET_GROUPS) + " | worst penetration |"
+    lines = [head, "|" + "---|" * (len(TARGET_GROUPS) + 2)]
+    for p in policies:
+        row, worst = [], 0.0
+        for group in TARGET_GROUPS.values():
+            rs = [results[Cell(p, *c)] for c in group]
+            row.append(f"{np.mean([r.sim for r in rs]):.1%} / {np.mean([r.hold for r in rs]):.0%}")
+            worst = max(worst, *(r.pen_mm for r in rs))
+        lines.append(f"| `{Path(p).name}` | " + " | ".join(row) + f" | {worst:.1f} mm |")
+    return lines
 
 
 def return_curves(logs: Path, out: Path) -> Path | None:
@@ -311,14 +336,14 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) ->
     if not sphere_only:
         for lam in (0.3, 1.2):
             lines.append(_row(f"all shapes, lambda {lam}", _mean(results, path, SHAPES, [lam])))
-        for hand in ("short", "long", "mixed"):
+        for hand in HANDS:
             lines.append(_row(f"{hand} hand", _mean(results, path, SHAPES, TRAIN_SCALES, hand)))
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="mimicgrasp-eval", description=__doc__.splitlines()[0])
-    ap.add_argument("policy", help="the ONNX policy to evaluate")
+    ap.add_argument("policy", help="the ONNX policy to evaluate (or a baseline: replay, curl)")
     ap.add_argument(
         "--ablation", type=Path, help="folder holding paper-{imitation,adaptation,deepmimic,ours}.onnx"
     )
@@ -329,7 +354,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--cards", action="store_true", help="write <policy>.md model cards beside the ONNX files"
     )
+    ap.add_argument(
+        "--against",
+        nargs="+",
+        metavar="ONNX",
+        help="only compare the policy with these candidates on the target cells (writes nothing)",
+    )
     args = ap.parse_args(argv)
+    if args.against:
+        for p in [args.policy, *args.against]:
+            make_policy(p)  # refuse a missing or mismatched policy before any work
+        print("\n".join(target_summary([args.policy, *args.against], args.episodes, args.workers)))
+        return
     ablation = {}
     if args.ablation:
         ablation = {
