@@ -117,13 +117,20 @@ def test_sigterm_turns_readiness_off_first_and_finishes_in_flight(policy_dir: Pa
             proc.kill()
 
 
-def _established_per_process(pids: list[int], port: int) -> dict[int, int]:
-    """Per process, its sockets that are ESTABLISHED on local ``port`` (from /proc)."""
+def _socket_inodes(port: int, tcp_state: str) -> set[str]:
+    """Inodes of the IPv4 sockets on local ``port`` in ``tcp_state`` (/proc/net/tcp: "01"
+    ESTABLISHED, "0A" LISTEN)."""
     inodes: set[str] = set()
     for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
         cols = line.split()
-        if int(cols[1].split(":")[1], 16) == port and cols[3] == "01":
+        if int(cols[1].split(":")[1], 16) == port and cols[3] == tcp_state:
             inodes.add(cols[9])
+    return inodes
+
+
+def _established_per_process(pids: list[int], port: int) -> dict[int, int]:
+    """Per process, its sockets that are ESTABLISHED on local ``port`` (from /proc)."""
+    inodes = _socket_inodes(port, "01")
     counts = {}
     for pid in pids:
         links = []
@@ -187,11 +194,7 @@ def listening_workers(proc: subprocess.Popen[str], port: int, n: int) -> list[in
 
 
 def _listening(pid: int, port: int) -> bool:
-    inodes = set()
-    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
-        cols = line.split()
-        if int(cols[1].split(":")[1], 16) == port and cols[3] == "0A":  # LISTEN
-            inodes.add(cols[9])
+    inodes = _socket_inodes(port, "0A")
     with contextlib.suppress(OSError):
         return any(os.readlink(fd)[8:-1] in inodes for fd in Path(f"/proc/{pid}/fd").iterdir())
     return False

@@ -23,7 +23,6 @@
 #define N_TIPS 5
 #define N_JOINTS 15
 #define N_DOFS 20
-#define DISTMAX 0.5 /* m: env._DISTMAX */
 
 /* plan layout (int64 entries) */
 enum {
@@ -54,8 +53,9 @@ enum {
 };
 
 /* reals layout (doubles): tip_mass_sum, scale, joint-velocity interval (s), the action
- * bound (rad/s), the joint-speed bound of the divergence check (rad/s) */
-enum { R_TIP_MASS_SUM = 0, R_SCALE, R_DT, R_MAX_DOF_SPEED, R_MAX_QVEL };
+ * bound (rad/s), the joint-speed bound of the divergence check (rad/s), the search radius
+ * of the fingertip distances (m) */
+enum { R_TIP_MASS_SUM = 0, R_SCALE, R_DT, R_MAX_DOF_SPEED, R_MAX_QVEL, R_DISTMAX };
 
 /* out = (x - origin) expressed in the frame whose rotation (row-major, world from frame) is
  * rot: out_j = sum_i (x_i - origin_i) rot[3 i + j], as numpy's (x - origin) @ rot. */
@@ -81,7 +81,7 @@ static void sense_observe(const int64_t* p, long t, int first) {
   mjtNum fromto[6 * N_TIPS];
   double* dist = out + O_TIP_DIST;
   for (int i = 0; i < N_TIPS; i++) {
-    dist[i] = mj_geomDistance(m, d, (int)p[P_TIP_GEOM + i], og, DISTMAX, fromto + 6 * i);
+    dist[i] = mj_geomDistance(m, d, (int)p[P_TIP_GEOM + i], og, reals[R_DISTMAX], fromto + 6 * i);
   }
   const mjtNum* rot = d->xmat + 9 * palm;
   const mjtNum* origin = d->xpos + 3 * palm;
@@ -271,7 +271,7 @@ static PyObject* layout(PyObject* self, PyObject* unused) {
       {"rate_idx", P_RATE_IDX}, {"plan_size", P_SIZE}, {"out_joint_pos", O_JOINT_POS},
       {"out_tips", O_TIPS}, {"out_tip_vec", O_TIP_VEC}, {"out_tip_distance", O_TIP_DIST},
       {"out_touching", O_TOUCHING}, {"out_centroid", O_CENTROID},
-      {"out_penetration", O_PENETRATION}, {"out_size", O_SIZE}, {"reals_size", R_MAX_QVEL + 1},
+      {"out_penetration", O_PENETRATION}, {"out_size", O_SIZE}, {"reals_size", R_DISTMAX + 1},
       {"mj_version", mjVERSION_HEADER}, {"n_tips", N_TIPS}, {"n_joints", N_JOINTS},
       {"n_dofs", N_DOFS},
   };

@@ -24,6 +24,7 @@ from .config import MAX_QVEL, SUBSTEPS
 from .errors import InvalidInputError, SimulationDiverged
 from .hand import MAX_DOF_SPEED, HandSpec
 from .joints import DOF_EULER_SLOT, DOF_LOWER, DOF_UPPER, FINGERS, N_DOFS, N_JOINTS
+from .metrics import phase_grid
 from .objects import ObjectSpec
 from .reference import Reference, load_default_reference
 from .reward import SETTINGS, RewardInputs, RewardSetting, reward_terms
@@ -192,12 +193,12 @@ class Kernel:
     MjData and buffers, and the scene's indices, in the layout the extension reports. It
     keeps every array it points at alive for as long as the episode's state holds it."""
 
-    __slots__ = ("_action", "_addr", "_advance", "_keep", "_obs", "_out", "_sense")
+    __slots__ = ("_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_sense")
 
     def __init__(self, state: EnvState) -> None:
         if _KERNEL is None:
             raise RuntimeError("the compiled step (mimicgrasp.core._step) is not available")
-        lay = _KERNEL.layout()
+        lay = _LAYOUT
         sc, d = state.scene, state.data
         self._out = np.zeros(lay["out_size"])
         self._obs = np.zeros(obs_mod.OBS_SIZE)
@@ -207,9 +208,8 @@ class Kernel:
         pair_hand = np.ascontiguousarray(sc.pair_hand_object, dtype=np.uint8)
         tip_mass = np.ascontiguousarray(sc.tip_mass, dtype=np.float64)
         wrist = np.ascontiguousarray(state.wrist, dtype=np.float64)
-        reals = np.array(
-            [sc.tip_mass_sum, sc.obj.scale, SUBSTEPS * sc.model.opt.timestep, MAX_DOF_SPEED, MAX_QVEL]
-        )
+        dt = SUBSTEPS * sc.model.opt.timestep
+        reals = np.array([sc.tip_mass_sum, sc.obj.scale, dt, MAX_DOF_SPEED, MAX_QVEL, _DISTMAX])
         if reals.size != lay["reals_size"]:
             raise RuntimeError(
                 f"the compiled step expects {lay['reals_size']} reals, env.py has {reals.size}"
@@ -251,6 +251,7 @@ class Kernel:
             plan[lay[key] : lay[key] + len(values)] = values
         self._keep = (plan, prev, pair_tip, pair_hand, tip_mass, wrist, reals, sc.model, d)
         self._addr = plan.ctypes.data
+        self._n_steps = state.reference.n_steps
         self._sense, self._advance = _KERNEL.sense, _KERNEL.advance
 
     @staticmethod
@@ -278,7 +279,7 @@ class Kernel:
         """The physics alone of ``len(actions)`` control steps from step 0, stepped exactly as
         ``advance`` steps it (float [n, 20] rad/s, within bounds): the benchmark's floor."""
         a = np.ascontiguousarray(actions, dtype=np.float64)
-        if a.ndim != 2 or a.shape[1] != N_DOFS or a.shape[0] > len(self._keep[5]) - 1:
+        if a.ndim != 2 or a.shape[1] != N_DOFS or a.shape[0] > self._n_steps:
             raise InvalidInputError(
                 f"replay takes at most one episode of [n, {N_DOFS}] actions, got {a.shape}"
             )
@@ -312,15 +313,14 @@ _KERNEL_OFFSETS = (
     "tip_to_surface",
 )
 _KERNEL = _load_kernel()
+_LAYOUT: dict[str, int] = {} if _KERNEL is None else _KERNEL.layout()  # read once
 if _KERNEL is not None:
-    _L = _KERNEL.layout()
-    _O_JOINT_POS = slice(_L["out_joint_pos"], _L["out_joint_pos"] + 3 * N_JOINTS)
-    _O_TIPS = slice(_L["out_tips"], _L["out_tips"] + 3 * len(FINGERS))
-    _O_TIP_VEC = slice(_L["out_tip_vec"], _L["out_tip_vec"] + 3 * len(FINGERS))
-    _O_TIP_DIST = slice(_L["out_tip_distance"], _L["out_tip_distance"] + len(FINGERS))
-    _O_TOUCHING = slice(_L["out_touching"], _L["out_touching"] + len(FINGERS))
-    _O_CENTROID, _O_PEN = _L["out_centroid"], _L["out_penetration"]
-    del _L
+    _O_JOINT_POS = slice(_LAYOUT["out_joint_pos"], _LAYOUT["out_joint_pos"] + 3 * N_JOINTS)
+    _O_TIPS = slice(_LAYOUT["out_tips"], _LAYOUT["out_tips"] + 3 * len(FINGERS))
+    _O_TIP_VEC = slice(_LAYOUT["out_tip_vec"], _LAYOUT["out_tip_vec"] + 3 * len(FINGERS))
+    _O_TIP_DIST = slice(_LAYOUT["out_tip_distance"], _LAYOUT["out_tip_distance"] + len(FINGERS))
+    _O_TOUCHING = slice(_LAYOUT["out_touching"], _LAYOUT["out_touching"] + len(FINGERS))
+    _O_CENTROID, _O_PEN = _LAYOUT["out_centroid"], _LAYOUT["out_penetration"]
 
 
 def kernel_available() -> bool:
@@ -454,7 +454,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
 @functools.lru_cache(maxsize=16)
 def _lift_step(lift_start: float, n_steps: int) -> int:
     """The first control step at or past lift start, as metrics.grasp_metrics finds it."""
-    return int(np.searchsorted(np.arange(n_steps + 1) / n_steps, lift_start))
+    return int(np.searchsorted(phase_grid(n_steps), lift_start))
 
 
 _BAD_STATE = (

@@ -68,6 +68,12 @@ def centroid_offset_ratio(centroid_distance_m: float, object_size_m: float) -> f
     return centroid_distance_m / object_size_m
 
 
+def phase_grid(n_steps: int) -> np.ndarray:
+    """float [n_steps + 1]: the phase k / n of each control step 0..n, as grasp_metrics reads
+    it to find the phase markers' steps."""
+    return np.arange(n_steps + 1) / n_steps
+
+
 @dataclass(frozen=True)
 class GraspMetrics:
     sim: float  # eq. 15, fraction 0..1

@@ -16,6 +16,7 @@ import numpy as np
 from .hand import MAX_DOF_SPEED
 from .joints import JOINTS, N_DOFS
 from .metrics import D_MIN
+from .wrist import LIFT_HEIGHT_M
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,7 @@ class RewardWeights:
     phi_trans: float = 0.4  # eq. 5, section 5
     hang_phase: float = 0.6  # eq. 12
     hang_penalty: float = 0.2  # eq. 12, per fingertip
-    hold_drift_cap: float = 0.10  # m, r_h normaliser: the wrist's lift height (wrist.py)
+    hold_drift_cap: float = LIFT_HEIGHT_M  # m, r_h normaliser: the wrist's lift height
 
 
 @dataclass(frozen=True)

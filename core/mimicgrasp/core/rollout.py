@@ -14,7 +14,7 @@ from .config import CONTROL_DT_S
 from .errors import InvalidInputError, PolicyOutputError, RolloutTimeout
 from .hand import HandSpec
 from .joints import FINGERS, N_DOFS
-from .metrics import GraspMetrics, TrajectoryView, grasp_metrics
+from .metrics import GraspMetrics, TrajectoryView, grasp_metrics, phase_grid
 from .objects import ObjectSpec
 from .observation import OBS_SIZE
 from .reference import Reference, load_default_reference
@@ -177,7 +177,7 @@ def episode_metrics(traj: Trajectory, obj: ObjectSpec, ref: Reference) -> GraspM
         touching=traj.touching,
         centroid_distance=traj.centroid_distance,
         penetration=traj.penetration,
-        phase=np.arange(ref.n_steps + 1) / ref.n_steps,
+        phase=phase_grid(ref.n_steps),
         control_dt=CONTROL_DT_S,
     )
     return grasp_metrics(view, obj.size, LIFT_HEIGHT_M, tl.close_end, tl.lift_start, tl.lift_end)

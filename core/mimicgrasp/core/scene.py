@@ -41,10 +41,7 @@ class Scene:
     object_qpos: int  # address of the object's free joint (pos 3, quat 4)
     table_geom: int
     hand_geoms: np.ndarray  # int [n]: every collider of the hand
-    # Lookups by geom id, one extra last entry for "no geom" (index -1):
-    geom_tip: np.ndarray  # int [ngeom + 1]: finger index (0..4) of a fingertip geom, else -1
-    geom_is_hand: np.ndarray  # bool [ngeom + 1]: the geom is a collider of the hand
-    # The same by contact pair, index geom1 * (ngeom + 1) + geom2 (env.sense reads a contact
+    # Lookups by contact pair, index geom1 * (ngeom + 1) + geom2 (env.sense reads a contact
     # list with one lookup): the finger whose tip touches the object, else -1; whether the
     # pair is the object and a collider of the hand.
     pair_tip: np.ndarray  # int [(ngeom + 1) ** 2]
@@ -101,6 +98,7 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
     tip_geom = np.array([oid(mujoco.mjtObj.mjOBJ_GEOM, f"{f}_tip") for f in FINGERS])
     hand_bodies = {palm} | {oid(mujoco.mjtObj.mjOBJ_BODY, n) for n in JOINT_NAMES}
     hand_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in hand_bodies])
+    # By geom id (one extra last entry for "no geom"): fingertip index or -1; hand collider.
     geom_tip = np.full(m.ngeom + 1, -1)
     geom_tip[tip_geom] = np.arange(len(tip_geom))
     geom_is_hand = np.zeros(m.ngeom + 1, dtype=bool)
@@ -130,8 +128,6 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
         object_qpos=int(m.jnt_qposadr[jid("object")]),
         table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table"),
         hand_geoms=hand_geoms,
-        geom_tip=geom_tip,
-        geom_is_hand=geom_is_hand,
         pair_tip=pair_tip.ravel(),
         pair_hand_object=pair_hand_object.ravel(),
         tip_mass_sum=float(tip_mass.sum()),

@@ -176,16 +176,6 @@ def report(
     return out
 
 
-def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
-    cells: list[Cell] = []
-    for pol in (default, "replay", "curl"):
-        cells += [Cell(pol, s, lam) for s in SHAPES for lam in (0.3, 0.5, 0.75, 1.0, 1.2)]
-        cells += [Cell(pol, s, lam, h) for h in HANDS for s in SHAPES for lam in TRAIN_SCALES]
-    for path in ablation.values():
-        cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
-    return list(dict.fromkeys(cells))
-
-
 # The cells a new default is chosen on (the targets of the trainer's issue), by group.
 TARGET_GROUPS: dict[str, list[tuple[str, float, str]]] = {
     "lambda 0.5-1.0": [(s, lam, "normal") for s in SHAPES for lam in TRAIN_SCALES],
@@ -195,10 +185,19 @@ TARGET_GROUPS: dict[str, list[tuple[str, float, str]]] = {
 }
 
 
+def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
+    cells: list[Cell] = []
+    for pol in (default, "replay", "curl"):
+        cells += [Cell(pol, *c) for group in TARGET_GROUPS.values() for c in group]
+    for path in ablation.values():
+        cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
+    return list(dict.fromkeys(cells))
+
+
 def target_summary(policies: Sequence[str], episodes: int, workers: int) -> list[str]:
     """A markdown table: each policy's mean Sim / hold success (and worst penetration) per
     target group, side by side, to choose between candidates."""
-    cells = [Cell(p, *c) for p in policies for cells in TARGET_GROUPS.values() for c in cells]
+    cells = [Cell(p, *c) for p in policies for group in TARGET_GROUPS.values() for c in group]
     results = run_cells(cells, episodes, workers)
     head = "| policy | " + " | ".join(f"{g}: Sim / hold" for g in TARGET_GROUPS) + " | worst penetration |"
     lines = [head, "|" + "---|" * (len(TARGET_GROUPS) + 2)]
