@@ -6,6 +6,7 @@ import functools
 
 import pytest
 
+from mimicgrasp.core import env, scene
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
@@ -39,3 +40,18 @@ def metric_value(text: str, name: str) -> float:
         if line.startswith(name + " "):
             return float(line.split()[1])
     raise AssertionError(f"{name} not in /metrics")
+
+
+# A stack arena this small runs out inside the constraint solver once the fingers touch a
+# lambda 0.75 ball (MuJoCo's fatal error "mj_stackAlloc: out of memory", near step 75).
+SMALL_ARENA_BYTES = 25_000
+
+
+def starve_arena(monkeypatch: pytest.MonkeyPatch, obj: ObjectSpec, hand: HandSpec | None = None) -> None:
+    """Make env.reset build ``obj`` (with ``hand``) with that small arena; others as usual."""
+    hand = hand or HandSpec()
+    spec = scene.build_spec(hand, obj)
+    spec.memory = SMALL_ARENA_BYTES
+    small = scene._index(hand, obj, spec.compile())
+    real = env.build_scene
+    monkeypatch.setattr(env, "build_scene", lambda h, o: small if (h, o) == (hand, obj) else real(h, o))

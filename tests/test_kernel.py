@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 
 from mimicgrasp.core import env
 from mimicgrasp.core.baselines import CurlUntilContactPolicy
+from mimicgrasp.core.config import CONTROL_DT_S
+from mimicgrasp.core.errors import SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.rollout import rollout
+
+from .conftest import starve_arena
 
 CELLS = [("sphere", 0.75, 1.0), ("cube", 0.5, 0.8), ("cylinder", 1.2, (0.7, 1.0, 1.3, 1.0, 0.9))]
 
@@ -107,3 +113,56 @@ def test_replay_steps_the_physics_as_mujoco_mj_step_does() -> None:
 
     with pytest.raises(InvalidInputError, match="one episode"):
         compiled.kernel.replay(np.zeros((500, N_DOFS)))
+
+
+def _reference_episode(obj: ObjectSpec) -> tuple[int, str]:
+    """Step the reference's own velocities; the control step and message of the failure."""
+    state, _ = env.reset(np.random.default_rng(0), obj)
+    velocities = np.diff(state.reference.dof, axis=0) / CONTROL_DT_S
+    for t, v in enumerate(velocities):
+        try:
+            env.step(state, v, reward=False)
+        except SimulationFailed as exc:
+            return t, str(exc)
+    return -1, ""
+
+
+@pytest.mark.parametrize("pure_python", [False, True])
+def test_a_mujoco_fatal_error_is_a_domain_error_and_the_process_goes_on(
+    monkeypatch: pytest.MonkeyPatch, pure_python: bool
+) -> None:
+    """MuJoCo's default handler exits the process on mju_error: from the compiled step it
+    would have killed a server worker. Both paths raise SimulationFailed at the same step."""
+    if pure_python:
+        monkeypatch.setenv("MIMICGRASP_PURE_PYTHON", "1")
+    obj = ObjectSpec("sphere", 0.75)
+    with monkeypatch.context() as m:
+        starve_arena(m, obj)
+        t, message = _reference_episode(obj)
+    assert 10 < t < 170, message
+    assert f"control step {t + 1}" in message and "mj_stackAlloc" in message
+    # The same process keeps stepping ordinary scenes, on the compiled path when it is on.
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    assert (state.kernel is None) == pure_python
+    for _ in range(30):
+        env.step(state, np.full(N_DOFS, 1.0), reward=False)
+
+
+def test_the_fatal_error_guard_is_per_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failing episode on one thread leaves an episode stepping at the same time on
+    another thread untouched: bit for bit the episode it is alone."""
+    obj = ObjectSpec("cube", 0.6)
+
+    def clean() -> np.ndarray:
+        state, _ = env.reset(np.random.default_rng(4), obj)
+        return np.array([env.step(state, np.full(N_DOFS, 1.5), reward=False).obs for _ in range(150)])
+
+    alone = clean()
+    small_obj = ObjectSpec("sphere", 0.75)
+    starve_arena(monkeypatch, small_obj)
+    with ThreadPoolExecutor(2) as pool:
+        failing = [pool.submit(_reference_episode, small_obj) for _ in range(3)]
+        beside = pool.submit(clean)
+        outcomes = [f.result() for f in failing]
+    assert all(t > 10 and "mj_stackAlloc" in msg for t, msg in outcomes)
+    assert np.array_equal(beside.result(), alone)

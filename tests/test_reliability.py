@@ -27,7 +27,7 @@ from mimicgrasp.trainer.config import PRESETS
 from mimicgrasp.trainer.export import export_onnx
 from mimicgrasp.trainer.train import build_model
 
-from .conftest import metric_value
+from .conftest import metric_value, starve_arena
 from .test_server import policy_dir  # noqa: F401  (fixture: default.onnx + broken.onnx)
 from .test_server_uvicorn import listening_workers, running_server, start_server, worker_pids
 
@@ -225,3 +225,15 @@ def test_a_diverging_simulation_is_a_domain_error_never_a_200(
     r = nan_client.post("/grasp", json={**GRASP, "seed": 99})
     assert r.status_code == 500 and r.json()["title"] == "Simulation diverged"
     assert "control step 61" in r.json()["detail"]
+
+
+def test_a_mujoco_fatal_error_is_a_500_problem_and_the_worker_serves_on(
+    nan_client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mimicgrasp.core.objects import ObjectSpec
+
+    starve_arena(monkeypatch, ObjectSpec("sphere", 0.75))
+    r = nan_client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.75}, "seed": 98})
+    assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
+    assert r.json()["title"] == "Simulation error" and "mj_stackAlloc" in r.json()["detail"]
+    assert nan_client.post("/grasp", json={**GRASP, "seed": 98}).status_code == 200

@@ -11,11 +11,21 @@
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
  * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
  * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.
+ *
+ * MuJoCo's fatal errors (mju_error, e.g. its stack arena exhausted) end in the active log
+ * handler, which must not return. Called through the Python bindings they become
+ * mujoco.FatalError; called from here, MuJoCo's default handler would exit the process. So
+ * this module installs a log handler at import that, on a thread inside a guarded physics
+ * loop (guarded_steps), keeps the message and longjmps back out of mj_step; every other
+ * message goes on to the handler it replaced. advance() then returns 3 and fatal_message()
+ * says why; env.py raises SimulationFailed, as its numpy path does for mujoco.FatalError.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <setjmp.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <string.h>
 
 #include <mujoco/mujoco.h>
@@ -168,6 +178,44 @@ static PyObject* sense(PyObject* self, PyObject* const* args, Py_ssize_t nargs) 
   Py_RETURN_NONE;
 }
 
+/* The guard against mju_error (see the top of this file). Thread-local: each thread that
+ * steps physics with the GIL released has its own jump target and message. */
+static _Thread_local jmp_buf* guard_target = NULL;
+static _Thread_local char guard_message[1200];
+static mjfLogHandler forward_handler = NULL;
+
+static void guard_handler(const mjLogMessage* msg) {
+  if (msg->level == mjLOG_ERROR && guard_target != NULL) {
+    if (msg->func != NULL) {
+      snprintf(guard_message, sizeof(guard_message), "%s: %s", msg->func, msg->subject);
+    } else {
+      snprintf(guard_message, sizeof(guard_message), "%s", msg->subject);
+    }
+    longjmp(*guard_target, 1);
+  }
+  if (forward_handler != NULL) forward_handler(msg);
+}
+
+/* n physics steps; 0, or 1 when MuJoCo raised a fatal error (guard_message says which; the
+ * mjData is then unusable until reset). Runs without the GIL. */
+static int guarded_steps(const mjModel* m, mjData* d, int64_t n) {
+  jmp_buf target;
+  if (setjmp(target) != 0) {
+    guard_target = NULL;
+    return 1;
+  }
+  guard_target = &target;
+  for (int64_t k = 0; k < n; k++) mj_step(m, d);
+  guard_target = NULL;
+  return 0;
+}
+
+static PyObject* fatal_message(PyObject* self, PyObject* unused) {
+  (void)self;
+  (void)unused;
+  return PyUnicode_DecodeUTF8(guard_message, (Py_ssize_t)strlen(guard_message), "replace");
+}
+
 static int bad_state_warnings(const mjData* d) {
   return d->warning[mjWARN_BADQPOS].number + d->warning[mjWARN_BADQVEL].number +
          d->warning[mjWARN_BADQACC].number;
@@ -177,7 +225,8 @@ static int bad_state_warnings(const mjData* d) {
  * velocities, rad/s) clipped into the finger servos, the wrist's targets for step t + 1,
  * SUBSTEPS physics steps (the GIL released, as mujoco.mj_step does), the divergence check of
  * env._check_divergence, then sense_observe. Returns 0; 1 if the action is not finite
- * (nothing was changed); 2 if the simulation diverged. */
+ * (nothing was changed); 2 if the simulation diverged; 3 if MuJoCo raised a fatal error
+ * (fatal_message() has it). */
 static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
   (void)self;
   long t;
@@ -201,9 +250,11 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
   for (int j = 0; j < 3; j++) d->ctrl[p[P_WRIST_ACT_START] + j] = wrist[3 * (t + 1) + j];
   int before = bad_state_warnings(d);
   const int64_t substeps = p[P_SUBSTEPS];
+  int failed;
   Py_BEGIN_ALLOW_THREADS
-  for (int64_t k = 0; k < substeps; k++) mj_step(m, d);
+  failed = guarded_steps(m, d, substeps);
   Py_END_ALLOW_THREADS
+  if (failed) return PyLong_FromLong(3);
   int diverged = bad_state_warnings(d) > before;
   const double max_qvel = reals[R_MAX_QVEL];
   for (int i = 0; i < m->nv && !diverged; i++) {
@@ -220,7 +271,8 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
 /* The physics floor of the benchmark (bench/server.py): env.step's servo targets and
  * SUBSTEPS physics steps for control steps t = 0 .. n - 1, with the actions given (float64
  * [n, 20], rad/s, already within bounds), and nothing else: no checks, no sensing. It steps
- * the physics exactly as advance() does, so the two time the same mj_step calls. */
+ * the physics exactly as advance() does, so the two time the same mj_step calls. Returns 0,
+ * or 3 if MuJoCo raised a fatal error, as advance(). */
 static PyObject* replay(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
   (void)self;
   if (nargs != 3) {
@@ -239,14 +291,15 @@ static PyObject* replay(PyObject* self, PyObject* const* args, Py_ssize_t nargs)
   mjData* d = (mjData*)(intptr_t)p[P_DATA];
   const double* wrist = (const double*)(intptr_t)p[P_WRIST];
   const int64_t substeps = p[P_SUBSTEPS];
+  int failed = 0;
   Py_BEGIN_ALLOW_THREADS
-  for (long t = 0; t < n; t++) {
+  for (long t = 0; t < n && !failed; t++) {
     memcpy(d->ctrl + p[P_FINGER_ACT_START], actions + N_DOFS * t, sizeof(double) * N_DOFS);
     for (int j = 0; j < 3; j++) d->ctrl[p[P_WRIST_ACT_START] + j] = wrist[3 * (t + 1) + j];
-    for (int64_t k = 0; k < substeps; k++) mj_step(m, d);
+    failed = guarded_steps(m, d, substeps);
   }
   Py_END_ALLOW_THREADS
-  Py_RETURN_NONE;
+  return PyLong_FromLong(failed ? 3 : 0);
 }
 
 /* The layouts, by name, for env.Kernel: plan entries, output offsets, sizes. */
@@ -293,12 +346,23 @@ static PyMethodDef methods[] = {
     {"sense", (PyCFunction)(void (*)(void))sense, METH_FASTCALL,
      "sense(plan_address, t, first): env.sense and env.observe of control step t into the plan's buffers."},
     {"advance", (PyCFunction)(void (*)(void))advance, METH_FASTCALL,
-     "advance(plan_address, t, unused): env.step's physics and checks, then sense; 0, 1 (bad action) or 2 (diverged)."},
+     "advance(plan_address, t, unused): env.step's physics and checks, then sense; 0, 1 (bad action), 2 (diverged) or 3 (MuJoCo error)."},
     {"replay", (PyCFunction)(void (*)(void))replay, METH_FASTCALL,
-     "replay(plan_address, actions_address, n): the physics of n control steps alone (the benchmark's floor)."},
+     "replay(plan_address, actions_address, n): the physics of n control steps alone (the benchmark's floor); 0 or 3."},
+    {"fatal_message", fatal_message, METH_NOARGS,
+     "The last MuJoCo fatal error this thread's guarded physics met."},
     {"layout", layout, METH_NOARGS, "The plan and output layouts this module was built with."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_step", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__step(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__step(void) {
+  PyObject* mod = PyModule_Create(&module);
+  if (mod == NULL) return NULL;
+  /* Once per process (a second import of the module would find its own handler). */
+  if (forward_handler == NULL) {
+    mjfLogHandler previous = mju_setLogHandler(guard_handler);
+    forward_handler = previous == guard_handler ? NULL : previous;
+  }
+  return mod;
+}

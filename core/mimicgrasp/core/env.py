@@ -21,7 +21,7 @@ import numpy as np
 
 from . import observation as obs_mod
 from .config import MAX_QVEL, SUBSTEPS
-from .errors import InvalidInputError, SimulationDiverged
+from .errors import InvalidInputError, SimulationDiverged, SimulationFailed
 from .hand import MAX_DOF_SPEED, HandSpec
 from .joints import DOF_EULER_SLOT, DOF_LOWER, DOF_UPPER, FINGERS, N_DOFS, N_JOINTS
 from .metrics import phase_grid
@@ -270,7 +270,8 @@ class Kernel:
 
     def advance(self, action: np.ndarray, t: int) -> int:
         """env.step's servo targets, physics and divergence check from step ``t``, then
-        sense and observe: 0, or 1 (a non-finite action; nothing changed) or 2 (diverged)."""
+        sense and observe: 0, or 1 (a non-finite action; nothing changed), 2 (diverged) or
+        3 (MuJoCo raised a fatal error: ``fatal_message``)."""
         self._action[:] = action
         code: int = self._advance(self._addr, t, False)
         return code
@@ -283,7 +284,14 @@ class Kernel:
             raise InvalidInputError(
                 f"replay takes at most one episode of [n, {N_DOFS}] actions, got {a.shape}"
             )
-        _KERNEL.replay(self._addr, a.ctypes.data, a.shape[0])  # type: ignore[union-attr]
+        if _KERNEL.replay(self._addr, a.ctypes.data, a.shape[0]) == 3:  # type: ignore[union-attr]
+            raise _simulation_failed(-1, self.fatal_message())
+
+    @staticmethod
+    def fatal_message() -> str:
+        """The MuJoCo fatal error that this thread's last compiled physics met."""
+        message: str = _KERNEL.fatal_message()  # type: ignore[union-attr]
+        return message
 
     def result(self) -> tuple[Sensed, np.ndarray]:
         """What the last sense or advance measured, and the observation."""
@@ -402,6 +410,8 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
             raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
         if code == 2:
             _check_divergence(d, state.t, -1)  # raises, with the message of the numpy path
+        if code == 3:
+            raise _simulation_failed(state.t, state.kernel.fatal_message())
         state.t += 1
         s, obs = state.kernel.result()
     else:
@@ -410,7 +420,10 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         d.ctrl[sc.finger_act] = a.clip(-MAX_DOF_SPEED, MAX_DOF_SPEED)
         d.ctrl[sc.wrist_act] = state.wrist[state.t + 1]
         resets = _bad_state_warnings(d)
-        mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
+        try:
+            mujoco.mj_step(sc.model, d, nstep=SUBSTEPS)
+        except mujoco.FatalError as exc:
+            raise _simulation_failed(state.t, str(exc)) from exc
         _check_divergence(d, state.t, resets)
         state.t += 1
         s = sense(sc, d)
@@ -470,6 +483,11 @@ _BAD_STATE_IDX = tuple(int(w) for w in _BAD_STATE)
 def _bad_state_warnings(d: mujoco.MjData) -> int:
     n = d.warning.number
     return sum(int(n[i]) for i in _BAD_STATE_IDX)
+
+
+def _simulation_failed(t: int, message: str) -> SimulationFailed:
+    where = f"at control step {t + 1}" if t >= 0 else "in the replay"
+    return SimulationFailed(f"MuJoCo stopped the simulation {where}: {message.splitlines()[0]}")
 
 
 def _check_divergence(d: mujoco.MjData, t: int, resets_before: int) -> None:

@@ -30,6 +30,12 @@ class SimulationDiverged(MimicGraspError):
     """The physics produced NaN or exploding velocities; the rollout is not trustworthy."""
 
 
+class SimulationFailed(MimicGraspError):
+    """MuJoCo itself stopped the simulation with a fatal error (mju_error, e.g. its stack
+    arena exhausted): the numpy path's mujoco.FatalError and the compiled step's guard
+    (_step.c) both become this, and the process goes on serving."""
+
+
 class PolicyOutputError(MimicGraspError):
     """A policy answered something other than 20 finite DoF velocities: the policy's fault,
     not the caller's (the server answers 500, never 4xx)."""
