@@ -56,8 +56,9 @@ def test_same_seed_same_training(tmp_path: Path) -> None:
 
 
 def test_against_compares_candidates_on_the_target_cells(capsys: object) -> None:
-    """mimicgrasp-eval POLICY --against OTHER: one row a policy, one column a target group,
-    the numbers those cells give (here the two baselines, one episode a cell)."""
+    """mimicgrasp-eval POLICY --against OTHER: one row a policy, one column a target group
+    (mean Sim, hold success, worst penetration), the numbers those cells give (here the two
+    baselines, one episode a cell)."""
     import pytest
 
     from mimicgrasp.trainer.evaluate import TARGET_GROUPS, main
@@ -69,7 +70,7 @@ def test_against_compares_candidates_on_the_target_cells(capsys: object) -> None
     assert set(rows) == {"`replay`", "`curl`"}
     # Replay ignores the object: Sim 100% on every cell's reference, holds little.
     replay = rows["`replay`"].split("|")[2].strip()
-    sim, hold = (float(v.strip().rstrip("%")) for v in replay.split("/"))
-    assert sim == pytest.approx(100.0, abs=20.0) and 0.0 <= hold <= 100.0
+    sim, hold, pen = (float(v.strip().removesuffix("mm").strip().rstrip("%")) for v in replay.split("/"))
+    assert sim == pytest.approx(100.0, abs=20.0) and 0.0 <= hold <= 100.0 and 0.0 <= pen < 20.0
     with pytest.raises(Exception, match="cannot load"):
         main(["replay", "--against", "/nonexistent.onnx"])

@@ -195,19 +195,23 @@ def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
 
 
 def target_summary(policies: Sequence[str], episodes: int, workers: int) -> list[str]:
-    """A markdown table: each policy's mean Sim / hold success (and worst penetration) per
+    """A markdown table: each policy's mean Sim, hold success and worst penetration per
     target group, side by side, to choose between candidates."""
     cells = [Cell(p, *c) for p in policies for group in TARGET_GROUPS.values() for c in group]
     results = run_cells(cells, episodes, workers)
-    head = "| policy | " + " | ".join(f"{g}: Sim / hold" for g in TARGET_GROUPS) + " | worst penetration |"
-    lines = [head, "|" + "---|" * (len(TARGET_GROUPS) + 2)]
+    head = "| policy | " + " | ".join(f"{g}: Sim / hold / pen" for g in TARGET_GROUPS) + " |"
+    lines = [head, "|" + "---|" * (len(TARGET_GROUPS) + 1)]
     for p in policies:
-        row, worst = [], 0.0
+        row = []
         for group in TARGET_GROUPS.values():
             rs = [results[Cell(p, *c)] for c in group]
-            row.append(f"{np.mean([r.sim for r in rs]):.1%} / {np.mean([r.hold for r in rs]):.0%}")
-            worst = max(worst, *(r.pen_mm for r in rs))
-        lines.append(f"| `{Path(p).name}` | " + " | ".join(row) + f" | {worst:.1f} mm |")
+            sim, hold, pen = (
+                np.mean([r.sim for r in rs]),
+                np.mean([r.hold for r in rs]),
+                max(r.pen_mm for r in rs),
+            )
+            row.append(f"{sim:.1%} / {hold:.0%} / {pen:.1f} mm")
+        lines.append(f"| `{Path(p).name}` | " + " | ".join(row) + " |")
     return lines
 
 
