@@ -53,8 +53,11 @@ class Rollout:
 
 def collect(
     vec: VecEnv, model: ActorCritic, obs: np.ndarray, buf: Rollout, reward_scale: float
-) -> tuple[np.ndarray, list[dict[str, float]]]:
+) -> tuple[np.ndarray, list[dict[str, float]], int]:
+    """One update's steps into ``buf``: the last observation, the episodes that ended and
+    how many episodes' physics broke (vecenv.py)."""
     episodes: list[dict[str, float]] = []
+    failures = 0
     for t in range(buf.obs.shape[0]):
         o = torch.as_tensor(obs)
         with torch.no_grad():
@@ -68,8 +71,9 @@ def collect(
         buf.done[t] = torch.as_tensor(batch.done, dtype=torch.float32)
         buf.terms[t] = batch.terms
         episodes.extend(batch.episodes)
+        failures += batch.failures
         obs = batch.obs
-    return obs, episodes
+    return obs, episodes, failures
 
 
 def learn(
@@ -125,6 +129,7 @@ def summarise(
     buf: Rollout,
     episodes: list[dict[str, float]],
     stats: dict[str, float],
+    failures: int = 0,
 ) -> dict[str, float]:
     row: dict[str, float] = {"update": update, "env_steps": steps, "wall_s": round(wall, 2)}
     for i, name in enumerate(TERM_NAMES):
@@ -132,6 +137,7 @@ def summarise(
     for key in ("return", "sim", "eta", "hold_success", "max_penetration_mm", "slip_mm"):
         row[f"episode/{key}"] = float(np.mean([e[key] for e in episodes])) if episodes else float("nan")
     row.update(stats)
+    row["episode/failures"] = failures  # last: logs written before it have one column fewer
     return row
 
 
@@ -189,15 +195,13 @@ def train(cfg: TrainConfig) -> Path:
         for update in range(start, n_updates):
             for group in opt.param_groups:  # linear annealing
                 group["lr"] = cfg.ppo.learning_rate * (1 - update / n_updates)
-            obs, episodes = collect(vec, model, obs, buf, cfg.ppo.reward_scale)
+            obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale)
             stats = learn(model, opt, buf, obs, cfg)
             model.norm.update(buf.obs)  # frozen during an update, refreshed between them
             steps += T * cfg.num_envs
-            row = summarise(update + 1, steps, time.perf_counter() - t0, buf, episodes, stats)
+            row = summarise(update + 1, steps, time.perf_counter() - t0, buf, episodes, stats, failures)
             if writer is None:
-                writer = csv.DictWriter(log, fieldnames=list(row))
-                if log.tell() == 0:
-                    writer.writeheader()
+                writer = _log_writer(log, log_path, list(row))
             writer.writerow(row)
             log.flush()
             bar(row)
@@ -217,6 +221,18 @@ def train(cfg: TrainConfig) -> Path:
         )
     )
     return run
+
+
+def _log_writer(log: Any, path: Path, fields: list[str]) -> csv.DictWriter[str]:
+    """A new log gets ``fields`` as its header; a resumed one keeps its own header, so that a
+    log begun by an older version keeps its columns (the new ones are left out)."""
+    if log.tell() == 0:
+        writer = csv.DictWriter(log, fieldnames=fields)
+        writer.writeheader()
+        return writer
+    with path.open(newline="") as f:
+        header = next(csv.reader(f))
+    return csv.DictWriter(log, fieldnames=header, extrasaction="ignore")
 
 
 def _cores() -> int:

@@ -4,11 +4,18 @@ Environments are split over worker processes: MuJoCo releases the GIL, but the c
 per-step Python (sensing, observation, reward) does not, so threads top out early on these
 2 cores, and processes do not (bench/trainer.py measures both). Episodes have a fixed length,
 so every environment finishes together: one update collects exactly one episode from each.
+
+An episode whose physics breaks (``SimulationDiverged``, or MuJoCo's own fatal error,
+``SimulationFailed``) ends there: that step is terminal with the lowest reward a step can
+have, the environment starts its next episode, and the batch counts the failure. A failure
+therefore costs one episode, not the run. Any other error in a worker process comes back to
+the trainer with the worker's traceback.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import traceback
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -16,17 +23,21 @@ from typing import Any
 import numpy as np
 
 from mimicgrasp.core import env
+from mimicgrasp.core.errors import SimulationDiverged, SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.reference import Reference, load_default_reference
+from mimicgrasp.core.reward import TERM_RANGES
 from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
 
 from .config import TaskConfig
 
 TERM_NAMES = ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "imitation", "adaptive", "total")
+# The reward of the step at which an episode's physics broke: the lowest a step can earn.
+FAILURE_REWARD = TERM_RANGES["total"][0]
 
 
 def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec, HandSpec]:
@@ -51,6 +62,7 @@ class Batch:
     done: np.ndarray  # bool [N]
     terms: np.ndarray  # float32 [N, len(TERM_NAMES)]
     episodes: list[dict[str, float]]  # metrics of the episodes that ended at this step
+    failures: int = 0  # episodes whose physics broke at this step (done, not in ``episodes``)
 
 
 class _Shard:
@@ -89,8 +101,17 @@ class _Shard:
         done = np.zeros(n, dtype=bool)
         terms = np.empty((n, len(TERM_NAMES)), dtype=np.float32)
         episodes: list[dict[str, float]] = []
+        failures = 0
         for i, state in enumerate(self.states):
-            res = env.step(state, actions[i])
+            try:
+                res = env.step(state, actions[i])
+            except (SimulationDiverged, SimulationFailed):
+                reward[i], done[i] = FAILURE_REWARD, True
+                terms[i] = 0.0
+                terms[i, TERM_NAMES.index("total")] = FAILURE_REWARD
+                failures += 1
+                obs[i] = self._start(i)
+                continue
             self.recorders[i].add_step(state, res)
             reward[i] = res.reward
             terms[i] = [res.terms[k] for k in TERM_NAMES]
@@ -99,7 +120,7 @@ class _Shard:
                 done[i] = True
                 episodes.append(self._summary(i))
                 obs[i] = self._start(i)  # the next episode's first observation
-        return Batch(obs, reward, done, terms, episodes)
+        return Batch(obs, reward, done, terms, episodes, failures)
 
     def _summary(self, i: int) -> dict[str, float]:
         traj = self.recorders[i].trajectory()
@@ -120,11 +141,13 @@ def _worker(conn: Connection, seeds: list[np.random.SeedSequence], task: TaskCon
     shard = _Shard(seeds, task, setting)
     while True:
         cmd, payload = conn.recv()
-        if cmd == "reset":
-            conn.send(shard.reset())
-        elif cmd == "step":
-            conn.send(shard.step(payload))
-        else:
+        if cmd not in ("reset", "step"):
+            conn.close()
+            return
+        try:
+            conn.send(("ok", shard.reset() if cmd == "reset" else shard.step(payload)))
+        except Exception:  # any error: to the trainer, with its traceback, then stop
+            conn.send(("error", traceback.format_exc()))
             conn.close()
             return
 
@@ -161,7 +184,7 @@ class VecEnv:
             return self._local.reset()
         for c in self._conns:
             c.send(("reset", None))
-        return np.concatenate([c.recv() for c in self._conns])
+        return np.concatenate(self._receive())
 
     def step(self, actions: np.ndarray) -> Batch:
         if actions.shape != (self.num_envs, N_DOFS):
@@ -170,14 +193,23 @@ class VecEnv:
             return self._local.step(actions)
         for c, (a, b) in zip(self._conns, self._bounds, strict=True):
             c.send(("step", actions[a:b]))
-        parts: list[Batch] = [c.recv() for c in self._conns]
+        parts: list[Batch] = self._receive()
         return Batch(
             obs=np.concatenate([p.obs for p in parts]),
             reward=np.concatenate([p.reward for p in parts]),
             done=np.concatenate([p.done for p in parts]),
             terms=np.concatenate([p.terms for p in parts]),
             episodes=[e for p in parts for e in p.episodes],
+            failures=sum(p.failures for p in parts),
         )
+
+    def _receive(self) -> list[Any]:
+        """Every worker's answer, in order; a worker's error raised here with its traceback."""
+        answers = [c.recv() for c in self._conns]
+        for k, (status, payload) in enumerate(answers):
+            if status == "error":
+                raise RuntimeError(f"environment worker {k} failed:\n{payload}")
+        return [payload for _, payload in answers]
 
     def close(self) -> None:
         for c in self._conns:

@@ -1,0 +1,58 @@
+"""The trainer's batched environments when an episode's physics breaks, or a worker fails."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mimicgrasp.core.config import CONTROL_DT_S
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.reference import load_default_reference
+from mimicgrasp.trainer.config import TaskConfig
+from mimicgrasp.trainer.vecenv import FAILURE_REWARD, TERM_NAMES, VecEnv
+
+from .conftest import starve_arena
+
+# Every episode the lambda 0.75 ball on the normal hand, as starve_arena builds it.
+BALL = TaskConfig(shapes=("sphere",), scale_range=(0.75, 0.75), hand_randomisation=0.0, offset_jitter_m=0.0)
+
+
+def _reference_actions(n_envs: int) -> np.ndarray:
+    """The reference's own DoF velocities, per control step, for every environment."""
+    ref = load_default_reference()
+    velocities = np.diff(ref.dof, axis=0) / CONTROL_DT_S
+    return np.repeat(velocities[:, None, :], n_envs, axis=1)
+
+
+def test_an_episode_whose_physics_breaks_ends_and_the_environment_goes_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """MuJoCo's fatal error mid-episode (a real one: the arena runs out) is a terminal step
+    with the lowest reward, counted; the environment starts over, and training would go on."""
+    starve_arena(monkeypatch, ObjectSpec("sphere", 0.75))
+    actions = _reference_actions(2)
+    failed_at: dict[int, int] = {}
+    with VecEnv(2, 0, BALL, "ours", seed=0) as vec:
+        first = vec.reset()
+        for t, a in enumerate(actions):
+            batch = vec.step(a)
+            assert np.isfinite(batch.reward).all() and not batch.episodes
+            assert batch.failures == int(batch.done.sum())  # every episode ends by failing
+            for i in np.flatnonzero(batch.done):
+                failed_at.setdefault(int(i), t)
+                assert batch.reward[i] == FAILURE_REWARD
+                assert batch.terms[i, TERM_NAMES.index("total")] == FAILURE_REWARD
+                # The next observation is the new episode's first: phase 0, as at the reset.
+                assert batch.obs[i, 0] == pytest.approx(0.0) and first[i, 0] == pytest.approx(0.0)
+            if len(failed_at) == 2:
+                break
+    assert sorted(failed_at) == [0, 1] and all(10 < t < len(actions) - 1 for t in failed_at.values())
+
+
+def test_a_worker_error_reaches_the_trainer_with_its_traceback() -> None:
+    actions = _reference_actions(2)[0].copy()
+    actions[1, 3] = np.nan  # the environment refuses non-finite velocities
+    with VecEnv(2, 1, BALL, "ours", seed=0) as vec:
+        vec.reset()
+        with pytest.raises(RuntimeError, match=r"(?s)environment worker 0 failed:.*finite velocities"):
+            vec.step(actions)
