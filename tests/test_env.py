@@ -68,11 +68,11 @@ def _check_terms(terms: dict[str, np.ndarray], setting: RewardSetting) -> None:
     adaptive = WEIGHTS.w_rho * terms["r_rho"] + WEIGHTS.w_c * terms["r_c"] + WEIGHTS.w_a * terms["r_a"]
     assert np.array_equal(imitation, terms["imitation"])
     assert np.array_equal(adaptive, terms["adaptive"])
-    hold = terms["w_hold"] * terms["r_h"]
+    hold, pen = terms["w_hold"] * terms["r_h"], terms["w_pen"] * terms["r_pen"]
     assert np.array_equal(
-        terms["w_imitation"] * imitation + terms["w_adaptive"] * adaptive + hold, terms["total"]
+        terms["w_imitation"] * imitation + terms["w_adaptive"] * adaptive + hold + pen, terms["total"]
     )
-    assert np.all(terms["w_hold"] == setting.w_hold)
+    assert np.all(terms["w_hold"] == setting.w_hold) and np.all(terms["w_pen"] == setting.w_pen)
 
 
 def test_reward_terms_in_range_and_total_is_weighted_sum(cell: tuple[str, float, str]) -> None:
@@ -96,9 +96,16 @@ def test_every_setting_weights(setting: str) -> None:
         "deepmimic": (np.ones_like(phase), np.ones_like(phase)),
         "ours": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),  # eq. 5
         "ours-hold": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),
+        "ours-grip": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),
     }[setting]
     assert np.allclose(terms["w_imitation"], expected[0])
     assert np.allclose(terms["w_adaptive"], expected[1])
+    # r_pen reads the step's penetration, the one the metric's maximum is taken over.
+    depth = res.trajectory.penetration[1:]
+    assert np.allclose(
+        terms["r_pen"], -np.clip(depth - WEIGHTS.pen_free, 0.0, WEIGHTS.pen_span) / WEIGHTS.pen_span
+    )
+    assert np.any(terms["r_pen"] < 0.0), "curl sinks past 1 mm into this ball"
 
 
 def test_hanging_penalty_only_after_phase_0_6() -> None:

@@ -9,8 +9,10 @@ from mimicgrasp.core.joints import DOF_LOWER, DOF_UPPER, N_DOFS
 from mimicgrasp.core.metrics import D_MIN, sequence_similarity
 from mimicgrasp.core.reward import (
     MAX_POSE_DEV,
+    PAPER_SETTINGS,
     POSE_TOLERANCE_RAD,
     SETTINGS,
+    WEIGHTS,
     RewardInputs,
     reward_terms,
 )
@@ -96,3 +98,19 @@ def test_hold_term_scales_the_drift_by_the_lift_height_and_caps(drift: float, r_
     # The paper's settings weigh it 0: their total stays eq. 4.
     paper = reward_terms(_inputs(object_drift=drift), SETTINGS["ours"])
     assert paper["total"] == pytest.approx(paper["imitation"] + paper["adaptive"])
+
+
+@pytest.mark.parametrize(
+    ("depth", "r_pen"), [(0.0, 0.0), (0.001, 0.0), (0.002, -0.5), (0.003, -1.0), (0.01, -1.0)]
+)
+def test_penetration_term_is_free_to_1_mm_then_falls_to_minus_1_at_3_mm(depth: float, r_pen: float) -> None:
+    grip = reward_terms(_inputs(penetration=depth, object_drift=0.02), SETTINGS["ours-grip"])
+    assert grip["r_pen"] == pytest.approx(r_pen)
+    w = SETTINGS["ours-grip"]
+    expected = grip["imitation"] + grip["adaptive"] + w.w_hold * grip["r_h"] + w.w_pen * r_pen
+    assert grip["total"] == pytest.approx(expected)
+    # ours-hold and the paper's settings weigh it 0, bit for bit the totals they had.
+    for name in ("ours-hold", *PAPER_SETTINGS):
+        t = reward_terms(_inputs(penetration=depth, object_drift=0.02), SETTINGS[name])
+        w_i, w_g = SETTINGS[name].weights(0.5, WEIGHTS)
+        assert t["total"] == w_i * t["imitation"] + w_g * t["adaptive"] + SETTINGS[name].w_hold * t["r_h"]

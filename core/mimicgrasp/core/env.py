@@ -458,6 +458,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
             finger_length=state.finger_length,
             object_size=sc.obj.size,
             object_drift=drift,
+            penetration=s.penetration,
         ),
         state.setting,
     )

@@ -31,20 +31,26 @@ class RewardWeights:
     hang_phase: float = 0.6  # eq. 12
     hang_penalty: float = 0.2  # eq. 12, per fingertip
     hold_drift_cap: float = LIFT_HEIGHT_M  # m, r_h normaliser: the wrist's lift height
+    # r_pen: penetration up to pen_free is the soft contacts' own give (a firm grip on the
+    # median ball sinks about 1 mm); beyond it the term falls to -1 over pen_span.
+    pen_free: float = 0.001  # m
+    pen_span: float = 0.002  # m: -1 from 3 mm
 
 
 @dataclass(frozen=True)
 class RewardSetting:
     """How w^I and w^G of eq. 4 are set: constants, or w^G by the ramp of eq. 5.
 
-    ``w_hold`` weighs the hold term r_h (beyond the paper, docs/DESIGN.md "Reward"); the
-    paper's four settings leave it at 0, so their total is eq. 4 exactly."""
+    ``w_hold`` weighs the hold term r_h and ``w_pen`` the penetration term r_pen (both
+    beyond the paper, docs/DESIGN.md "Reward"); the paper's four settings leave them at 0,
+    so their total is eq. 4 exactly."""
 
     name: str
     w_imitation: float
     w_adaptive: float
     adaptive_schedule: Literal["constant", "ramp"] = "constant"
     w_hold: float = 0.0
+    w_pen: float = 0.0
 
     def weights(self, phase: float, w: RewardWeights) -> tuple[float, float]:
         if self.adaptive_schedule == "constant":
@@ -61,6 +67,8 @@ SETTINGS: dict[str, RewardSetting] = {
     # The product's: ours plus the hold term, which rewards the physical check the paper
     # does not make (the object must stay in the hand while the wrist lifts it).
     "ours-hold": RewardSetting("ours-hold", 1.0, 1.0, "ramp", w_hold=0.1),
+    # ours-hold plus the penetration term: hold the object without sinking into it.
+    "ours-grip": RewardSetting("ours-grip", 1.0, 1.0, "ramp", w_hold=0.1, w_pen=0.2),
 }
 PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours")
 WEIGHTS = RewardWeights()
@@ -108,13 +116,16 @@ class RewardInputs:
     object_size: float
     object_drift: float = 0.0
     """m: the object's displacement in the palm frame since the lift began (0 before)."""
+    penetration: float = 0.0
+    """m: the deepest hand-object contact at this step (the metric max_penetration_mm's)."""
 
 
 def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEIGHTS) -> dict[str, float]:
     """Named terms of eq. 4-13; ``total`` = w_I * R_I + w_G * R_G (+ w_hold * r_h) exactly.
 
     r_h (beyond the paper): -(object drift in the palm frame since lift start) / 10 cm,
-    capped at -1: the hold check of metrics.py as a dense reward."""
+    capped at -1: the hold check of metrics.py as a dense reward. r_pen (beyond the paper):
+    -(penetration beyond 1 mm) / 2 mm, capped at -1: the penetration check, likewise."""
     r_p = max(0.0, 1.0 - _per_joint_norm(x.dof - x.ref_dof) / MAX_POSE_DEV)  # eq. 7
     r_v = max(0.0, 1.0 - _per_joint_norm(x.dof_vel - x.ref_dof_vel) / MAX_VEL_DEV)  # eq. 8
     tip_err = np.linalg.norm(x.tips - x.ref_tips, axis=1)
@@ -132,6 +143,7 @@ def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEI
     r_adaptive = w.w_rho * r_rho + w.w_c * r_c + w.w_a * r_a  # eq. 10
     w_i, w_g = setting.weights(x.phase, w)  # eq. 5
     r_h = -min(x.object_drift, w.hold_drift_cap) / w.hold_drift_cap
+    r_pen = -min(max(x.penetration - w.pen_free, 0.0), w.pen_span) / w.pen_span
     return {
         "r_p": r_p,
         "r_v": r_v,
@@ -145,7 +157,10 @@ def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEI
         "w_adaptive": w_g,
         "r_h": r_h,
         "w_hold": setting.w_hold,
-        "total": w_i * r_imitation + w_g * r_adaptive + setting.w_hold * r_h,  # eq. 4 (+ hold)
+        "r_pen": r_pen,
+        "w_pen": setting.w_pen,
+        # eq. 4, plus the terms beyond the paper (0 x r + 0.0 leaves eq. 4's sum bit for bit)
+        "total": w_i * r_imitation + w_g * r_adaptive + setting.w_hold * r_h + setting.w_pen * r_pen,
     }
 
 
@@ -162,5 +177,7 @@ TERM_RANGES: dict[str, tuple[float, float]] = {
     "w_adaptive": (0.0, 1.0),
     "r_h": (-1.0, 0.0),
     "w_hold": (0.0, 1.0),
-    "total": (-2.0, 1.0),
+    "r_pen": (-1.0, 0.0),
+    "w_pen": (0.0, 1.0),
+    "total": (-3.0, 1.0),
 }

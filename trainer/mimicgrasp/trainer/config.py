@@ -63,8 +63,9 @@ class TrainConfig:
     name: str = "ours"
     """Run name: the folder under ``out_dir`` and the exported policy's name."""
     setting: str = "ours"
-    """Reward setting: imitation, adaptation, deepmimic, ours (the paper's four) or ours-hold
-    (ours plus the hold term; reward.SETTINGS)."""
+    """Reward setting: imitation, adaptation, deepmimic, ours (the paper's four), ours-hold
+    (ours plus the hold term) or ours-grip (plus the hold and penetration terms;
+    reward.SETTINGS)."""
     task: TaskConfig = field(default_factory=TaskConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     num_envs: int = 32
@@ -120,6 +121,20 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             total_steps=2_000_000,
             max_minutes=22.0,
             init_from="runs/paper-ours/checkpoint.pt",
+        ),
+    ),
+    "ours-grip": (
+        "Stage 3: the ours run's grasp fine-tuned with the hold and penetration terms.",
+        # Starts from the ours run (stage 2) at half its step size: the terms beyond the
+        # paper change the grasp only where it fails the physical checks.
+        TrainConfig(
+            name="ours-grip",
+            setting="ours-grip",
+            task=OURS_TASK,
+            ppo=PPOConfig(learning_rate=5e-5),
+            total_steps=1_100_000,
+            max_minutes=12.0,
+            init_from="runs/ours/checkpoint.pt",
         ),
     ),
     "paper-ours": (
