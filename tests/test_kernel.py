@@ -9,7 +9,6 @@ import pytest
 
 from mimicgrasp.core import env
 from mimicgrasp.core.baselines import CurlUntilContactPolicy
-from mimicgrasp.core.config import CONTROL_DT_S
 from mimicgrasp.core.errors import SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
@@ -118,8 +117,7 @@ def test_replay_steps_the_physics_as_mujoco_mj_step_does() -> None:
 def _reference_episode(obj: ObjectSpec) -> tuple[int, str]:
     """Step the reference's own velocities; the control step and message of the failure."""
     state, _ = env.reset(np.random.default_rng(0), obj)
-    velocities = np.diff(state.reference.dof, axis=0) / CONTROL_DT_S
-    for t, v in enumerate(velocities):
+    for t, v in enumerate(state.reference.velocity[: state.reference.n_steps]):
         try:
             env.step(state, v, reward=False)
         except SimulationFailed as exc:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mimicgrasp.core.config import CONTROL_DT_S
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.trainer.config import TaskConfig
@@ -20,8 +19,7 @@ BALL = TaskConfig(shapes=("sphere",), scale_range=(0.75, 0.75), hand_randomisati
 def _reference_actions(n_envs: int) -> np.ndarray:
     """The reference's own DoF velocities, per control step, for every environment."""
     ref = load_default_reference()
-    velocities = np.diff(ref.dof, axis=0) / CONTROL_DT_S
-    return np.repeat(velocities[:, None, :], n_envs, axis=1)
+    return np.repeat(ref.velocity[: ref.n_steps, None, :], n_envs, axis=1)
 
 
 def test_an_episode_whose_physics_breaks_ends_and_the_environment_goes_on(

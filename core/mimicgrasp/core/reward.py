@@ -121,11 +121,12 @@ class RewardInputs:
 
 
 def reward_terms(x: RewardInputs, setting: RewardSetting, w: RewardWeights = WEIGHTS) -> dict[str, float]:
-    """Named terms of eq. 4-13; ``total`` = w_I * R_I + w_G * R_G (+ w_hold * r_h) exactly.
+    """Named terms of eq. 4-13; ``total`` = w_I * R_I + w_G * R_G (+ w_hold * r_h + w_pen * r_pen) exactly.
 
     r_h (beyond the paper): -(object drift in the palm frame since lift start) / 10 cm,
     capped at -1: the hold check of metrics.py as a dense reward. r_pen (beyond the paper):
-    -(penetration beyond 1 mm) / 2 mm, capped at -1: the penetration check, likewise."""
+    -(penetration beyond ``pen_free``) / ``pen_span``, capped at -1: the penetration check,
+    likewise."""
     r_p = max(0.0, 1.0 - _per_joint_norm(x.dof - x.ref_dof) / MAX_POSE_DEV)  # eq. 7
     r_v = max(0.0, 1.0 - _per_joint_norm(x.dof_vel - x.ref_dof_vel) / MAX_VEL_DEV)  # eq. 8
     tip_err = np.linalg.norm(x.tips - x.ref_tips, axis=1)

@@ -129,7 +129,7 @@ def summarise(
     buf: Rollout,
     episodes: list[dict[str, float]],
     stats: dict[str, float],
-    failures: int = 0,
+    failures: int,
 ) -> dict[str, float]:
     row: dict[str, float] = {"update": update, "env_steps": steps, "wall_s": round(wall, 2)}
     for i, name in enumerate(TERM_NAMES):
