@@ -36,6 +36,9 @@ PALM_CLEARANCE_M = 0.003  # gap between palm and object top at the grasp pose
 GRASP_X_M = 0.004
 MCP_LINE_Y_M = 0.085
 GRASP_BACKOFF_RADII = 0.1
+# The object's centre sits at least this far below the palm's face: the depth of the median
+# ball (7.5 cm, objects.py) that the reference's wrap was designed around (DESIGN.md "Wrist").
+WRAP_CENTRE_DEPTH_M = 0.0375 + PALM_CLEARANCE_M
 
 
 def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
@@ -44,9 +47,10 @@ def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
     radius = obj.size / 2.0
     x_hand = GRASP_X_M
     y_hand = MCP_LINE_Y_M - GRASP_BACKOFF_RADII * radius
-    top = obj.offset[0], obj.offset[1], obj.size
-    # hand X = world -X, hand Y = world +Y (see module doc).
-    return np.array([top[0] + x_hand, top[1] - y_hand, top[2] + PALM_CLEARANCE_M + PALM_HALF[2]])
+    depth = max(radius + PALM_CLEARANCE_M, WRAP_CENTRE_DEPTH_M)
+    # hand X = world -X, hand Y = world +Y (see module doc); the object rests on the table.
+    x, y = obj.offset
+    return np.array([x + x_hand, y - y_hand, radius + depth + PALM_HALF[2]])
 
 
 def wrist_start(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:

@@ -1,0 +1,71 @@
+"""The scripted wrist's grasp pose (docs/DESIGN.md "Wrist"), measured in the compiled scene."""
+
+from __future__ import annotations
+
+import mujoco
+import pytest
+
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.objects import SHAPES, ObjectSpec
+from mimicgrasp.core.reference import load_default_reference
+from mimicgrasp.core.scene import build_scene
+from mimicgrasp.core.wrist import APPROACH_HEIGHT_M, PALM_CLEARANCE_M, WRAP_CENTRE_DEPTH_M
+
+MEDIAN_BALL = ObjectSpec("sphere", 0.75)
+
+
+def _at_grasp_pose(obj: ObjectSpec) -> tuple[mujoco.MjModel, mujoco.MjData, float]:
+    """The scene with the wrist at its grasp pose; the palm's gap above the object, m."""
+    sc = build_scene(HandSpec(), obj)
+    m = sc.model
+    d = mujoco.MjData(m)
+    d.qpos[sc.wrist_qpos] = [0.0, 0.0, -APPROACH_HEIGHT_M]  # the approach's end
+    mujoco.mj_kinematics(m, d)
+    palm = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "palm")
+    gap = mujoco.mj_geomDistance(m, d, palm, sc.object_geom, 0.5, None)
+    return m, d, gap
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("scale", [0.3, 0.5, 0.75, 1.0, 1.2])
+def test_the_object_sits_at_least_at_the_median_balls_depth(shape: str, scale: float) -> None:
+    obj = ObjectSpec(shape, scale)
+    _, _, gap = _at_grasp_pose(obj)
+    radius = obj.size / 2.0
+    # Measured from the compiled geometry: the palm's face never closer than the clearance,
+    # and the object's centre never shallower than the median ball's centre.
+    assert gap == pytest.approx(max(PALM_CLEARANCE_M, WRAP_CENTRE_DEPTH_M - radius), abs=1e-6)
+    assert radius + gap >= WRAP_CENTRE_DEPTH_M - 1e-6
+
+
+def test_the_median_ball_is_the_design_object() -> None:
+    """The depth is the reference's own: the median ball, 3 mm under the palm."""
+    _, _, gap = _at_grasp_pose(MEDIAN_BALL)
+    assert gap == pytest.approx(PALM_CLEARANCE_M, abs=1e-6)
+    assert MEDIAN_BALL.size / 2.0 + PALM_CLEARANCE_M == pytest.approx(WRAP_CENTRE_DEPTH_M)
+
+
+def _table_depth_of_the_closed_reference(obj: ObjectSpec) -> float:
+    """m: how deep the hand, in the reference's final (closed) pose at the grasp pose, would
+    sink into the table."""
+    m, d, _ = _at_grasp_pose(obj)
+    sc = build_scene(HandSpec(), obj)
+    d.qpos[sc.dof_qpos] = load_default_reference().dof[-1]
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_collision(m, d)
+    hand = set(sc.hand_geoms.tolist())
+    depths = [
+        -c.dist
+        for c in d.contact[: d.ncon]
+        if sc.table_geom in (c.geom1, c.geom2) and {c.geom1, c.geom2} & hand
+    ]
+    return max(depths, default=0.0)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_small_objects_leave_the_reference_wrap_above_the_table(shape: str) -> None:
+    """With the palm only a clearance above a 2-3 cm object, the reference's closed pose
+    would sink 37-46 mm into the table; at the median ball's depth, under 2 cm (and 0 for
+    the median ball itself)."""
+    assert _table_depth_of_the_closed_reference(MEDIAN_BALL) == 0.0
+    assert 0.0 < _table_depth_of_the_closed_reference(ObjectSpec(shape, 0.3)) < 0.020
