@@ -32,6 +32,17 @@ def test_default_policy_grasps() -> None:
     assert res.metrics.max_penetration_mm < 10.0
 
 
+@pytest.mark.parametrize("shape", ["cube", "cylinder"])
+def test_default_policy_holds_small_target_objects(shape: str) -> None:
+    """The lambda 0.5 cube and cylinder (4 and 3.5 cm), the target cells that the palm-close
+    wrist placement failed (Sim 46% on the cube, no cylinder held): held at the wrap's
+    depth (docs/DESIGN.md "Wrist")."""
+    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, 0.5), seed=0)
+    assert res.metrics.hold_success
+    assert res.metrics.sim >= 0.9
+    assert res.metrics.max_penetration_mm <= 2.0
+
+
 def test_report_is_shipped() -> None:
     report = (POLICIES.parent / "reports" / "EVAL.md").read_text()
     assert "Table 2" in report and "Table 3" in report and "Table 4" in report

@@ -25,6 +25,8 @@ from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import Policy, rollout
 
+from .version import code_version
+
 # The paper's results (METHOD section 11), fractions.
 PAPER_TABLE2 = {"imitation": (0.8970, 0.0897), "adaptation": (0.7543, 0.0132), "ours": (0.8642, 0.0159)}
 PAPER_TABLE3 = {"cube": (0.8377, 0.0189), "cylinder": (0.8208, 0.0169), "sphere": (0.8642, 0.0159)}
@@ -317,7 +319,8 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) ->
         f"on {meta.get('training_machine', '?')}",
         f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
         f"randomised hands {task.get('hand_randomisation', 0):.0%} of episodes",
-        f"- code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')}",
+        f"- trained with code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')};"
+        f" the results below measured with code {code_version()}",
     ]
     if cfg.get("init_from"):
         lines.append(
@@ -390,7 +393,7 @@ def main(argv: list[str] | None = None) -> None:
             figs.append(curve)
         lines += ["", "## Convergence of the Table 2 runs (Fig. 6)", "", *convergence(args.logs)]
     lines += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
-    lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s."]
+    lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s with code {code_version()}."]
     text = "\n".join(lines) + "\n"
     (args.out / "EVAL.md").write_text(text)
     if args.cards:

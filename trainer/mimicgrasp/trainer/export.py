@@ -4,10 +4,8 @@ a dynamic batch axis, and the metadata the core checks at load time."""
 from __future__ import annotations
 
 import json
-import subprocess  # git rev-parse only, in code_version  # nosec B404
 import time
 from dataclasses import asdict
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 import numpy as np
@@ -20,24 +18,10 @@ from mimicgrasp.core.policy import INPUT_NAME, OUTPUT_NAME, PREFIX, OnnxPolicy, 
 from .config import TrainConfig
 from .model import ActorCritic, DeterministicPolicy
 from .train import build_model
+from .version import code_version
 
 PARITY_ATOL = 1e-5
 OPSET = 17
-
-
-def code_version() -> str:
-    version = importlib_metadata.version("mimicgrasp")
-    try:
-        rev = subprocess.run(  # fixed argv, no shell  # nosec B603, B607
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).parent,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        rev = "unknown"
-    return f"{version}+{rev}"
 
 
 def export_onnx(model: ActorCritic, path: Path, extra: dict[str, str]) -> Path:
