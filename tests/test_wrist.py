@@ -5,18 +5,26 @@ from __future__ import annotations
 import mujoco
 import pytest
 
-from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.scene import build_scene
-from mimicgrasp.core.wrist import APPROACH_HEIGHT_M, PALM_CLEARANCE_M, WRAP_CENTRE_DEPTH_M
+from mimicgrasp.core.wrist import (
+    APPROACH_HEIGHT_M,
+    PALM_CLEARANCE_M,
+    WRAP_CENTRE_DEPTH_M,
+    finger_reach,
+    wrap_centre_depth,
+)
 
 MEDIAN_BALL = ObjectSpec("sphere", 0.75)
 
 
-def _at_grasp_pose(obj: ObjectSpec) -> tuple[mujoco.MjModel, mujoco.MjData, float]:
+def _at_grasp_pose(
+    obj: ObjectSpec, hand: HandSpec | None = None
+) -> tuple[mujoco.MjModel, mujoco.MjData, float]:
     """The scene with the wrist at its grasp pose; the palm's gap above the object, m."""
-    sc = build_scene(HandSpec(), obj)
+    sc = build_scene(hand or HandSpec(), obj)
     m = sc.model
     d = mujoco.MjData(m)
     d.qpos[sc.wrist_qpos] = [0.0, 0.0, -APPROACH_HEIGHT_M]  # the approach's end
@@ -26,16 +34,33 @@ def _at_grasp_pose(obj: ObjectSpec) -> tuple[mujoco.MjModel, mujoco.MjData, floa
     return m, d, gap
 
 
+@pytest.mark.parametrize("hand", HAND_PRESETS)
 @pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("scale", [0.3, 0.5, 0.75, 1.0, 1.2])
-def test_the_object_sits_at_least_at_the_median_balls_depth(shape: str, scale: float) -> None:
+def test_the_object_sits_at_least_at_the_wraps_depth(hand: str, shape: str, scale: float) -> None:
     obj = ObjectSpec(shape, scale)
-    _, _, gap = _at_grasp_pose(obj)
+    spec = HAND_PRESETS[hand]
+    _, _, gap = _at_grasp_pose(obj, spec)
     radius = obj.size / 2.0
     # Measured from the compiled geometry: the palm's face never closer than the clearance,
-    # and the object's centre never shallower than the median ball's centre.
-    assert gap == pytest.approx(max(PALM_CLEARANCE_M, WRAP_CENTRE_DEPTH_M - radius), abs=1e-6)
-    assert radius + gap >= WRAP_CENTRE_DEPTH_M - 1e-6
+    # and the object's centre never shallower than the centre of this hand's wrap.
+    depth = wrap_centre_depth(spec)
+    assert gap == pytest.approx(max(PALM_CLEARANCE_M, depth - radius), abs=1e-6)
+    assert radius + gap >= depth - 1e-6
+
+
+def test_the_wrap_grows_with_the_fingers() -> None:
+    """The standard hand's wrap is the median ball's; a hand with fingers 0.7x or 1.3x as long
+    wraps a ball 0.7x or 1.3x as large, whatever the mix of segment scales."""
+    assert finger_reach(HandSpec()) == 1.0
+    assert wrap_centre_depth(HandSpec()) == pytest.approx(WRAP_CENTRE_DEPTH_M)
+    assert finger_reach(HandSpec.from_scale(0.7)) == pytest.approx(0.7)
+    assert finger_reach(HandSpec.from_scale(1.3)) == pytest.approx(1.3)
+    long_gap = wrap_centre_depth(HandSpec.from_scale(1.3)) - PALM_CLEARANCE_M
+    assert long_gap == pytest.approx(1.3 * (WRAP_CENTRE_DEPTH_M - PALM_CLEARANCE_M))
+    # Longer fingers anywhere reach further; one finger's scale moves it by its share.
+    one_long = HandSpec.from_scale([1.0, 1.3, 1.0, 1.0, 1.0])
+    assert 1.0 < finger_reach(one_long) < finger_reach(HandSpec.from_scale(1.3))
 
 
 def test_the_median_ball_is_the_design_object() -> None:

@@ -13,6 +13,7 @@ import functools
 import numpy as np
 
 from .hand import PALM_HALF, HandSpec
+from .joints import FINGERS
 from .objects import ObjectSpec
 from .reference import Timeline, min_jerk
 
@@ -37,17 +38,29 @@ GRASP_X_M = 0.004
 MCP_LINE_Y_M = 0.085
 GRASP_BACKOFF_RADII = 0.1
 # The object's centre sits at least this far below the palm's face: the depth of the median
-# ball (7.5 cm, objects.py) that the reference's wrap was designed around (DESIGN.md "Wrist").
+# ball (7.5 cm, objects.py) that the reference's wrap was designed around, with the standard
+# hand's fingers; the wrap grows with the fingers' length (DESIGN.md "Wrist").
 WRAP_CENTRE_DEPTH_M = 0.0375 + PALM_CLEARANCE_M
+_STANDARD_HAND = HandSpec()
+
+
+def finger_reach(hand: HandSpec) -> float:
+    """The hand's total finger length over the standard hand's (1 for an unscaled hand)."""
+    total = sum(hand.finger_length(f) for f in FINGERS)
+    return total / sum(_STANDARD_HAND.finger_length(f) for f in FINGERS)
+
+
+def wrap_centre_depth(hand: HandSpec) -> float:
+    """m: the least depth of the object's centre below the palm's face at the grasp pose."""
+    return (WRAP_CENTRE_DEPTH_M - PALM_CLEARANCE_M) * finger_reach(hand) + PALM_CLEARANCE_M
 
 
 def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
     """float64 [3], world m: the palm origin (wrist centre) at the grasp pose."""
-    del hand  # the grasp pose depends on the palm only, which finger scales leave alone
     radius = obj.size / 2.0
     x_hand = GRASP_X_M
     y_hand = MCP_LINE_Y_M - GRASP_BACKOFF_RADII * radius
-    depth = max(radius + PALM_CLEARANCE_M, WRAP_CENTRE_DEPTH_M)
+    depth = max(radius + PALM_CLEARANCE_M, wrap_centre_depth(hand))
     # hand X = world -X, hand Y = world +Y (see module doc); the object rests on the table.
     x, y = obj.offset
     return np.array([x + x_hand, y - y_hand, radius + depth + PALM_HALF[2]])
