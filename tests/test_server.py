@@ -128,6 +128,9 @@ def test_client_mistakes_are_422_problems(client: TestClient, body: dict[str, ob
         b'{"object": {"shape": "sphere", "scale": NaN}}',
         b'{"object": {"shape": "sphere", "scale": Infinity}}',
         b"{not json",
+        # Past 64 bits: valid JSON that the error body must still be able to quote.
+        b'{"object": {"shape": "sphere", "scale": 0.7}, "seed": 492986981414224513596643082240}',
+        b'{"object": {"shape": "sphere", "scale": 0.7}, "seed": -36893488147419103232}',
     ],
 )
 def test_nan_infinity_and_garbage_are_422_not_500(client: TestClient, raw: bytes) -> None:

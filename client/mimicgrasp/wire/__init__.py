@@ -203,8 +203,11 @@ class PolicyList(BaseModel):
 
 
 def _safe(value: object) -> object:
-    """Error details never echo raw input verbatim: a NaN in it would not even serialise."""
+    """Error details never echo raw input verbatim: a NaN in it would not even serialise, nor
+    would an integer past 64 bits (JSON allows it; the server's encoder does not)."""
     if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, int) and not -(2**63) <= value < 2**64:
         return str(value)
     if isinstance(value, str | int | float | bool) or value is None:
         return value
