@@ -3,6 +3,7 @@ observation layout, joint order, timestep, reference) fails here, not in product
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
+from mimicgrasp.trainer.config import preset_of
 
 POLICIES = Path(__file__).resolve().parents[1] / "policies"
 SHIPPED = ["default", "paper-imitation", "paper-adaptation", "paper-deepmimic", "paper-ours"]
@@ -24,6 +26,9 @@ def test_shipped_policy_loads_and_has_a_card(name: str) -> None:
     assert int(meta["training_steps"]) > 100_000
     card = (POLICIES / f"{name}.md").read_text()
     assert meta["reward_setting"] in card and "Sim" in card
+    # Every shipped policy is what a preset trains: `mimicgrasp-train <preset>` remakes it.
+    preset = preset_of(json.loads(meta["training_config"]))
+    assert preset is not None and f"preset `{preset}`" in card
 
 
 def test_default_policy_grasps() -> None:

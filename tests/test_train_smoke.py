@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import csv
-from dataclasses import replace
+import json
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from mimicgrasp.core.observation import OBS_SIZE
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.trainer.config import PRESETS
+from mimicgrasp.trainer.config import PRESETS, preset_of
 from mimicgrasp.trainer.evaluate import Cell, run_cells
 from mimicgrasp.trainer.export import export_run
 from mimicgrasp.trainer.train import train
@@ -74,3 +75,16 @@ def test_against_compares_candidates_on_the_target_cells(capsys: object) -> None
     assert sim == pytest.approx(100.0, abs=20.0) and 0.0 <= hold <= 100.0 and 0.0 <= pen < 20.0
     with pytest.raises(Exception, match="cannot load"):
         main(["replay", "--against", "/nonexistent.onnx"])
+
+
+def test_a_run_is_known_by_its_preset() -> None:
+    """The model card names the preset a run was; the run's name and where it logged do not
+    count, anything it learned with does."""
+
+    def as_json(cfg: object) -> dict[str, object]:
+        return json.loads(json.dumps(asdict(cfg)))  # type: ignore[call-overload]
+
+    cfg = replace(PRESETS["ours-wrap"][1], name="wrap-c", progress=False, out_dir="elsewhere")
+    assert preset_of(as_json(cfg)) == "ours-wrap"
+    assert preset_of(as_json(replace(cfg, seed=2))) is None
+    assert preset_of(as_json(replace(cfg, ppo=replace(cfg.ppo, learning_rate=5e-5)))) is None

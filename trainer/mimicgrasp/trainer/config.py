@@ -3,7 +3,8 @@ presets (a dict of configs, never if/elif chains)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import json
+from dataclasses import asdict, dataclass, field, replace
 
 from mimicgrasp.core.objects import SHAPES
 
@@ -137,6 +138,22 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             init_from="runs/ours/checkpoint.pt",
         ),
     ),
+    "ours-wrap": (
+        "Stage 4: the ours-grip grasp fine-tuned with the current wrist placement.",
+        # The three earlier stages were trained with the wrist placement that put small
+        # objects 3 mm under the palm (docs/DESIGN.md "Wrist"); this one, at a fifth of the
+        # ours run's step size, adapts the grasp to the wrap's depth. The shipped default.
+        TrainConfig(
+            name="ours-wrap",
+            setting="ours-grip",
+            task=OURS_TASK,
+            ppo=PPOConfig(learning_rate=2e-5),
+            total_steps=1_100_000,
+            max_minutes=10.0,
+            seed=1,
+            init_from="runs/ours-grip/checkpoint.pt",
+        ),
+    ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
         replace(ABLATION, name="paper-ours", setting="ours"),
@@ -167,6 +184,24 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         ),
     ),
 }
+
+
+# Fields that say where and how a run was watched, not what it learned.
+RUN_ONLY_FIELDS = ("name", "out_dir", "checkpoint_every", "resume", "progress", "torch_threads")
+
+
+def preset_of(run_config: dict[str, object]) -> str | None:
+    """The preset that a run's config (an exported policy's ``training_config``) is, apart
+    from the fields of RUN_ONLY_FIELDS; None if it is none of them."""
+
+    def learned(cfg: dict[str, object]) -> dict[str, object]:
+        return {k: v for k, v in cfg.items() if k not in RUN_ONLY_FIELDS}
+
+    target = learned(run_config)
+    for name, (_, cfg) in PRESETS.items():
+        if learned(json.loads(json.dumps(asdict(cfg)))) == target:
+            return name
+    return None
 
 
 def with_overrides(cfg: TrainConfig, **kw: object) -> TrainConfig:

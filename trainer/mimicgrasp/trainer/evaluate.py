@@ -25,6 +25,7 @@ from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import Policy, rollout
 
+from .config import preset_of
 from .version import code_version
 
 # The paper's results (METHOD section 11), fractions.
@@ -301,6 +302,11 @@ def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Pa
     return target
 
 
+def _preset_words(cfg: dict[str, object]) -> str:
+    name = preset_of(cfg)
+    return f"preset `{name}`" if name else "no preset (its config is in the ONNX metadata)"
+
+
 def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) -> str:
     """A policy's card: what it is, how it was trained, and what it scored."""
     import json
@@ -314,7 +320,8 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) ->
         f"# Policy `{Path(path).stem}`",
         "",
         f"- file: `{Path(path).name}`, sha256 `{info.sha256[:16]}`",
-        f"- preset: `{cfg.get('name', '?')}`, reward setting `{meta.get('reward_setting', '?')}`",
+        f"- run: `{cfg.get('name', '?')}`, {_preset_words(cfg)},"
+        f" reward setting `{meta.get('reward_setting', '?')}`",
         f"- training: {int(meta.get('training_steps', 0)):,} environment steps in {wall / 60:.1f} min "
         f"on {meta.get('training_machine', '?')}",
         f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
