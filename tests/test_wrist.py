@@ -12,7 +12,7 @@ from mimicgrasp.core.scene import build_scene
 from mimicgrasp.core.wrist import (
     APPROACH_HEIGHT_M,
     PALM_CLEARANCE_M,
-    WRAP_CENTRE_DEPTH_M,
+    WRAP_RADIUS_M,
     finger_reach,
     wrap_centre_depth,
 )
@@ -53,11 +53,11 @@ def test_the_wrap_grows_with_the_fingers() -> None:
     """The standard hand's wrap is the median ball's; a hand with fingers 0.7x or 1.3x as long
     wraps a ball 0.7x or 1.3x as large, whatever the mix of segment scales."""
     assert finger_reach(HandSpec()) == 1.0
-    assert wrap_centre_depth(HandSpec()) == pytest.approx(WRAP_CENTRE_DEPTH_M)
+    assert wrap_centre_depth(HandSpec()) == pytest.approx(WRAP_RADIUS_M + PALM_CLEARANCE_M)
     assert finger_reach(HandSpec.from_scale(0.7)) == pytest.approx(0.7)
     assert finger_reach(HandSpec.from_scale(1.3)) == pytest.approx(1.3)
     long_gap = wrap_centre_depth(HandSpec.from_scale(1.3)) - PALM_CLEARANCE_M
-    assert long_gap == pytest.approx(1.3 * (WRAP_CENTRE_DEPTH_M - PALM_CLEARANCE_M))
+    assert long_gap == pytest.approx(1.3 * WRAP_RADIUS_M)
     # Longer fingers anywhere reach further; one finger's scale moves it by its share.
     one_long = HandSpec.from_scale([1.0, 1.3, 1.0, 1.0, 1.0])
     assert 1.0 < finger_reach(one_long) < finger_reach(HandSpec.from_scale(1.3))
@@ -67,7 +67,7 @@ def test_the_median_ball_is_the_design_object() -> None:
     """The depth is the reference's own: the median ball, 3 mm under the palm."""
     _, _, gap = _at_grasp_pose(MEDIAN_BALL)
     assert gap == pytest.approx(PALM_CLEARANCE_M, abs=1e-6)
-    assert MEDIAN_BALL.size / 2.0 + PALM_CLEARANCE_M == pytest.approx(WRAP_CENTRE_DEPTH_M)
+    assert MEDIAN_BALL.size / 2.0 == pytest.approx(WRAP_RADIUS_M)
 
 
 def _table_depth_of_the_closed_reference(obj: ObjectSpec) -> float:

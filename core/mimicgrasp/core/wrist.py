@@ -37,10 +37,10 @@ PALM_CLEARANCE_M = 0.003  # gap between palm and object top at the grasp pose
 GRASP_X_M = 0.004
 MCP_LINE_Y_M = 0.085
 GRASP_BACKOFF_RADII = 0.1
-# The object's centre sits at least this far below the palm's face: the depth of the median
-# ball (7.5 cm, objects.py) that the reference's wrap was designed around, with the standard
-# hand's fingers; the wrap grows with the fingers' length (DESIGN.md "Wrist").
-WRAP_CENTRE_DEPTH_M = 0.0375 + PALM_CLEARANCE_M
+# Radius of the median ball (7.5 cm, objects.py) that the reference's wrap was designed
+# around, with the standard hand's fingers; the wrap grows with their length (DESIGN.md
+# "Wrist"). The object's centre sits at least this far below the palm's face, plus the gap.
+WRAP_RADIUS_M = 0.0375
 _STANDARD_HAND = HandSpec()
 
 
@@ -52,7 +52,7 @@ def finger_reach(hand: HandSpec) -> float:
 
 def wrap_centre_depth(hand: HandSpec) -> float:
     """m: the least depth of the object's centre below the palm's face at the grasp pose."""
-    return (WRAP_CENTRE_DEPTH_M - PALM_CLEARANCE_M) * finger_reach(hand) + PALM_CLEARANCE_M
+    return WRAP_RADIUS_M * finger_reach(hand) + PALM_CLEARANCE_M
 
 
 def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
