@@ -8,7 +8,7 @@ import pytest
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.reference import load_default_reference
-from mimicgrasp.core.scene import build_scene
+from mimicgrasp.core.scene import Scene, build_scene
 from mimicgrasp.core.wrist import (
     APPROACH_HEIGHT_M,
     PALM_CLEARANCE_M,
@@ -20,18 +20,15 @@ from mimicgrasp.core.wrist import (
 MEDIAN_BALL = ObjectSpec("sphere", 0.75)
 
 
-def _at_grasp_pose(
-    obj: ObjectSpec, hand: HandSpec | None = None
-) -> tuple[mujoco.MjModel, mujoco.MjData, float]:
+def _at_grasp_pose(obj: ObjectSpec, hand: HandSpec | None = None) -> tuple[Scene, mujoco.MjData, float]:
     """The scene with the wrist at its grasp pose; the palm's gap above the object, m."""
     sc = build_scene(hand or HandSpec(), obj)
-    m = sc.model
-    d = mujoco.MjData(m)
+    d = mujoco.MjData(sc.model)
     d.qpos[sc.wrist_qpos] = [0.0, 0.0, -APPROACH_HEIGHT_M]  # the approach's end
-    mujoco.mj_kinematics(m, d)
-    palm = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "palm")
-    gap = mujoco.mj_geomDistance(m, d, palm, sc.object_geom, 0.5, None)
-    return m, d, gap
+    mujoco.mj_kinematics(sc.model, d)
+    palm = mujoco.mj_name2id(sc.model, mujoco.mjtObj.mjOBJ_GEOM, "palm")
+    gap = mujoco.mj_geomDistance(sc.model, d, palm, sc.object_geom, 0.5, None)
+    return sc, d, gap
 
 
 @pytest.mark.parametrize("hand", HAND_PRESETS)
@@ -73,11 +70,10 @@ def test_the_median_ball_is_the_design_object() -> None:
 def _table_depth_of_the_closed_reference(obj: ObjectSpec) -> float:
     """m: how deep the hand, in the reference's final (closed) pose at the grasp pose, would
     sink into the table."""
-    m, d, _ = _at_grasp_pose(obj)
-    sc = build_scene(HandSpec(), obj)
+    sc, d, _ = _at_grasp_pose(obj)
     d.qpos[sc.dof_qpos] = load_default_reference().dof[-1]
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_collision(m, d)
+    mujoco.mj_kinematics(sc.model, d)
+    mujoco.mj_collision(sc.model, d)
     hand = set(sc.hand_geoms.tolist())
     depths = [
         -c.dist

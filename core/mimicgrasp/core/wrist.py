@@ -41,13 +41,18 @@ GRASP_BACKOFF_RADII = 0.1
 # around, with the standard hand's fingers; the wrap grows with their length (DESIGN.md
 # "Wrist"). The object's centre sits at least this far below the palm's face, plus the gap.
 WRAP_RADIUS_M = 0.0375
-_STANDARD_HAND = HandSpec()
+
+
+def _total_finger_length(hand: HandSpec) -> float:
+    return sum(hand.finger_length(f) for f in FINGERS)
+
+
+_STANDARD_FINGER_LENGTH = _total_finger_length(HandSpec())
 
 
 def finger_reach(hand: HandSpec) -> float:
     """The hand's total finger length over the standard hand's (1 for an unscaled hand)."""
-    total = sum(hand.finger_length(f) for f in FINGERS)
-    return total / sum(_STANDARD_HAND.finger_length(f) for f in FINGERS)
+    return _total_finger_length(hand) / _STANDARD_FINGER_LENGTH
 
 
 def wrap_centre_depth(hand: HandSpec) -> float:
@@ -63,7 +68,7 @@ def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
     depth = max(radius + PALM_CLEARANCE_M, wrap_centre_depth(hand))
     # hand X = world -X, hand Y = world +Y (see module doc); the object rests on the table.
     x, y = obj.offset
-    return np.array([x + x_hand, y - y_hand, radius + depth + PALM_HALF[2]])
+    return np.array([x + x_hand, y - y_hand, obj.half_height + depth + PALM_HALF[2]])
 
 
 def wrist_start(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:

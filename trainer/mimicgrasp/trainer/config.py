@@ -107,6 +107,16 @@ OURS_TASK = TaskConfig(
     offset_jitter_m=0.01,
 )
 
+OURS_GRIP = TrainConfig(
+    name="ours-grip",
+    setting="ours-grip",
+    task=OURS_TASK,
+    ppo=PPOConfig(learning_rate=5e-5),
+    total_steps=1_100_000,
+    max_minutes=12.0,
+    init_from="runs/ours/checkpoint.pt",
+)
+
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 
@@ -128,27 +138,17 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "Stage 3: the ours run's grasp fine-tuned with the hold and penetration terms.",
         # Starts from the ours run (stage 2) at half its step size: the terms beyond the
         # paper change the grasp only where it fails the physical checks.
-        TrainConfig(
-            name="ours-grip",
-            setting="ours-grip",
-            task=OURS_TASK,
-            ppo=PPOConfig(learning_rate=5e-5),
-            total_steps=1_100_000,
-            max_minutes=12.0,
-            init_from="runs/ours/checkpoint.pt",
-        ),
+        OURS_GRIP,
     ),
     "ours-wrap": (
         "Stage 4: the ours-grip grasp fine-tuned with the current wrist placement.",
         # The three earlier stages were trained with the wrist placement that put small
         # objects 3 mm under the palm (docs/DESIGN.md "Wrist"); this one, at a fifth of the
         # ours run's step size, adapts the grasp to the wrap's depth. The shipped default.
-        TrainConfig(
+        replace(
+            OURS_GRIP,
             name="ours-wrap",
-            setting="ours-grip",
-            task=OURS_TASK,
             ppo=PPOConfig(learning_rate=2e-5),
-            total_steps=1_100_000,
             max_minutes=10.0,
             seed=1,
             init_from="runs/ours-grip/checkpoint.pt",
