@@ -15,6 +15,7 @@ from mimicgrasp.trainer.config import PRESETS, preset_of
 from mimicgrasp.trainer.evaluate import Cell, run_cells
 from mimicgrasp.trainer.export import export_run
 from mimicgrasp.trainer.train import train
+from mimicgrasp.trainer.version import code_version
 
 
 def test_smoke_train_export_evaluate(tmp_path: Path) -> None:
@@ -25,9 +26,14 @@ def test_smoke_train_export_evaluate(tmp_path: Path) -> None:
     assert all(np.isfinite(float(r["loss/value"])) for r in rows)
     for term in ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "total"):
         assert f"reward/{term}" in rows[0]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["code_version"] == code_version()  # recorded when the run started
+    # The card names the code the run was trained with, not the code at export time.
+    (run / "summary.json").write_text(json.dumps({**summary, "code_version": "0.1.0+trained"}))
     path = export_run(run, cfg)  # raises if parity fails
     policy = OnnxPolicy(path)
     assert policy.info.metadata["training_steps"] == str(2 * 4 * 180)
+    assert policy.info.metadata["code_version"] == "0.1.0+trained"
     assert policy.act(np.zeros(OBS_SIZE)).shape == (20,)
     results = run_cells(
         [Cell(str(path), "sphere", 0.75), Cell(str(path), "cube", 0.5)], episodes=1, workers=1

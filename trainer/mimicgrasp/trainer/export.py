@@ -71,7 +71,8 @@ def export_run(run: Path, cfg: TrainConfig) -> Path:
         "training_wall_s": f"{ck['wall']:.0f}",
         "training_machine": summary.get("machine", ""),
         "training_config": json.dumps(asdict(cfg)),
-        "code_version": code_version(),
+        # The code the run started with (runs older than that record name the export's).
+        "code_version": summary.get("code_version") or code_version(),
         "torch_version": torch.__version__,
     }
     path = export_onnx(model, run / f"{cfg.name}.onnx", extra)

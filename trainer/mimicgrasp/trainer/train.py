@@ -25,6 +25,7 @@ from .config import PRESETS, TrainConfig
 from .model import ActorCritic
 from .ppo import gae, ppo_loss
 from .vecenv import TERM_NAMES, VecEnv
+from .version import code_version
 
 
 def seed_everything(seed: int) -> None:
@@ -164,6 +165,7 @@ def train(cfg: TrainConfig) -> Path:
     run = Path(cfg.out_dir) / cfg.name
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    trained_with = code_version()  # read now: the tree may change before the export
     model = build_model(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.ppo.learning_rate, eps=1e-5)
     T = load_default_reference().n_steps
@@ -216,6 +218,7 @@ def train(cfg: TrainConfig) -> Path:
                 "steps": steps,
                 "wall_s": time.perf_counter() - t0,
                 "machine": f"{platform.machine()}, {_cores()} cores",
+                "code_version": trained_with,
             },
             indent=1,
         )
