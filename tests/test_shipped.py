@@ -13,6 +13,7 @@ from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.trainer.config import preset_of
+from mimicgrasp.trainer.evaluate import components
 
 POLICIES = Path(__file__).resolve().parents[1] / "policies"
 SHIPPED = ["default", "paper-imitation", "paper-adaptation", "paper-deepmimic", "paper-ours"]
@@ -26,9 +27,11 @@ def test_shipped_policy_loads_and_has_a_card(name: str) -> None:
     assert int(meta["training_steps"]) > 100_000
     card = (POLICIES / f"{name}.md").read_text()
     assert meta["reward_setting"] in card and "Sim" in card
-    # Every shipped policy is what a preset trains: `mimicgrasp-train <preset>` remakes it.
-    preset = preset_of(json.loads(meta["training_config"]))
-    assert preset is not None and f"preset `{preset}`" in card
+    # Every shipped policy is what presets train: `mimicgrasp-train <preset>` remakes each of
+    # its runs (and `mimicgrasp-compose` a composition of them, docs/TRAINING.md).
+    for part in components(meta):
+        preset = preset_of(json.loads(part["training_config"]))
+        assert preset is not None and f"preset `{preset}`" in card
 
 
 def test_default_policy_grasps() -> None:
@@ -45,6 +48,16 @@ def test_default_policy_holds_small_target_objects(shape: str) -> None:
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, 0.5), seed=0)
     assert res.metrics.hold_success
     assert res.metrics.sim >= 0.9
+    assert res.metrics.max_penetration_mm <= 2.0
+
+
+@pytest.mark.parametrize(("shape", "scale"), [("sphere", 0.3), ("cylinder", 0.3), ("cylinder", 1.2)])
+def test_default_policy_holds_small_and_large_objects(shape: str, scale: float) -> None:
+    """The 3 cm ball, the 2.1 cm and the 8.4 cm cylinders: the stage-4 run alone (the default's
+    policy inside its size band) held none of them; outside the band the default is the
+    chain trained with the current wrist (docs/TRAINING.md "Composition")."""
+    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), seed=0)
+    assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 from mimicgrasp.core.objects import SHAPES
 
@@ -117,6 +118,15 @@ OURS_GRIP = TrainConfig(
     init_from="runs/ours/checkpoint.pt",
 )
 
+OURS_STAGE2 = TrainConfig(
+    name="ours",
+    setting="ours",
+    task=OURS_TASK,
+    total_steps=2_000_000,
+    max_minutes=22.0,
+    init_from="runs/paper-ours/checkpoint.pt",
+)
+
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 
@@ -125,14 +135,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "The default policy: all shapes, wide scales, randomised hands, eq. 5 weights.",
         # Stage 2 of a curriculum: stage 1 is the paper-ours run (spheres, 8 min), whose
         # grasp this run widens to every shape, size and hand within the 30-minute budget.
-        TrainConfig(
-            name="ours",
-            setting="ours",
-            task=OURS_TASK,
-            total_steps=2_000_000,
-            max_minutes=22.0,
-            init_from="runs/paper-ours/checkpoint.pt",
-        ),
+        OURS_STAGE2,
     ),
     "ours-grip": (
         "Stage 3: the ours run's grasp fine-tuned with the hold and penetration terms.",
@@ -153,6 +156,18 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             seed=1,
             init_from="runs/ours-grip/checkpoint.pt",
         ),
+    ),
+    "sizes": (
+        "Stage 2 with the current wrist: every shape, size and hand, from paper-ours (13 min).",
+        # The first stage of the chain trained from the start with the current wrist placement;
+        # named as its shipped run was. With sizes-grip, the default's policy outside its
+        # core size band (compose.py).
+        replace(OURS_STAGE2, name="chain-2", max_minutes=13.0),
+    ),
+    "sizes-grip": (
+        "Stage 3 with the current wrist: the sizes grasp with the hold and penetration terms.",
+        # paper-ours (3.3 min) + sizes (13 min) + this (13 min): 29.4 min in all on 2 cores.
+        replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt"),
     ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
@@ -206,3 +221,13 @@ def preset_of(run_config: dict[str, object]) -> str | None:
 
 def with_overrides(cfg: TrainConfig, **kw: object) -> TrainConfig:
     return replace(cfg, **kw)  # type: ignore[arg-type]
+
+
+def config_from_json(data: dict[str, Any]) -> TrainConfig:
+    """The TrainConfig that ``asdict`` (a run's config.json) wrote; lists become tuples again."""
+
+    def fields(d: dict[str, Any]) -> dict[str, Any]:
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+    rest = {k: v for k, v in data.items() if k not in ("task", "ppo")}
+    return TrainConfig(task=TaskConfig(**fields(data["task"])), ppo=PPOConfig(**data["ppo"]), **fields(rest))

@@ -15,6 +15,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -307,33 +308,61 @@ def _preset_words(cfg: dict[str, object]) -> str:
     return f"preset `{name}`" if name else "no preset (its config is in the ONNX metadata)"
 
 
-def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) -> str:
-    """A policy's card: what it is, how it was trained, and what it scored."""
+def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
+    """The runs in an exported policy: its components if composed (compose.py), else itself
+    (with the band lambda covers entirely)."""
     import json
 
-    info = OnnxPolicy(path).info
-    meta = info.metadata
-    cfg = json.loads(meta.get("training_config", "{}"))
+    if "components" in metadata:
+        parts: list[dict[str, Any]] = json.loads(metadata["components"])
+        return parts
+    return [{**metadata, "scale_band": "all"}]
+
+
+def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
+    """The card's lines on one training run (a policy's own metadata, or a component's)."""
+    import json
+
+    cfg = json.loads(str(meta.get("training_config", "{}")))
     task = cfg.get("task", {})
     wall = float(meta.get("training_wall_s", "nan"))
+    band = meta["scale_band"]
+    where = {"all": "", "outside": " (lambda outside the band)"}.get(str(band), f" (lambda in {band})")
     lines = [
-        f"# Policy `{Path(path).stem}`",
-        "",
-        f"- file: `{Path(path).name}`, sha256 `{info.sha256[:16]}`",
-        f"- run: `{cfg.get('name', '?')}`, {_preset_words(cfg)},"
+        f"- run: `{cfg.get('name', '?')}`{where}, {_preset_words(cfg)},"
         f" reward setting `{meta.get('reward_setting', '?')}`",
         f"- training: {int(meta.get('training_steps', 0)):,} environment steps in {wall / 60:.1f} min "
         f"on {meta.get('training_machine', '?')}",
         f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
         f"randomised hands {task.get('hand_randomisation', 0):.0%} of episodes",
-        f"- trained with code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')};"
-        f" the results below measured with code {code_version()}",
+        f"- trained with code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')}",
     ]
     if cfg.get("init_from"):
         lines.append(
             f"- curriculum: this run started from `{cfg['init_from']}` (the earlier stage, trained on"
             " its own card's task); the steps and time above are this stage's alone"
         )
+    return [indent + line for line in lines]
+
+
+def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) -> str:
+    """A policy's card: what it is, how it was trained, and what it scored."""
+    info = OnnxPolicy(path).info
+    meta = info.metadata
+    parts = components(meta)
+    lines = [
+        f"# Policy `{Path(path).stem}`",
+        "",
+        f"- file: `{Path(path).name}`, sha256 `{info.sha256[:16]}`",
+    ]
+    if len(parts) > 1:
+        lines.append(
+            f"- composed of {len(parts)} runs in one graph, chosen by the object's size lambda"
+            ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"):'
+        )
+    for part in parts:
+        lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
+    lines.append(f"- the results below measured with code {code_version()}")
     lines += [
         "",
         "Results (mimicgrasp-eval, 10 episodes a cell unless the report says otherwise):",

@@ -24,9 +24,15 @@ PARITY_ATOL = 1e-5
 OPSET = 17
 
 
-def export_onnx(model: ActorCritic, path: Path, extra: dict[str, str]) -> Path:
+def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
+    """What the graph holds: a trained model's deterministic policy, or a module that is one
+    already (compose.SizeGatedPolicy)."""
+    return (DeterministicPolicy(model) if isinstance(model, ActorCritic) else model).eval()
+
+
+def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[str, str]) -> Path:
     """Write ``path``; the graph maps raw observations [B, 199] to velocities [B, 20]."""
-    policy = DeterministicPolicy(model).eval()
+    policy = _exported(model)
     dummy = torch.zeros(2, OBS_SIZE)
     torch.onnx.export(
         policy,
@@ -48,36 +54,55 @@ def export_onnx(model: ActorCritic, path: Path, extra: dict[str, str]) -> Path:
     return path
 
 
-def parity_error(model: ActorCritic, path: Path, obs: np.ndarray) -> float:
+def parity_error(model: ActorCritic | torch.nn.Module, path: Path, obs: np.ndarray) -> float:
     """Largest |torch - onnxruntime| over a batch of observations float [B, 199]."""
-    policy = DeterministicPolicy(model).eval()
+    policy = _exported(model)
     with torch.no_grad():
         expected = policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
     got = OnnxPolicy(path).act_batch(obs)
     return float(np.max(np.abs(expected - got)))
 
 
-def export_run(run: Path, cfg: TrainConfig) -> Path:
-    """Export a finished run's checkpoint as ``<run>/<name>.onnx`` with a model card."""
+def load_run(run: Path, cfg: TrainConfig) -> tuple[ActorCritic, dict[str, str]]:
+    """A finished run's trained model, and the metadata that says how it was trained."""
     model = build_model(cfg)
     ck = torch.load(run / "checkpoint.pt", weights_only=True)  # tensors and numbers only
     model.load_state_dict(ck["model"])
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
-    extra = {
+    return model, {
         "name": cfg.name,
-        "version": time.strftime("%Y%m%d", time.gmtime()),
         "reward_setting": cfg.setting,
         "training_steps": str(ck["steps"]),
         "training_wall_s": f"{ck['wall']:.0f}",
         "training_machine": summary.get("machine", ""),
         "training_config": json.dumps(asdict(cfg)),
-        # The code the run started with (runs older than that record name the export's).
-        "code_version": summary.get("code_version") or code_version(),
+        "code_version": summary.get("code_version") or _exported_code_version(run / f"{cfg.name}.onnx"),
         "torch_version": torch.__version__,
     }
-    path = export_onnx(model, run / f"{cfg.name}.onnx", extra)
+
+
+def _exported_code_version(path: Path) -> str:
+    """For runs from before summary.json recorded the code they started with: the version
+    their first export named, else the running code's."""
+    if path.exists():
+        for entry in onnx.load(str(path), load_external_data=False).metadata_props:
+            if entry.key == PREFIX + "code_version":
+                return entry.value
+    return code_version()
+
+
+def export_checked(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[str, str]) -> Path:
+    """``export_onnx`` with the version stamps, failing unless onnxruntime agrees with torch on
+    64 random observations."""
+    path = export_onnx(model, path, {"version": time.strftime("%Y%m%d", time.gmtime()), **extra})
     rng = np.random.default_rng(0)
     err = parity_error(model, path, rng.normal(size=(64, OBS_SIZE)).astype(np.float32))
     if err > PARITY_ATOL:
         raise RuntimeError(f"torch-vs-onnxruntime parity failed: max error {err:.2e} > {PARITY_ATOL}")
     return path
+
+
+def export_run(run: Path, cfg: TrainConfig) -> Path:
+    """Export a finished run's checkpoint as ``<run>/<name>.onnx``."""
+    model, meta = load_run(run, cfg)
+    return export_checked(model, run / f"{cfg.name}.onnx", meta)

@@ -1,0 +1,95 @@
+"""Size-gated composition (trainer/compose.py): one graph, the inner run's policy inside the
+lambda band and the outer run's outside it, with both runs named in the metadata and card."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.observation import OBS_SIZE, SLICES
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import rollout
+from mimicgrasp.trainer.compose import compose, main
+from mimicgrasp.trainer.config import PRESETS, preset_of
+from mimicgrasp.trainer.evaluate import components, model_card
+from mimicgrasp.trainer.export import export_run
+from mimicgrasp.trainer.train import train
+
+BAND = (0.475, 1.075)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """Two one-update smoke runs with different seeds (so different networks), exported
+    alone, and their composition."""
+    root = tmp_path_factory.mktemp("runs")
+    folders = []
+    for seed in (0, 1):
+        cfg = replace(PRESETS["smoke"][1], out_dir=str(root), name=f"s{seed}", seed=seed, total_steps=4 * 180)
+        run = train(cfg)
+        export_run(run, cfg)
+        folders.append(run)
+    out = compose(folders[0], folders[1], BAND, "both", root / "both.onnx")
+    return folders[0], folders[1], out
+
+
+def _alone(run: Path) -> OnnxPolicy:
+    return OnnxPolicy(run / f"{run.name}.onnx")
+
+
+def test_the_band_picks_the_inner_policy_and_elsewhere_the_outer(runs: tuple[Path, Path, Path]) -> None:
+    inner_run, outer_run, both = runs
+    obs = np.random.default_rng(0).normal(size=(8, OBS_SIZE)).astype(np.float32)
+    lams = np.array([0.3, 0.474, 0.475, 0.75, 1.0, 1.075, 1.076, 1.2], np.float32)
+    obs[:, SLICES["scale"].start] = lams
+    got = OnnxPolicy(both).act_batch(obs)
+    inner, outer = _alone(inner_run).act_batch(obs), _alone(outer_run).act_batch(obs)
+    assert not np.allclose(inner, outer)  # the two runs' networks do differ
+    inside = (lams >= BAND[0]) & (lams <= BAND[1])
+    assert inside.tolist() == [False, False, True, True, True, True, False, False]
+    np.testing.assert_allclose(got[inside], inner[inside], atol=1e-6)
+    np.testing.assert_allclose(got[~inside], outer[~inside], atol=1e-6)
+
+
+@pytest.mark.parametrize(("scale", "which"), [(0.75, 0), (0.3, 1), (1.2, 1)])
+def test_a_rollout_through_the_composition_is_that_runs_rollout(
+    runs: tuple[Path, Path, Path], scale: float, which: int
+) -> None:
+    both = OnnxPolicy(runs[2])
+    alone = _alone(runs[which])
+    a = rollout(both, ObjectSpec("cube", scale), seed=3, reward=False)
+    b = rollout(alone, ObjectSpec("cube", scale), seed=3, reward=False)
+    np.testing.assert_allclose(a.trajectory.dof, b.trajectory.dof, atol=1e-9)
+    assert a.metrics.sim == pytest.approx(b.metrics.sim)
+
+
+def test_metadata_and_card_name_both_runs(runs: tuple[Path, Path, Path]) -> None:
+    meta = OnnxPolicy(runs[2]).info.metadata
+    parts = components(meta)
+    assert [p["name"] for p in parts] == ["s0", "s1"]
+    assert parts[0]["scale_band"] == list(BAND) and parts[1]["scale_band"] == "outside"
+    assert int(meta["training_steps"]) == sum(int(p["training_steps"]) for p in parts) == 2 * 4 * 180
+    # Each run's own config is kept: both are the smoke preset but for their length (and seed).
+    assert all(preset_of(json.loads(p["training_config"])) is None for p in parts)
+    first = json.loads(parts[0]["training_config"])
+    assert preset_of({**first, "total_steps": PRESETS["smoke"][1].total_steps}) == "smoke"
+    card = model_card(str(runs[2]), {}, sphere_only=True)
+    assert "composed of 2 runs" in card and "`s0` (lambda in [0.475, 1.075])" in card
+    assert "`s1` (lambda outside the band)" in card
+    # A single run's card has no composition line.
+    assert components(_alone(runs[0]).info.metadata)[0]["scale_band"] == "all"
+    assert "composed" not in model_card(str(runs[0] / "s0.onnx"), {}, sphere_only=True)
+
+
+def test_bad_bands_and_missing_runs_are_refused(runs: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"band must be 0 < lo < hi \(lambda\), got \(1.0, 0.5\)"):
+        compose(runs[0], runs[1], (1.0, 0.5), "x", tmp_path / "x.onnx")
+    with pytest.raises(FileNotFoundError, match="outer run '/nonexistent'"):
+        args = ["--band", "0.5", "1", "--name", "x", "--out", str(tmp_path / "x.onnx")]
+        main([str(runs[0]), "/nonexistent", *args])
+    assert not (tmp_path / "x.onnx").exists()
