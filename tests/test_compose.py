@@ -78,12 +78,12 @@ def test_metadata_and_card_name_both_runs(runs: tuple[Path, Path, Path]) -> None
     assert all(preset_of(json.loads(p["training_config"])) is None for p in parts)
     first = json.loads(parts[0]["training_config"])
     assert preset_of({**first, "total_steps": PRESETS["smoke"][1].total_steps}) == "smoke"
-    card = model_card(str(runs[2]), {}, sphere_only=True)
+    card = model_card(str(runs[2]), {}, sphere_only=True, measured_with="0.1.0+test")
     assert "composed of 2 runs" in card and "`s0` (lambda in [0.475, 1.075])" in card
-    assert "`s1` (lambda outside the band)" in card
+    assert "`s1` (lambda outside the band)" in card and "measured with code 0.1.0+test" in card
     # A single run's card has no composition line.
     assert components(_alone(runs[0]).info.metadata)[0]["scale_band"] == "all"
-    assert "composed" not in model_card(str(runs[0] / "s0.onnx"), {}, sphere_only=True)
+    assert "composed" not in model_card(str(runs[0] / "s0.onnx"), {}, True, "0.1.0+test")
 
 
 def test_bad_bands_and_missing_runs_are_refused(runs: tuple[Path, Path, Path], tmp_path: Path) -> None:

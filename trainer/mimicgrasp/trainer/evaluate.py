@@ -345,7 +345,7 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     return [indent + line for line in lines]
 
 
-def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) -> str:
+def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, measured_with: str) -> str:
     """A policy's card: what it is, how it was trained, and what it scored."""
     info = OnnxPolicy(path).info
     meta = info.metadata
@@ -362,7 +362,7 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool) ->
         )
     for part in parts:
         lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
-    lines.append(f"- the results below measured with code {code_version()}")
+    lines.append(f"- the results below measured with code {measured_with}")
     lines += [
         "",
         "Results (mimicgrasp-eval, 10 episodes a cell unless the report says otherwise):",
@@ -414,6 +414,7 @@ def main(argv: list[str] | None = None) -> None:
             n: str(args.ablation / f"{n}.onnx") for n in ABLATION if (args.ablation / f"{n}.onnx").exists()
         }
     OnnxPolicy(args.policy)  # refuse a mismatched policy before any work
+    version = code_version()  # before this run writes its report into the tree
     t0 = time.perf_counter()
     results = run_cells(plan(args.policy, ablation), args.episodes, args.workers)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -429,13 +430,13 @@ def main(argv: list[str] | None = None) -> None:
             figs.append(curve)
         lines += ["", "## Convergence of the Table 2 runs (Fig. 6)", "", *convergence(args.logs)]
     lines += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
-    lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s with code {code_version()}."]
+    lines += ["", f"Evaluated in {time.perf_counter() - t0:.0f} s with code {version}."]
     text = "\n".join(lines) + "\n"
     (args.out / "EVAL.md").write_text(text)
     if args.cards:
-        Path(args.policy).with_suffix(".md").write_text(model_card(args.policy, results, sphere_only=False))
-        for path in ablation.values():
-            Path(path).with_suffix(".md").write_text(model_card(path, results, sphere_only=True))
+        cards = [(args.policy, False)] + [(path, True) for path in ablation.values()]
+        for path, sphere_only in cards:
+            Path(path).with_suffix(".md").write_text(model_card(path, results, sphere_only, version))
     print(text)
     bad = [c for c, r in results.items() if not all(math.isfinite(v) for v in (r.sim, r.eta, r.slip_mm))]
     if bad:
