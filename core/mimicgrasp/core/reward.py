@@ -69,6 +69,9 @@ SETTINGS: dict[str, RewardSetting] = {
     "ours-hold": RewardSetting("ours-hold", 1.0, 1.0, "ramp", w_hold=0.1),
     # ours-hold plus the penetration term: hold the object without sinking into it.
     "ours-grip": RewardSetting("ours-grip", 1.0, 1.0, "ramp", w_hold=0.1, w_pen=0.2),
+    # ours-grip with half the adaptive weight, for a last stage: the fingers close on the
+    # object less far past the reference (run chain-4b, README "Numbers").
+    "ours-track": RewardSetting("ours-track", 1.0, 0.5, "ramp", w_hold=0.1, w_pen=0.2),
 }
 PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours")
 WEIGHTS = RewardWeights()
