@@ -52,7 +52,7 @@ def compose(inner_run: Path, outer_run: Path, band: tuple[float, float], name: s
     loaded: list[tuple[nn.Module, dict[str, str]]] = []
     for role, run in (("inner", inner_run), ("outer", outer_run)):
         if not (run / "config.json").exists() or not (run / "checkpoint.pt").exists():
-            raise FileNotFoundError(f"{role} run {str(run)!r} has no config.json and checkpoint.pt")
+            raise FileNotFoundError(f"{role} run {str(run)!r} needs config.json and checkpoint.pt")
         cfg = config_from_json(json.loads((run / "config.json").read_text()))
         model, meta = load_run(run, cfg)
         loaded.append((DeterministicPolicy(model), meta))
