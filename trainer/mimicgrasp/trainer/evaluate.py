@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import multiprocessing as mp
 import time
@@ -311,8 +312,6 @@ def _preset_words(cfg: dict[str, object]) -> str:
 def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
     """The runs in an exported policy: its components if composed (compose.py), else itself
     (with the band lambda covers entirely)."""
-    import json
-
     if "components" in metadata:
         parts: list[dict[str, Any]] = json.loads(metadata["components"])
         return parts
@@ -321,8 +320,6 @@ def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
 
 def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     """The card's lines on one training run (a policy's own metadata, or a component's)."""
-    import json
-
     cfg = json.loads(str(meta.get("training_config", "{}")))
     task = cfg.get("task", {})
     wall = float(meta.get("training_wall_s", "nan"))
