@@ -94,3 +94,9 @@ def test_a_run_is_known_by_its_preset() -> None:
     assert preset_of(as_json(cfg)) == "ours-wrap"
     assert preset_of(as_json(replace(cfg, seed=2))) is None
     assert preset_of(as_json(replace(cfg, ppo=replace(cfg.ppo, learning_rate=5e-5)))) is None
+    # A run older than a field (here the task's uniform_hand_share) had its default.
+    older = as_json(cfg)
+    del older["task"]["uniform_hand_share"]  # type: ignore[attr-defined]
+    assert preset_of(older) == "ours-wrap"
+    assert preset_of({**as_json(cfg), "no_such_field": 1}) is None
+

@@ -8,7 +8,7 @@ import pytest
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.trainer.config import TaskConfig
-from mimicgrasp.trainer.vecenv import FAILURE_REWARD, TERM_NAMES, VecEnv
+from mimicgrasp.trainer.vecenv import FAILURE_REWARD, TERM_NAMES, VecEnv, sample_task
 
 from .conftest import starve_arena
 
@@ -54,3 +54,28 @@ def test_a_worker_error_reaches_the_trainer_with_its_traceback() -> None:
         vec.reset()
         with pytest.raises(RuntimeError, match=r"(?s)environment worker 0 failed:.*finite velocities"):
             vec.step(actions)
+
+
+def test_uniform_hands_are_whole_hands_and_leave_other_runs_draws_alone() -> None:
+    """A task with uniform_hand_share draws smaller and larger hands (every finger and segment
+    one scale, in finger_scale_range); a task without it draws exactly what it drew before
+    the share existed, so that older runs remake."""
+    whole = TaskConfig(hand_randomisation=1.0, uniform_hand_share=1.0, finger_scale_range=(0.7, 1.3))
+    rng = np.random.default_rng(0)
+    scales = []
+    for _ in range(50):
+        _, hand = sample_task(rng, whole)
+        flat = {v for row in hand.finger_scale for v in row}
+        assert len(flat) == 1
+        scales.append(flat.pop())
+    assert min(scales) >= 0.7 and max(scales) <= 1.3 and max(scales) - min(scales) > 0.4
+
+    per_finger = TaskConfig(hand_randomisation=1.0)
+    rng = np.random.default_rng(3)
+    _, hand = sample_task(rng, per_finger)
+    rng = np.random.default_rng(3)
+    rng.choice(list(per_finger.shapes)), rng.uniform(0.5, 1.0), rng.uniform(0.0, 0.0, 2)
+    assert rng.random() < 1.0
+    expected = [round(float(v), 2) for v in rng.uniform(0.7, 1.3, 5)]
+    assert [row[0] for row in hand.finger_scale] == expected
+    assert len({row[0] for row in hand.finger_scale}) == 5

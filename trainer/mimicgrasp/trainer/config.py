@@ -24,6 +24,10 @@ class TaskConfig:
     """Probability that an episode's hand gets random per-finger length scales."""
     finger_scale_range: tuple[float, float] = (0.7, 1.3)
     """Per-finger scale range of randomised hands."""
+    uniform_hand_share: float = 0.0
+    """Share of the randomised hands whose fingers all get one scale from finger_scale_range:
+    a smaller or larger hand, as section 5.3's 0.7x and 1.3x hands are. The rest get one scale
+    per finger."""
     offset_jitter_m: float = 0.0
     """Uniform +/- jitter of the object's position on the table."""
 
@@ -169,6 +173,21 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # paper-ours (3.3 min) + sizes (13 min) + this (13 min): 29.4 min in all on 2 cores.
         replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt"),
     ),
+    "hands": (
+        "The ours-wrap grasp fine-tuned on smaller, larger and uneven hands (8 min).",
+        # From wrap-c (the ours-wrap run): three episodes in four get a randomised hand, six
+        # in ten of those a whole hand of one scale; lambda only over the band where the
+        # default uses this run, for the hands other than the standard one (compose.py).
+        replace(
+            OURS_GRIP,
+            name="hands-a",
+            task=replace(OURS_TASK, scale_range=(0.45, 1.1), hand_randomisation=0.75, uniform_hand_share=0.6),
+            ppo=PPOConfig(learning_rate=2e-5),
+            max_minutes=8.0,
+            seed=2,
+            init_from="runs/wrap-c/checkpoint.pt",
+        ),
+    ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
         replace(ABLATION, name="paper-ours", setting="ours"),
@@ -212,7 +231,11 @@ def preset_of(run_config: dict[str, object]) -> str | None:
     def learned(cfg: dict[str, object]) -> dict[str, object]:
         return {k: v for k, v in cfg.items() if k not in RUN_ONLY_FIELDS}
 
-    target = learned(run_config)
+    try:  # a run older than a field has that field's default
+        complete = asdict(config_from_json(dict(run_config)))
+    except (TypeError, KeyError):  # a field this version no longer has, or not a config
+        return None
+    target = learned(json.loads(json.dumps(complete)))
     for name, (_, cfg) in PRESETS.items():
         if learned(json.loads(json.dumps(asdict(cfg)))) == target:
             return name

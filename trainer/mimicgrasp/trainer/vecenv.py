@@ -49,7 +49,11 @@ def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec,
     hand = HandSpec()
     if rng.random() < task.hand_randomisation:
         flo, fhi = task.finger_scale_range
-        hand = HandSpec.from_scale([round(float(v), 2) for v in rng.uniform(flo, fhi, 5)])
+        # The share is drawn only when it is set, so that runs without it keep their draws.
+        if task.uniform_hand_share and rng.random() < task.uniform_hand_share:
+            hand = HandSpec.from_scale(round(float(rng.uniform(flo, fhi)), 2))
+        else:
+            hand = HandSpec.from_scale([round(float(v), 2) for v in rng.uniform(flo, fhi, 5)])
     return obj, hand
 
 
