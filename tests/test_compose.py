@@ -10,9 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mimicgrasp.core import env
+from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE, SLICES
 from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.trainer.compose import compose, main
 from mimicgrasp.trainer.config import PRESETS, preset_of
@@ -24,18 +27,30 @@ BAND = (0.475, 1.075)
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
-    """Two one-update smoke runs with different seeds (so different networks), exported
-    alone, and their composition."""
+def three(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Three one-update smoke runs with different seeds (so different networks), each
+    exported alone."""
     root = tmp_path_factory.mktemp("runs")
     folders = []
-    for seed in (0, 1):
+    for seed in (0, 1, 2):
         cfg = replace(PRESETS["smoke"][1], out_dir=str(root), name=f"s{seed}", seed=seed, total_steps=4 * 180)
         run = train(cfg)
         export_run(run, cfg)
         folders.append(run)
-    out = compose(folders[0], folders[1], BAND, "both", root / "both.onnx")
-    return folders[0], folders[1], out
+    return folders
+
+
+@pytest.fixture(scope="module")
+def runs(three: list[Path]) -> tuple[Path, Path, Path]:
+    """Two runs and their size-gated composition."""
+    out = compose(three[0], three[1], BAND, "both", three[0].parent / "both.onnx")
+    return three[0], three[1], out
+
+
+@pytest.fixture(scope="module")
+def hand_gated(three: list[Path]) -> Path:
+    """s0 in the band for the standard hand, s2 in the band for every other hand, s1 outside."""
+    return compose(three[0], three[1], BAND, "all3", three[0].parent / "all3.onnx", hands_run=three[2])
 
 
 def _alone(run: Path) -> OnnxPolicy:
@@ -92,4 +107,69 @@ def test_bad_bands_and_missing_runs_are_refused(runs: tuple[Path, Path, Path], t
     with pytest.raises(FileNotFoundError, match="outer run '/nonexistent'"):
         args = ["--band", "0.5", "1", "--name", "x", "--out", str(tmp_path / "x.onnx")]
         main([str(runs[0]), "/nonexistent", *args])
+    assert not (tmp_path / "x.onnx").exists()
+
+
+# Hands the gate must call standard (within 1% in every segment it sees, or different only in
+# the distal segments it cannot see) and hands it must not.
+STANDARD = {
+    "standard": HandSpec(),
+    "0.5% longer": HandSpec.from_scale(1.005),
+    "distal only": HandSpec.from_scale([[1.0, 1.0, 1.3]] * 5),
+}
+OTHER = {
+    "short": HAND_PRESETS["short"],
+    "long": HAND_PRESETS["long"],
+    "mixed": HAND_PRESETS["mixed"],
+    "2% shorter": HandSpec.from_scale(0.98),
+    "one finger": HandSpec.from_scale([1.0, 1.0, 1.0, 1.0, 1.1]),
+}
+
+
+def _first_obs(hand: HandSpec, scale: float) -> np.ndarray:
+    _, obs = env.reset(np.random.default_rng(0), ObjectSpec("sphere", scale), hand, load_default_reference())
+    return obs.astype(np.float32)
+
+
+def test_the_hand_gate_picks_by_the_hand_the_observation_shows(three: list[Path], hand_gated: Path) -> None:
+    gated = OnnxPolicy(hand_gated)
+    s0, s1, s2 = (_alone(r) for r in three)
+    for hands, inside in ((STANDARD, s0), (OTHER, s2)):
+        for name, hand in hands.items():
+            obs = np.stack([_first_obs(hand, 0.75), _first_obs(hand, 0.3), _first_obs(hand, 1.2)])
+            got = gated.act_batch(obs)
+            np.testing.assert_allclose(got[0], inside.act_batch(obs[:1])[0], atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(got[1:], s1.act_batch(obs[1:]), atol=1e-6, err_msg=name)
+    assert not np.allclose(s0.act_batch(obs[:1]), s2.act_batch(obs[:1]))  # the two do differ
+
+
+@pytest.mark.parametrize(("hand", "which"), [("normal", 0), ("short", 2), ("mixed", 2)])
+def test_a_rollout_through_the_hand_gate_is_that_runs_rollout(
+    three: list[Path], hand_gated: Path, hand: str, which: int
+) -> None:
+    obj, spec = ObjectSpec("cylinder", 0.75), HAND_PRESETS[hand]
+    a = rollout(OnnxPolicy(hand_gated), obj, spec, seed=1, reward=False)
+    b = rollout(_alone(three[which]), obj, spec, seed=1, reward=False)
+    np.testing.assert_allclose(a.trajectory.dof, b.trajectory.dof, atol=1e-9)
+
+
+def test_the_hand_gated_card_and_metadata_name_all_three_runs(hand_gated: Path) -> None:
+    meta = OnnxPolicy(hand_gated).info.metadata
+    parts = components(meta)
+    assert [(p["name"], p["scale_band"], p["hands"]) for p in parts] == [
+        ("s0", list(BAND), "standard"),
+        ("s2", list(BAND), "retargeted"),
+        ("s1", "outside", "all"),
+    ]
+    assert int(meta["training_steps"]) == 3 * 4 * 180
+    card = model_card(str(hand_gated), {}, sphere_only=True, measured_with="0.1.0+test")
+    assert "composed of 3 runs in one graph, chosen by the object's size lambda and the hand's size" in card
+    assert "`s0` (lambda in [0.475, 1.075], the standard hand)" in card
+    assert "`s2` (lambda in [0.475, 1.075], every other hand)" in card
+
+
+def test_a_missing_hands_run_is_refused(three: list[Path], tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="hands run '/nonexistent'"):
+        args = ["--band", "0.5", "1", "--hands", "/nonexistent", "--name", "x"]
+        main([str(three[0]), str(three[1]), *args, "--out", str(tmp_path / "x.onnx")])
     assert not (tmp_path / "x.onnx").exists()

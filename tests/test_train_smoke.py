@@ -100,3 +100,15 @@ def test_a_run_is_known_by_its_preset() -> None:
     assert preset_of(older) == "ours-wrap"
     assert preset_of({**as_json(cfg), "no_such_field": 1}) is None
 
+
+def test_the_reports_other_hands_are_real_hands() -> None:
+    """Every hand the report adds to the paper's is a valid HandSpec of the scales its name
+    gives, and a cell runs on it."""
+    from mimicgrasp.core.hand import HandSpec
+    from mimicgrasp.trainer.evaluate import OTHER_HANDS, hand_of, run_cell
+
+    for name, scale in OTHER_HANDS.items():
+        assert hand_of(name) == HandSpec.from_scale(scale) != HandSpec()
+    assert hand_of("short") == HandSpec.from_scale(0.7)
+    result = run_cell((Cell("replay", "sphere", 0.75, "per-finger B (1.25, 0.9, 1.1, 0.8, 1.0)"), 1))
+    assert 0.0 <= result.sim <= 1.0 and result.pen_mm >= 0.0

@@ -1,11 +1,14 @@
-"""Size-gated composition: two trained runs in one ONNX graph, chosen per observation by the
-object's size factor lambda (observation field ``scale``). docs/TRAINING.md "Composition".
+"""Gated composition: trained runs in one ONNX graph, chosen per observation by the object's
+size factor lambda (observation field ``scale``) and, optionally, by the hand's size (the
+segment lengths that the observation's joint anchors show). docs/TRAINING.md "Composition".
 
-The inner run acts while lambda lies in its band, the outer run everywhere else. The graph's
-inputs, outputs and contract are a single policy's, so the core, the server and the
-evaluation load it like any other; the metadata names both runs.
+The inner run acts while lambda lies in its band, the outer run everywhere else; with
+``--hands``, a third run takes the inner run's place in the band for every hand other than
+the standard one. The graph's inputs, outputs and contract are a single policy's, so the
+core, the server and the evaluation load it like any other; the metadata names every run.
 
-    mimicgrasp-compose runs/wrap-c runs/chain-3 --band 0.475 1.075 --name default --out policies/default.onnx
+    mimicgrasp-compose runs/wrap-c runs/chain-3 --band 0.475 1.075 --hands runs/wrap-h \
+        --name default --out policies/default.onnx
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.joints import FINGERS
 from mimicgrasp.core.observation import SLICES
 
 from .config import config_from_json
@@ -25,6 +30,11 @@ from .export import export_checked, load_run
 from .model import DeterministicPolicy
 
 SCALE_INDEX = SLICES["scale"].start
+JOINT_POS = SLICES["joint_pos"]
+# A hand is the standard one while every proximal and middle segment it shows is within this
+# fraction of the standard hand's length (hand.py); the distal segments end at the fingertip,
+# which the joint anchors do not show, so a hand that differs only there counts as standard.
+HAND_TOLERANCE = 0.01
 
 
 class SizeGatedPolicy(nn.Module):
@@ -43,25 +53,62 @@ class SizeGatedPolicy(nn.Module):
         return torch.where(inside, self.inner(obs), self.outer(obs))
 
 
-def compose(inner_run: Path, outer_run: Path, band: tuple[float, float], name: str, out: Path) -> Path:
-    """Write ``out``, the composition of two finished runs (folders with config.json and
-    checkpoint.pt); parity-checked like a single run's export."""
+class HandGatedPolicy(nn.Module):
+    """raw observation float32 [B, 199] -> velocities float32 [B, 20]: ``standard``'s for the
+    standard hand (every proximal and middle segment within HAND_TOLERANCE of its length),
+    ``retargeted``'s for any other (both run)."""
+
+    def __init__(self, standard: nn.Module, retargeted: nn.Module) -> None:
+        super().__init__()
+        self.standard, self.retargeted = standard, retargeted
+        hand = HandSpec()
+        lengths = [[hand.segment_length(f, s) for s in (0, 1)] for f in FINGERS]
+        self.lengths: torch.Tensor
+        self.register_buffer("lengths", torch.tensor(lengths, dtype=torch.float32))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        anchors = obs[:, JOINT_POS].reshape(-1, len(FINGERS), 3, 3)  # finger, joint, xyz
+        step = anchors[:, :, 1:] - anchors[:, :, :-1]  # proximal, middle segment vectors
+        ratio = torch.sqrt((step * step).sum(dim=-1)) / self.lengths
+        standard = ((ratio - 1.0).abs() <= HAND_TOLERANCE).flatten(1).all(dim=1, keepdim=True)
+        return torch.where(standard, self.standard(obs), self.retargeted(obs))
+
+
+def _load(role: str, run: Path) -> tuple[nn.Module, dict[str, str]]:
+    if not (run / "config.json").exists() or not (run / "checkpoint.pt").exists():
+        raise FileNotFoundError(f"{role} run {str(run)!r} needs config.json and checkpoint.pt")
+    cfg = config_from_json(json.loads((run / "config.json").read_text()))
+    model, meta = load_run(run, cfg)
+    return DeterministicPolicy(model), meta
+
+
+def compose(
+    inner_run: Path,
+    outer_run: Path,
+    band: tuple[float, float],
+    name: str,
+    out: Path,
+    hands_run: Path | None = None,
+) -> Path:
+    """Write ``out``, the composition of finished runs (folders with config.json and
+    checkpoint.pt): ``inner_run`` inside the lambda band (for the standard hand only when
+    ``hands_run`` is given, which acts there for every other hand), ``outer_run`` outside it.
+    Parity-checked like a single run's export."""
     lo, hi = band
     if not 0.0 < lo < hi:
         raise ValueError(f"band must be 0 < lo < hi (lambda), got {band}")
-    loaded: list[tuple[nn.Module, dict[str, str]]] = []
-    for role, run in (("inner", inner_run), ("outer", outer_run)):
-        if not (run / "config.json").exists() or not (run / "checkpoint.pt").exists():
-            raise FileNotFoundError(f"{role} run {str(run)!r} needs config.json and checkpoint.pt")
-        cfg = config_from_json(json.loads((run / "config.json").read_text()))
-        model, meta = load_run(run, cfg)
-        loaded.append((DeterministicPolicy(model), meta))
-    (inner, inner_meta), (outer, outer_meta) = loaded
+    inner, inner_meta = _load("inner", inner_run)
+    outer, outer_meta = _load("outer", outer_run)
+    components: list[dict[str, Any]] = [{**inner_meta, "scale_band": [lo, hi], "hands": "all"}]
+    if hands_run is not None:
+        retargeted, hands_meta = _load("hands", hands_run)
+        inner = HandGatedPolicy(inner, retargeted)
+        components = [
+            {**inner_meta, "scale_band": [lo, hi], "hands": "standard"},
+            {**hands_meta, "scale_band": [lo, hi], "hands": "retargeted"},
+        ]
+    components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
     policy = SizeGatedPolicy(inner, outer, (lo, hi))
-    components: list[dict[str, Any]] = [
-        {**inner_meta, "scale_band": [lo, hi]},
-        {**outer_meta, "scale_band": "outside"},
-    ]
     settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,
@@ -82,10 +129,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("inner", type=Path, help="run folder whose policy acts inside the band")
     ap.add_argument("outer", type=Path, help="run folder whose policy acts outside it")
     ap.add_argument("--band", type=float, nargs=2, metavar=("LO", "HI"), required=True, help="lambda band")
+    ap.add_argument(
+        "--hands",
+        type=Path,
+        metavar="RUN",
+        help="run folder whose policy acts inside the band for every hand but the standard one",
+    )
     ap.add_argument("--name", required=True, help="the policy's name (metadata)")
     ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     args = ap.parse_args(argv)
-    path = compose(args.inner, args.outer, (args.band[0], args.band[1]), args.name, args.out)
+    path = compose(args.inner, args.outer, (args.band[0], args.band[1]), args.name, args.out, args.hands)
     print(f"exported {path}")
 
 

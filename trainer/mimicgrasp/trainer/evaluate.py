@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
-from mimicgrasp.core.hand import HAND_PRESETS
+from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
@@ -37,6 +37,22 @@ PAPER_TABLE4 = {0.3: (0.7421, 0.0752), 1.2: (0.6796, 0.0673), 0.75: (0.8588, 0.0
 ABLATION = ("paper-imitation", "paper-adaptation", "paper-deepmimic", "paper-ours")
 TRAIN_SCALES = (0.5, 0.75, 1.0)
 HANDS = ("short", "long", "mixed")  # the retargeted presets of hand.HAND_PRESETS
+# Hands between and beside the paper's, that users send (finger_scale): whole hands a little
+# smaller or larger, and two with a scale per finger (thumb to little). The report measures
+# the default on them too, so that no claim rests on the paper's three hands alone.
+OTHER_HANDS: dict[str, float | tuple[float, ...]] = {
+    "0.85x": 0.85,
+    "0.95x": 0.95,
+    "1.05x": 1.05,
+    "1.15x": 1.15,
+    "per-finger A (0.8, 1.2, 0.9, 1.1, 0.75)": (0.8, 1.2, 0.9, 1.1, 0.75),
+    "per-finger B (1.25, 0.9, 1.1, 0.8, 1.0)": (1.25, 0.9, 1.1, 0.8, 1.0),
+}
+
+
+def hand_of(name: str) -> HandSpec:
+    """A cell's hand: a preset of hand.HAND_PRESETS or one of OTHER_HANDS."""
+    return HAND_PRESETS[name] if name in HAND_PRESETS else HandSpec.from_scale(OTHER_HANDS[name])
 
 
 @dataclass(frozen=True)
@@ -84,7 +100,7 @@ def run_cell(args: tuple[Cell, int]) -> CellResult:
     policy = make_policy(cell.policy)
     episodes_ = []
     for s in range(episodes):
-        m = rollout(policy, ObjectSpec(cell.shape, cell.scale), HAND_PRESETS[cell.hand], seed=s).metrics
+        m = rollout(policy, ObjectSpec(cell.shape, cell.scale), hand_of(cell.hand), seed=s).metrics
         episodes_.append(
             CellResult(
                 cell,
@@ -178,6 +194,9 @@ def report(
     for hand in HANDS:
         for label, pol in pols.items():
             out.append(_row(f"{hand} hand, {label}", _mean(results, pol, SHAPES, TRAIN_SCALES, hand)))
+    out += ["", "## Other hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", HEADER]
+    for hand in OTHER_HANDS:
+        out.append(_row(f"{hand} hand, learned", _mean(results, default, SHAPES, TRAIN_SCALES, hand)))
     return out
 
 
@@ -194,6 +213,7 @@ def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
     cells: list[Cell] = []
     for pol in (default, "replay", "curl"):
         cells += [Cell(pol, *c) for group in TARGET_GROUPS.values() for c in group]
+    cells += [Cell(default, s, lam, h) for h in OTHER_HANDS for s in SHAPES for lam in TRAIN_SCALES]
     for path in ablation.values():
         cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
     return list(dict.fromkeys(cells))
@@ -311,11 +331,13 @@ def _preset_words(cfg: dict[str, object]) -> str:
 
 def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
     """The runs in an exported policy: its components if composed (compose.py), else itself
-    (with the band lambda covers entirely)."""
+    (with the band lambda covers entirely). Each names its lambda band ("scale_band": [lo, hi],
+    "outside" or "all") and the hands it acts for ("hands": "standard", "retargeted" or "all";
+    compositions written before the hand gate have none, so "all")."""
     if "components" in metadata:
         parts: list[dict[str, Any]] = json.loads(metadata["components"])
-        return parts
-    return [{**metadata, "scale_band": "all"}]
+        return [{"hands": "all", **part} for part in parts]
+    return [{**metadata, "scale_band": "all", "hands": "all"}]
 
 
 def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
@@ -324,7 +346,9 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     task = cfg.get("task", {})
     wall = float(meta.get("training_wall_s", "nan"))
     band = meta["scale_band"]
-    where = {"all": "", "outside": " (lambda outside the band)"}.get(str(band), f" (lambda in {band})")
+    where = {"all": "", "outside": "lambda outside the band"}.get(str(band), f"lambda in {band}")
+    hands = {"standard": "the standard hand", "retargeted": "every other hand"}.get(meta["hands"])
+    where = " (" + ", ".join(filter(None, [where, hands])) + ")" if where or hands else ""
     lines = [
         f"- run: `{cfg.get('name', '?')}`{where}, {_preset_words(cfg)},"
         f" reward setting `{meta.get('reward_setting', '?')}`",
@@ -355,7 +379,8 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
     if len(parts) > 1:
         lines.append(
             f"- composed of {len(parts)} runs in one graph, chosen by the object's size lambda"
-            ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"):'
+            + (" and the hand's size" if any(p["hands"] != "all" for p in parts) else "")
+            + ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"):'
         )
     for part in parts:
         lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
@@ -377,6 +402,8 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
             lines.append(_row(f"all shapes, lambda {lam}", _mean(results, path, SHAPES, [lam])))
         for hand in HANDS:
             lines.append(_row(f"{hand} hand", _mean(results, path, SHAPES, TRAIN_SCALES, hand)))
+        others = [_mean(results, path, SHAPES, TRAIN_SCALES, h) for h in OTHER_HANDS]
+        lines.append(_row(f"the {len(others)} other hands of the report", _aggregate(others[0].cell, others)))
     return "\n".join(lines) + "\n"
 
 
