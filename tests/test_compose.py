@@ -173,3 +173,13 @@ def test_a_missing_hands_run_is_refused(three: list[Path], tmp_path: Path) -> No
         args = ["--band", "0.5", "1", "--hands", "/nonexistent", "--name", "x"]
         main([str(three[0]), str(three[1]), *args, "--out", str(tmp_path / "x.onnx")])
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_runs_with_different_action_heads_are_refused(three: list[Path], tmp_path: Path) -> None:
+    """The graph applies one action head to the chosen run's output, so a run that acts in raw
+    velocities cannot join runs that correct the reference's."""
+    cfg = replace(PRESETS["smoke"][1], out_dir=str(tmp_path), name="raw", residual=False, total_steps=4 * 180)
+    raw = train(cfg)
+    with pytest.raises(ValueError, match="the hands run's action head differs from the inner run's"):
+        compose(three[0], three[1], BAND, "x", tmp_path / "x.onnx", hands_run=raw)
+    assert not (tmp_path / "x.onnx").exists()

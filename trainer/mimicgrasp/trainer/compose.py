@@ -27,7 +27,7 @@ from mimicgrasp.core.observation import SLICES
 
 from .config import config_from_json
 from .export import export_checked, load_run
-from .model import DeterministicPolicy
+from .model import ActionHead, ActorCritic
 
 SCALE_INDEX = SLICES["scale"].start
 JOINT_POS = SLICES["joint_pos"]
@@ -37,10 +37,38 @@ JOINT_POS = SLICES["joint_pos"]
 HAND_TOLERANCE = 0.01
 
 
+# The gates choose between the runs' normalised actions u (observation normaliser and actor
+# of each run); the composed graph then applies the action head once, since every run's head
+# is the same function of the observation (compose() checks it). Rows are independent, so
+# head(where(c, u1, u2)) is exactly where(c, head(u1), head(u2)).
+
+
+class Actor(nn.Module):
+    """One run's raw observation float32 [B, 199] -> normalised action u [B, 20]."""
+
+    def __init__(self, model: ActorCritic) -> None:
+        super().__init__()
+        self.norm, self.actor = model.norm, model.actor
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.norm(obs))
+
+
+class Headed(nn.Module):
+    """What is exported: raw observation -> velocities float32 [B, 20], the head over ``u``."""
+
+    def __init__(self, u: nn.Module, head: ActionHead) -> None:
+        super().__init__()
+        self.u, self.head = u, head
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(obs, self.u(obs))
+
+
 class SizeGatedPolicy(nn.Module):
-    """raw observation float32 [B, 199] -> velocities float32 [B, 20]: ``inner``'s where
-    band[0] <= lambda <= band[1], ``outer``'s elsewhere (both run; the MLPs cost microseconds
-    against the physics step)."""
+    """raw observation float32 [B, 199] -> u [B, 20]: ``inner``'s where band[0] <= lambda <=
+    band[1], ``outer``'s elsewhere (both run; the MLPs cost microseconds against the physics
+    step)."""
 
     def __init__(self, inner: nn.Module, outer: nn.Module, band: tuple[float, float]) -> None:
         super().__init__()
@@ -54,7 +82,7 @@ class SizeGatedPolicy(nn.Module):
 
 
 class HandGatedPolicy(nn.Module):
-    """raw observation float32 [B, 199] -> velocities float32 [B, 20]: ``standard``'s for the
+    """raw observation float32 [B, 199] -> u [B, 20]: ``standard``'s for the
     standard hand (every proximal and middle segment within HAND_TOLERANCE of its length),
     ``retargeted``'s for any other (both run)."""
 
@@ -62,24 +90,42 @@ class HandGatedPolicy(nn.Module):
         super().__init__()
         self.standard, self.retargeted = standard, retargeted
         hand = HandSpec()
-        lengths = [[hand.segment_length(f, s) for s in (0, 1)] for f in FINGERS]
-        self.lengths: torch.Tensor
-        self.register_buffer("lengths", torch.tensor(lengths, dtype=torch.float32))
+        lengths = torch.tensor([[hand.segment_length(f, s) for s in (0, 1)] for f in FINGERS])
+        # Squared bounds, so that the graph compares squared lengths and takes no root.
+        self.lo2: torch.Tensor
+        self.hi2: torch.Tensor
+        self.register_buffer("lo2", ((1.0 - HAND_TOLERANCE) * lengths).square().to(torch.float32))
+        self.register_buffer("hi2", ((1.0 + HAND_TOLERANCE) * lengths).square().to(torch.float32))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         anchors = obs[:, JOINT_POS].reshape(-1, len(FINGERS), 3, 3)  # finger, joint, xyz
         step = anchors[:, :, 1:] - anchors[:, :, :-1]  # proximal, middle segment vectors
-        ratio = torch.sqrt((step * step).sum(dim=-1)) / self.lengths
-        standard = ((ratio - 1.0).abs() <= HAND_TOLERANCE).flatten(1).all(dim=1, keepdim=True)
+        length2 = (step * step).sum(dim=-1)
+        outside = torch.maximum(self.lo2 - length2, length2 - self.hi2)  # > 0: off by > tolerance
+        standard = outside.flatten(1).amax(dim=1, keepdim=True) <= 0.0
         return torch.where(standard, self.standard(obs), self.retargeted(obs))
 
 
-def _load(role: str, run: Path) -> tuple[nn.Module, dict[str, str]]:
+def _load(role: str, run: Path) -> tuple[ActorCritic, dict[str, str]]:
     if not (run / "config.json").exists() or not (run / "checkpoint.pt").exists():
         raise FileNotFoundError(f"{role} run {str(run)!r} needs config.json and checkpoint.pt")
-    cfg = config_from_json(json.loads((run / "config.json").read_text()))
-    model, meta = load_run(run, cfg)
-    return DeterministicPolicy(model), meta
+    return load_run(run, config_from_json(json.loads((run / "config.json").read_text())))
+
+
+def _shared_head(models: dict[str, ActorCritic]) -> ActionHead:
+    """The one action head of every run; runs whose heads differ (a residual run and a raw one)
+    cannot share a graph's head."""
+    (first_role, first), *rest = models.items()
+    for role, model in rest:
+        same = model.head.scale == first.head.scale and torch.equal(
+            model.head.ref_velocity, first.head.ref_velocity
+        )
+        if not same:
+            raise ValueError(
+                f"the {role} run's action head differs from the {first_role} run's (residual or"
+                " reference velocities): compose runs trained with the same head"
+            )
+    return first.head
 
 
 def compose(
@@ -97,18 +143,21 @@ def compose(
     lo, hi = band
     if not 0.0 < lo < hi:
         raise ValueError(f"band must be 0 < lo < hi (lambda), got {band}")
-    inner, inner_meta = _load("inner", inner_run)
-    outer, outer_meta = _load("outer", outer_run)
+    inner_model, inner_meta = _load("inner", inner_run)
+    outer_model, outer_meta = _load("outer", outer_run)
+    models = {"inner": inner_model, "outer": outer_model}
+    inner: nn.Module = Actor(inner_model)
     components: list[dict[str, Any]] = [{**inner_meta, "scale_band": [lo, hi], "hands": "all"}]
     if hands_run is not None:
-        retargeted, hands_meta = _load("hands", hands_run)
-        inner = HandGatedPolicy(inner, retargeted)
+        hands_model, hands_meta = _load("hands", hands_run)
+        models["hands"] = hands_model
+        inner = HandGatedPolicy(inner, Actor(hands_model))
         components = [
             {**inner_meta, "scale_band": [lo, hi], "hands": "standard"},
             {**hands_meta, "scale_band": [lo, hi], "hands": "retargeted"},
         ]
     components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
-    policy = SizeGatedPolicy(inner, outer, (lo, hi))
+    policy = Headed(SizeGatedPolicy(inner, Actor(outer_model), (lo, hi)), _shared_head(models))
     settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,
