@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mimicgrasp.core.hand import HAND_PRESETS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
@@ -57,6 +58,16 @@ def test_default_policy_holds_small_and_large_objects(shape: str, scale: float) 
     policy inside its size band) held none of them; outside the band the default is the
     chain trained with the current wrist (docs/TRAINING.md "Composition")."""
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), seed=0)
+    assert res.metrics.hold_success
+    assert res.metrics.max_penetration_mm <= 2.0
+
+
+@pytest.mark.parametrize(("hand", "shape", "scale"), [("long", "cylinder", 0.5), ("short", "cylinder", 1.0)])
+def test_default_policy_holds_what_the_retargeted_hands_dropped(hand: str, shape: str, scale: float) -> None:
+    """The long hand's 3.5 cm and the short hand's 7 cm cylinder: the stage-4 run alone dropped
+    both; for every hand but the standard one the default's band is the hands run
+    (docs/TRAINING.md "Composition")."""
+    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), HAND_PRESETS[hand], seed=0)
     assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0
 
