@@ -71,16 +71,28 @@ def test_the_band_picks_the_inner_policy_and_elsewhere_the_outer(runs: tuple[Pat
     np.testing.assert_allclose(got[~inside], outer[~inside], atol=1e-6)
 
 
+def _acts_as_along_its_rollout(
+    composed: OnnxPolicy, alone: OnnxPolicy, obj: ObjectSpec, hand: HandSpec
+) -> None:
+    """At every control step of ``alone``'s rollout, one observation at a time (the graph's
+    single-run branch, as a grasp runs it), the composition acts as ``alone`` does, to the
+    float32 rounding of its separately optimised branch; and a whole grasp through it ends
+    within a fraction of a degree of ``alone``'s."""
+    seen = rollout(alone, obj, hand, seed=3, record_obs=True, reward=False)
+    assert seen.trajectory.obs is not None
+    for obs in seen.trajectory.obs[:-1]:
+        np.testing.assert_allclose(composed.act(obs), alone.act(obs), atol=1e-6)
+    through = rollout(composed, obj, hand, seed=3, reward=False)
+    np.testing.assert_allclose(through.trajectory.dof[-1], seen.trajectory.dof[-1], atol=1e-3)
+
+
 @pytest.mark.parametrize(("scale", "which"), [(0.75, 0), (0.3, 1), (1.2, 1)])
 def test_a_rollout_through_the_composition_is_that_runs_rollout(
     runs: tuple[Path, Path, Path], scale: float, which: int
 ) -> None:
-    both = OnnxPolicy(runs[2])
-    alone = _alone(runs[which])
-    a = rollout(both, ObjectSpec("cube", scale), seed=3, reward=False)
-    b = rollout(alone, ObjectSpec("cube", scale), seed=3, reward=False)
-    np.testing.assert_allclose(a.trajectory.dof, b.trajectory.dof, atol=1e-9)
-    assert a.metrics.sim == pytest.approx(b.metrics.sim)
+    _acts_as_along_its_rollout(
+        OnnxPolicy(runs[2]), _alone(runs[which]), ObjectSpec("cube", scale), HandSpec()
+    )
 
 
 def test_metadata_and_card_name_both_runs(runs: tuple[Path, Path, Path]) -> None:
@@ -148,9 +160,7 @@ def test_a_rollout_through_the_hand_gate_is_that_runs_rollout(
     three: list[Path], hand_gated: Path, hand: str, which: int
 ) -> None:
     obj, spec = ObjectSpec("cylinder", 0.75), HAND_PRESETS[hand]
-    a = rollout(OnnxPolicy(hand_gated), obj, spec, seed=1, reward=False)
-    b = rollout(_alone(three[which]), obj, spec, seed=1, reward=False)
-    np.testing.assert_allclose(a.trajectory.dof, b.trajectory.dof, atol=1e-9)
+    _acts_as_along_its_rollout(OnnxPolicy(hand_gated), _alone(three[which]), obj, spec)
 
 
 def test_the_hand_gated_card_and_metadata_name_all_three_runs(hand_gated: Path) -> None:

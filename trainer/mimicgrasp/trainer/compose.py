@@ -18,15 +18,18 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
-from mimicgrasp.core.hand import HandSpec
-from mimicgrasp.core.joints import FINGERS
-from mimicgrasp.core.observation import SLICES
+from mimicgrasp.core import env
+from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
+from mimicgrasp.core.joints import FINGERS, N_DOFS
+from mimicgrasp.core.objects import SCALE_MAX, SCALE_MIN, ObjectSpec
+from mimicgrasp.core.observation import OBS_SIZE, SLICES
 
 from .config import config_from_json
-from .export import export_checked, load_run
+from .export import PARITY_ATOL, export_checked, load_run, parity_error
 from .model import ActionHead, ActorCritic
 
 SCALE_INDEX = SLICES["scale"].start
@@ -37,10 +40,10 @@ JOINT_POS = SLICES["joint_pos"]
 HAND_TOLERANCE = 0.01
 
 
-# The gates choose between the runs' normalised actions u (observation normaliser and actor
-# of each run); the composed graph then applies the action head once, since every run's head
-# is the same function of the observation (compose() checks it). Rows are independent, so
-# head(where(c, u1, u2)) is exactly where(c, head(u1), head(u2)).
+# The graph chooses between the runs' normalised actions u (each run's observation normaliser
+# and actor), then applies the action head once, since every run's head is the same function
+# of the observation (compose() checks it); rows are independent, so head(where(c, u1, u2)) is
+# exactly where(c, head(u1), head(u2)).
 
 
 class Actor(nn.Module):
@@ -54,41 +57,12 @@ class Actor(nn.Module):
         return self.actor(self.norm(obs))
 
 
-class Headed(nn.Module):
-    """What is exported: raw observation -> velocities float32 [B, 20], the head over ``u``."""
+class StandardHand(nn.Module):
+    """raw observation float32 [B, 199] -> bool [B, 1]: every proximal and middle segment the
+    joint anchors show is within HAND_TOLERANCE of the standard hand's length."""
 
-    def __init__(self, u: nn.Module, head: ActionHead) -> None:
+    def __init__(self) -> None:
         super().__init__()
-        self.u, self.head = u, head
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.head(obs, self.u(obs))
-
-
-class SizeGatedPolicy(nn.Module):
-    """raw observation float32 [B, 199] -> u [B, 20]: ``inner``'s where band[0] <= lambda <=
-    band[1], ``outer``'s elsewhere (both run; the MLPs cost microseconds against the physics
-    step)."""
-
-    def __init__(self, inner: nn.Module, outer: nn.Module, band: tuple[float, float]) -> None:
-        super().__init__()
-        self.inner, self.outer = inner, outer
-        self.lo, self.hi = band
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        lam = obs[:, SCALE_INDEX : SCALE_INDEX + 1]
-        inside = (lam >= self.lo) & (lam <= self.hi)
-        return torch.where(inside, self.inner(obs), self.outer(obs))
-
-
-class HandGatedPolicy(nn.Module):
-    """raw observation float32 [B, 199] -> u [B, 20]: ``standard``'s for the
-    standard hand (every proximal and middle segment within HAND_TOLERANCE of its length),
-    ``retargeted``'s for any other (both run)."""
-
-    def __init__(self, standard: nn.Module, retargeted: nn.Module) -> None:
-        super().__init__()
-        self.standard, self.retargeted = standard, retargeted
         hand = HandSpec()
         lengths = torch.tensor([[hand.segment_length(f, s) for s in (0, 1)] for f in FINGERS])
         # Squared bounds, so that the graph compares squared lengths and takes no root.
@@ -96,14 +70,67 @@ class HandGatedPolicy(nn.Module):
         self.hi2: torch.Tensor
         self.register_buffer("lo2", ((1.0 - HAND_TOLERANCE) * lengths).square().to(torch.float32))
         self.register_buffer("hi2", ((1.0 + HAND_TOLERANCE) * lengths).square().to(torch.float32))
+        self.start, self.stop = JOINT_POS.start, JOINT_POS.stop
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        anchors = obs[:, JOINT_POS].reshape(-1, len(FINGERS), 3, 3)  # finger, joint, xyz
+        anchors = obs[:, self.start : self.stop].reshape(-1, 5, 3, 3)  # finger, joint, xyz
         step = anchors[:, :, 1:] - anchors[:, :, :-1]  # proximal, middle segment vectors
         length2 = (step * step).sum(dim=-1)
         outside = torch.maximum(self.lo2 - length2, length2 - self.hi2)  # > 0: off by > tolerance
-        standard = outside.flatten(1).amax(dim=1, keepdim=True) <= 0.0
-        return torch.where(standard, self.standard(obs), self.retargeted(obs))
+        return outside.flatten(1).amax(dim=1, keepdim=True) <= 0.0
+
+
+class ComposedPolicy(nn.Module):
+    """What is exported: raw observation float32 [B, 199] -> velocities float32 [B, 20].
+
+    Inside the lambda band, ``inner``'s actions for the standard hand and ``hands``'s for any
+    other (``inner``'s for every hand when there is no hands run); outside it, ``outer``'s.
+    When every row of a batch goes to one run, as the one observation of a grasp's control
+    step does, only that run's network runs (an ONNX ``If``); a mixed batch runs all of them
+    and picks per row. Scripted (torch.jit.script) so that the branches reach the graph."""
+
+    __constants__ = ("has_hands",)  # resolved when scripted: no hands run, no hand gate
+
+    def __init__(
+        self,
+        inner: ActorCritic,
+        outer: ActorCritic,
+        band: tuple[float, float],
+        head: ActionHead,
+        hands: ActorCritic | None = None,
+    ) -> None:
+        super().__init__()
+        example = torch.zeros(2, OBS_SIZE)
+
+        def traced(model: ActorCritic) -> torch.jit.ScriptModule:
+            return torch.jit.trace(Actor(model).eval(), example)
+
+        self.inner, self.outer = traced(inner), traced(outer)
+        self.hands = traced(hands if hands is not None else inner)
+        self.has_hands = hands is not None
+        self.standard_hand = StandardHand()
+        self.head = torch.jit.trace(head.eval(), (example, torch.zeros(2, N_DOFS)))
+        self.lo, self.hi = float(band[0]), float(band[1])
+        self.scale = SCALE_INDEX
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lam = obs[:, self.scale : self.scale + 1]
+        inside = (lam >= self.lo) & (lam <= self.hi)
+        standard = torch.ones_like(inside)
+        if self.has_hands:
+            standard = self.standard_hand(obs)
+        if bool(inside.all()):
+            if bool(standard.all()):
+                u = self.inner(obs)
+            elif not bool(standard.any()):
+                u = self.hands(obs)
+            else:
+                u = torch.where(standard, self.inner(obs), self.hands(obs))
+        elif not bool(inside.any()):
+            u = self.outer(obs)
+        else:
+            u = torch.where(inside, torch.where(standard, self.inner(obs), self.hands(obs)), self.outer(obs))
+        return self.head(obs, u)
 
 
 def _load(role: str, run: Path) -> tuple[ActorCritic, dict[str, str]]:
@@ -146,18 +173,18 @@ def compose(
     inner_model, inner_meta = _load("inner", inner_run)
     outer_model, outer_meta = _load("outer", outer_run)
     models = {"inner": inner_model, "outer": outer_model}
-    inner: nn.Module = Actor(inner_model)
+    hands_model = None
     components: list[dict[str, Any]] = [{**inner_meta, "scale_band": [lo, hi], "hands": "all"}]
     if hands_run is not None:
         hands_model, hands_meta = _load("hands", hands_run)
         models["hands"] = hands_model
-        inner = HandGatedPolicy(inner, Actor(hands_model))
         components = [
             {**inner_meta, "scale_band": [lo, hi], "hands": "standard"},
             {**hands_meta, "scale_band": [lo, hi], "hands": "retargeted"},
         ]
     components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
-    policy = Headed(SizeGatedPolicy(inner, Actor(outer_model), (lo, hi)), _shared_head(models))
+    head = _shared_head(models)
+    policy = torch.jit.script(ComposedPolicy(inner_model, outer_model, (lo, hi), head, hands_model))
     settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,
@@ -170,7 +197,27 @@ def compose(
         "components": json.dumps(components),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    return export_checked(policy, out, extra)
+    export_checked(policy, out, extra)  # random observations: mixed batches, every run at once
+    _check_branches(policy, out, (lo, hi))
+    return out
+
+
+def _check_branches(policy: nn.Module, path: Path, band: tuple[float, float]) -> None:
+    """Parity of each branch that a single observation takes (a grasp's control step): a
+    standard and a short hand inside the band, the standard hand on either side of it."""
+    lo, hi = band
+    rng = np.random.default_rng(0)
+    mid = (lo + hi) / 2
+    cases = [("normal", mid), ("short", mid), ("normal", lo - 0.05), ("normal", hi + 0.05)]
+    for hand, scale in [(h, round(x, 3)) for h, x in cases if SCALE_MIN <= x <= SCALE_MAX]:
+        _, obs = env.reset(rng, ObjectSpec("cube", scale), HAND_PRESETS[hand])
+        err = parity_error(policy, path, obs.astype(np.float32)[None])
+        if err > PARITY_ATOL:
+            path.unlink()
+            raise RuntimeError(
+                f"torch-vs-onnxruntime parity failed on the {hand} hand at lambda {scale:.3f}: "
+                f"max error {err:.2e} > {PARITY_ATOL}"
+            )
 
 
 def main(argv: list[str] | None = None) -> None:
