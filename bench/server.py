@@ -12,7 +12,11 @@
   releases the GIL; that figure is printed too), and what 2 processes of bare physics give
   over 1 on this machine, the ceiling of those ratios.
 
-Run: .venv/bin/python bench/server.py [--policies policies]
+With ``--against OTHER``, instead: the p50 of a JSON /grasp through two policy folders, two
+servers pinned to one core with their requests alternated (and each one's physics floor), so
+that a change of the default policy is measured side by side rather than minutes apart.
+
+Run: .venv/bin/python bench/server.py [--policies policies] [--against OTHER_FOLDER]
 """
 
 from __future__ import annotations
@@ -245,6 +249,46 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
     return out
 
 
+def against(policies: Path, other: Path, n: int) -> list[str]:
+    """p50 of the same JSON /grasp through ``other``'s default and ``policies``' default, their
+    two servers and this process on one core, requests and floors alternated."""
+    floors = {p: PhysicsFloor(p) for p in (other, policies)}
+    core = min(os.sched_getaffinity(0))
+    body = {**BODY, "seed": 0}
+    served: dict[Path, list[float]] = {other: [], policies: []}
+    physics: dict[Path, list[float]] = {other: [], policies: []}
+    with (
+        server(other, 1, concurrency=1, cache_entries=0, core=core) as base_other,
+        server(policies, 1, concurrency=1, cache_entries=0, core=core) as base_policies,
+    ):
+        bases = {other: base_other, policies: base_policies}
+        allowed = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {core})
+        clients = {p: httpx.Client(base_url=b, timeout=60) for p, b in bases.items()}
+        try:
+            for c in clients.values():
+                c.post("/grasp", json=body).raise_for_status()  # warm-up
+            for _ in range(n):
+                for p, c in clients.items():
+                    physics[p].append(floors[p].once())
+                    t0 = time.perf_counter()
+                    c.post("/grasp", json=body).raise_for_status()
+                    served[p].append(time.perf_counter() - t0)
+        finally:
+            os.sched_setaffinity(0, allowed)
+            for c in clients.values():
+                c.close()
+    p50 = {p: statistics.median(v) for p, v in served.items()}
+    floor = {p: statistics.median(v) for p, v in physics.items()}
+    lines = [
+        f"p50 of JSON /grasp through {p}/default.onnx: {p50[p] * 1e3:.1f} ms,"
+        f" {p50[p] / floor[p]:.2f}x its physics floor ({floor[p] * 1e3:.1f} ms)"
+        for p in (other, policies)
+    ]
+    ratio = p50[policies] / p50[other]
+    return [*lines, f"{policies} over {other}: {ratio:.3f}x ({n} requests each, alternated)"]
+
+
 def report(f: dict[str, float]) -> list[str]:
     return [
         f"physics floor (one episode, no policy/observation/HTTP, stepped "
@@ -269,8 +313,13 @@ def main() -> None:
     ap.add_argument("--policies", type=Path, default=Path("policies"))
     ap.add_argument("--requests", type=int, default=40)
     ap.add_argument("--hits", type=int, default=5000)
+    ap.add_argument("--against", type=Path, help="another policies folder: compare the two defaults' p50")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
+    if args.against:
+        for line in against(args.policies, args.against, args.requests):
+            print(line)
+        return
     for line in report(measure(args.policies, args.requests, args.hits)):
         print(line)
 
