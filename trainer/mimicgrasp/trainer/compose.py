@@ -7,7 +7,7 @@ The inner run acts while lambda lies in its band, the outer run everywhere else;
 the standard one. The graph's inputs, outputs and contract are a single policy's, so the
 core, the server and the evaluation load it like any other; the metadata names every run.
 
-    mimicgrasp-compose runs/wrap-c runs/chain-3 --band 0.475 1.075 --hands runs/wrap-h \
+    mimicgrasp-compose runs/wrap-c runs/chain-3 --band 0.475 1.075 --hands runs/hands-a \
         --name default --out policies/default.onnx
 """
 
@@ -70,10 +70,10 @@ class StandardHand(nn.Module):
         self.hi2: torch.Tensor
         self.register_buffer("lo2", ((1.0 - HAND_TOLERANCE) * lengths).square().to(torch.float32))
         self.register_buffer("hi2", ((1.0 + HAND_TOLERANCE) * lengths).square().to(torch.float32))
-        self.start, self.stop = JOINT_POS.start, JOINT_POS.stop
+        self.start, self.stop, self.fingers = JOINT_POS.start, JOINT_POS.stop, len(FINGERS)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        anchors = obs[:, self.start : self.stop].reshape(-1, 5, 3, 3)  # finger, joint, xyz
+        anchors = obs[:, self.start : self.stop].reshape(-1, self.fingers, 3, 3)  # finger, joint, xyz
         step = anchors[:, :, 1:] - anchors[:, :, :-1]  # proximal, middle segment vectors
         length2 = (step * step).sum(dim=-1)
         outside = torch.maximum(self.lo2 - length2, length2 - self.hi2)  # > 0: off by > tolerance
