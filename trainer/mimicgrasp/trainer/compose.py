@@ -29,7 +29,7 @@ from mimicgrasp.core.objects import SCALE_MAX, SCALE_MIN, ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE, SLICES
 
 from .config import config_from_json
-from .export import PARITY_ATOL, export_checked, load_run, parity_error
+from .export import PARITY_ATOL, export_checked, legacy_export, load_run, parity_error
 from .model import ActionHead, ActorCritic
 
 SCALE_INDEX = SLICES["scale"].start
@@ -184,7 +184,8 @@ def compose(
         ]
     components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
     head = _shared_head(models)
-    policy = torch.jit.script(ComposedPolicy(inner_model, outer_model, (lo, hi), head, hands_model))
+    with legacy_export():  # torch.jit (trace inside, script here) is deprecated; export.py
+        policy = torch.jit.script(ComposedPolicy(inner_model, outer_model, (lo, hi), head, hands_model))
     settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,

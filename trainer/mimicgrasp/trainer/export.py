@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
@@ -22,6 +25,24 @@ from .version import code_version
 
 PARITY_ATOL = 1e-5
 OPSET = 17
+# torch deprecates the TorchScript exporter (dynamo=False, since 2.9) and torch.jit, which the
+# composition scripts so that its If branches reach the graph; the pinned torch (2.13) has
+# both, and docs/TRAINING.md "Export" says what moving off them takes. Their deprecation
+# warnings are expected inside legacy_export() and are left alone everywhere else.
+_EXPECTED_DEPRECATIONS = (
+    r"You are using the legacy TorchScript-based ONNX export",
+    r"The feature will be removed",
+    r"`torch\.jit\.\w+` is deprecated",
+)
+
+
+@contextmanager
+def legacy_export() -> Iterator[None]:
+    """Silence the deprecation warnings of the TorchScript export path, and only those."""
+    with warnings.catch_warnings():
+        for message in _EXPECTED_DEPRECATIONS:
+            warnings.filterwarnings("ignore", message=message, category=DeprecationWarning)
+        yield
 
 
 def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
@@ -34,16 +55,17 @@ def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[st
     """Write ``path``; the graph maps raw observations [B, 199] to velocities [B, 20]."""
     policy = _exported(model)
     dummy = torch.zeros(2, OBS_SIZE)
-    torch.onnx.export(
-        policy,
-        (dummy,),
-        str(path),
-        input_names=[INPUT_NAME],
-        output_names=[OUTPUT_NAME],
-        dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
-        opset_version=OPSET,
-        dynamo=False,
-    )
+    with legacy_export():
+        torch.onnx.export(
+            policy,
+            (dummy,),
+            str(path),
+            input_names=[INPUT_NAME],
+            output_names=[OUTPUT_NAME],
+            dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
     proto = onnx.load(str(path))
     meta = {**core_contract(), "obs_layout": json.dumps(layout_document()), **extra}
     for key, value in meta.items():
