@@ -175,26 +175,33 @@ def latency(base: str, floor: PhysicsFloor, n: int, core: int) -> tuple[float, f
     the same machine (these 2 shared cores drift by tens of percent over a minute), on the
     same core: the server is pinned to ``core`` and so is this process while it measures
     (the client waits while the server computes, so the two never run at once)."""
-    body = {**BODY, "seed": floor.seed}
+    return _alternate([(base, floor)], n, core)[0]
+
+
+def _alternate(servers: list[tuple[str, PhysicsFloor]], n: int, core: int) -> list[tuple[float, float]]:
+    """For each (server, floor), round by round: the floor once, then one request; this
+    process pinned to ``core`` meanwhile. Returns (p50 served, p50 floor) per server."""
+    body = {**BODY, "seed": servers[0][1].seed}
     allowed = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {core})
+    clients = [httpx.Client(base_url=base, timeout=60) for base, _ in servers]
+    served: list[list[float]] = [[] for _ in servers]
+    physics: list[list[float]] = [[] for _ in servers]
     try:
-        return _alternate(base, body, floor, n)
+        for c in clients:
+            c.post("/grasp", json=body).raise_for_status()  # warm-up
+        for _ in range(n):
+            for k, (c, (_, floor)) in enumerate(zip(clients, servers, strict=True)):
+                physics[k].append(floor.once())
+                t0 = time.perf_counter()
+                r = c.post("/grasp", json=body)
+                served[k].append(time.perf_counter() - t0)
+                r.raise_for_status()
     finally:
         os.sched_setaffinity(0, allowed)
-
-
-def _alternate(base: str, body: dict[str, object], floor: PhysicsFloor, n: int) -> tuple[float, float]:
-    with httpx.Client(base_url=base, timeout=60) as c:
-        c.post("/grasp", json=body).raise_for_status()  # warm-up
-        served, physics = [], []
-        for _ in range(n):
-            physics.append(floor.once())
-            t0 = time.perf_counter()
-            r = c.post("/grasp", json=body)
-            served.append(time.perf_counter() - t0)
-            r.raise_for_status()
-    return statistics.median(served), statistics.median(physics)
+        for c in clients:
+            c.close()
+    return [(statistics.median(s), statistics.median(p)) for s, p in zip(served, physics, strict=True)]
 
 
 def throughput(
@@ -252,41 +259,19 @@ def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[s
 def against(policies: Path, other: Path, n: int) -> list[str]:
     """p50 of the same JSON /grasp through ``other``'s default and ``policies``' default, their
     two servers and this process on one core, requests and floors alternated."""
-    floors = {p: PhysicsFloor(p) for p in (other, policies)}
     core = min(os.sched_getaffinity(0))
-    body = {**BODY, "seed": 0}
-    served: dict[Path, list[float]] = {other: [], policies: []}
-    physics: dict[Path, list[float]] = {other: [], policies: []}
     with (
         server(other, 1, concurrency=1, cache_entries=0, core=core) as base_other,
         server(policies, 1, concurrency=1, cache_entries=0, core=core) as base_policies,
     ):
-        bases = {other: base_other, policies: base_policies}
-        allowed = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, {core})
-        clients = {p: httpx.Client(base_url=b, timeout=60) for p, b in bases.items()}
-        try:
-            for c in clients.values():
-                c.post("/grasp", json=body).raise_for_status()  # warm-up
-            for _ in range(n):
-                for p, c in clients.items():
-                    physics[p].append(floors[p].once())
-                    t0 = time.perf_counter()
-                    c.post("/grasp", json=body).raise_for_status()
-                    served[p].append(time.perf_counter() - t0)
-        finally:
-            os.sched_setaffinity(0, allowed)
-            for c in clients.values():
-                c.close()
-    p50 = {p: statistics.median(v) for p, v in served.items()}
-    floor = {p: statistics.median(v) for p, v in physics.items()}
+        pairs = [(base_other, PhysicsFloor(other)), (base_policies, PhysicsFloor(policies))]
+        (p50_other, floor_other), (p50, floor) = _alternate(pairs, n, core)
     lines = [
-        f"p50 of JSON /grasp through {p}/default.onnx: {p50[p] * 1e3:.1f} ms,"
-        f" {p50[p] / floor[p]:.2f}x its physics floor ({floor[p] * 1e3:.1f} ms)"
-        for p in (other, policies)
+        f"p50 of JSON /grasp through {p}/default.onnx: {t * 1e3:.1f} ms,"
+        f" {t / f:.2f}x its physics floor ({f * 1e3:.1f} ms)"
+        for p, t, f in ((other, p50_other, floor_other), (policies, p50, floor))
     ]
-    ratio = p50[policies] / p50[other]
-    return [*lines, f"{policies} over {other}: {ratio:.3f}x ({n} requests each, alternated)"]
+    return [*lines, f"{policies} over {other}: {p50 / p50_other:.3f}x ({n} requests each, alternated)"]
 
 
 def report(f: dict[str, float]) -> list[str]:

@@ -131,6 +131,15 @@ OURS_STAGE2 = TrainConfig(
     init_from="runs/paper-ours/checkpoint.pt",
 )
 
+OURS_WRAP = replace(
+    OURS_GRIP,
+    name="ours-wrap",
+    ppo=PPOConfig(learning_rate=2e-5),
+    max_minutes=10.0,
+    seed=1,
+    init_from="runs/ours-grip/checkpoint.pt",
+)
+
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 
@@ -152,14 +161,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # The three earlier stages were trained with the wrist placement that put small
         # objects 3 mm under the palm (docs/DESIGN.md "Wrist"); this one, at a fifth of the
         # ours run's step size, adapts the grasp to the wrap's depth. The shipped default.
-        replace(
-            OURS_GRIP,
-            name="ours-wrap",
-            ppo=PPOConfig(learning_rate=2e-5),
-            max_minutes=10.0,
-            seed=1,
-            init_from="runs/ours-grip/checkpoint.pt",
-        ),
+        OURS_WRAP,
     ),
     "sizes": (
         "Stage 2 with the current wrist: every shape, size and hand, from paper-ours (13 min).",
@@ -179,10 +181,9 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # in ten of those a whole hand of one scale; lambda only over the band where the
         # default uses this run, for the hands other than the standard one (compose.py).
         replace(
-            OURS_GRIP,
+            OURS_WRAP,
             name="hands-a",
             task=replace(OURS_TASK, scale_range=(0.45, 1.1), hand_randomisation=0.75, uniform_hand_share=0.6),
-            ppo=PPOConfig(learning_rate=2e-5),
             max_minutes=8.0,
             seed=2,
             init_from="runs/wrap-c/checkpoint.pt",

@@ -346,9 +346,11 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     task = cfg.get("task", {})
     wall = float(meta.get("training_wall_s", "nan"))
     band = meta["scale_band"]
-    where = {"all": "", "outside": "lambda outside the band"}.get(str(band), f"lambda in {band}")
-    hands = {"standard": "the standard hand", "retargeted": "every other hand"}.get(meta["hands"])
-    where = " (" + ", ".join(filter(None, [where, hands])) + ")" if where or hands else ""
+    scope = [
+        {"all": "", "outside": "lambda outside the band"}.get(str(band), f"lambda in {band}"),
+        {"standard": "the standard hand", "retargeted": "every other hand"}.get(meta["hands"], ""),
+    ]
+    where = f" ({', '.join(filter(None, scope))})" if any(scope) else ""
     lines = [
         f"- run: `{cfg.get('name', '?')}`{where}, {_preset_words(cfg)},"
         f" reward setting `{meta.get('reward_setting', '?')}`",

@@ -47,7 +47,7 @@ def legacy_export() -> Iterator[None]:
 
 def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
     """What the graph holds: a trained model's deterministic policy, or a module that is one
-    already (compose.SizeGatedPolicy)."""
+    already (compose.ComposedPolicy)."""
     return (DeterministicPolicy(model) if isinstance(model, ActorCritic) else model).eval()
 
 
