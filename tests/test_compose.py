@@ -53,6 +53,22 @@ def hand_gated(three: list[Path]) -> Path:
     return compose(three[0], three[1], BAND, "all3", three[0].parent / "all3.onnx", hands_run=three[2])
 
 
+@pytest.fixture(scope="module")
+def four(three: list[Path]) -> list[Path]:
+    """The three runs and a fourth (seed 3), for the run above the band."""
+    cfg = replace(PRESETS["smoke"][1], out_dir=str(three[0].parent), name="s3", seed=3, total_steps=4 * 180)
+    run = train(cfg)
+    export_run(run, cfg)
+    return [*three, run]
+
+
+@pytest.fixture(scope="module")
+def above_gated(four: list[Path]) -> Path:
+    """hand_gated's runs, and s3 above the band: s1 then acts below it only."""
+    out = four[0].parent / "all4.onnx"
+    return compose(four[0], four[1], BAND, "all4", out, hands_run=four[2], above_run=four[3])
+
+
 def _alone(run: Path) -> OnnxPolicy:
     return OnnxPolicy(run / f"{run.name}.onnx")
 
@@ -192,4 +208,53 @@ def test_runs_with_different_action_heads_are_refused(three: list[Path], tmp_pat
     raw = train(cfg)
     with pytest.raises(ValueError, match="the hands run's action head differs from the inner run's"):
         compose(three[0], three[1], BAND, "x", tmp_path / "x.onnx", hands_run=raw)
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_the_above_run_acts_above_the_band_and_the_outer_run_below_it(
+    four: list[Path], above_gated: Path
+) -> None:
+    gated = OnnxPolicy(above_gated)
+    s0, s1, s2, s3 = (_alone(r) for r in four)
+    lams = [0.3, 0.474, 0.75, 1.075, 1.076, 1.2]
+    for hand, inside in ((HandSpec(), s0), (HAND_PRESETS["short"], s2)):
+        obs = np.stack([_first_obs(hand, lam) for lam in lams])
+        expected = [s1, s1, inside, inside, s3, s3]
+        got = gated.act_batch(obs)  # a mixed batch: every run at once, picked per row
+        for row, (lam, run) in enumerate(zip(lams, expected, strict=True)):
+            np.testing.assert_allclose(
+                got[row], run.act_batch(obs[row : row + 1])[0], atol=1e-6, err_msg=str(lam)
+            )
+    assert not np.allclose(s1.act_batch(obs[-1:]), s3.act_batch(obs[-1:]))  # the two do differ
+
+
+@pytest.mark.parametrize(
+    ("scale", "hand", "which"), [(1.2, "normal", 3), (1.2, "long", 3), (0.3, "normal", 1)]
+)
+def test_a_rollout_on_either_side_of_the_band_is_that_runs_rollout(
+    four: list[Path], above_gated: Path, scale: float, hand: str, which: int
+) -> None:
+    obj, spec = ObjectSpec("sphere", scale), HAND_PRESETS[hand]
+    _acts_as_along_its_rollout(OnnxPolicy(above_gated), _alone(four[which]), obj, spec)
+
+
+def test_the_card_and_metadata_name_the_runs_below_and_above_the_band(above_gated: Path) -> None:
+    meta = OnnxPolicy(above_gated).info.metadata
+    parts = components(meta)
+    assert [(p["name"], p["scale_band"], p["hands"]) for p in parts] == [
+        ("s0", list(BAND), "standard"),
+        ("s2", list(BAND), "retargeted"),
+        ("s1", "below", "all"),
+        ("s3", "above", "all"),
+    ]
+    assert int(meta["training_steps"]) == 4 * 4 * 180
+    card = model_card(str(above_gated), {}, sphere_only=True, measured_with="0.1.0+test")
+    assert "composed of 4 runs in one graph" in card
+    assert "`s1` (lambda below the band)" in card and "`s3` (lambda above the band)" in card
+
+
+def test_a_missing_above_run_is_refused(three: list[Path], tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="above run '/nonexistent'"):
+        args = ["--band", "0.5", "1", "--above", "/nonexistent", "--name", "x"]
+        main([str(three[0]), str(three[1]), *args, "--out", str(tmp_path / "x.onnx")])
     assert not (tmp_path / "x.onnx").exists()

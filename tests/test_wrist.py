@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import mujoco
+import numpy as np
 import pytest
 
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
@@ -12,8 +13,10 @@ from mimicgrasp.core.scene import Scene, build_scene
 from mimicgrasp.core.wrist import (
     APPROACH_HEIGHT_M,
     PALM_CLEARANCE_M,
+    PINCH_BELOW_SCALE,
     WRAP_RADIUS_M,
     finger_reach,
+    pinched,
     wrap_centre_depth,
 )
 
@@ -33,7 +36,7 @@ def _at_grasp_pose(obj: ObjectSpec, hand: HandSpec | None = None) -> tuple[Scene
 
 @pytest.mark.parametrize("hand", HAND_PRESETS)
 @pytest.mark.parametrize("shape", SHAPES)
-@pytest.mark.parametrize("scale", [0.3, 0.5, 0.75, 1.0, 1.2])
+@pytest.mark.parametrize("scale", [PINCH_BELOW_SCALE, 0.5, 0.75, 1.0, 1.2])
 def test_the_object_sits_at_least_at_the_wraps_depth(hand: str, shape: str, scale: float) -> None:
     obj = ObjectSpec(shape, scale)
     spec = HAND_PRESETS[hand]
@@ -67,26 +70,56 @@ def test_the_median_ball_is_the_design_object() -> None:
     assert MEDIAN_BALL.size / 2.0 == pytest.approx(WRAP_RADIUS_M)
 
 
-def _table_depth_of_the_closed_reference(obj: ObjectSpec) -> float:
-    """m: how deep the hand, in the reference's final (closed) pose at the grasp pose, would
-    sink into the table."""
-    sc, d, _ = _at_grasp_pose(obj)
+def _closed_reference(obj: ObjectSpec, hand: HandSpec | None = None) -> tuple[Scene, mujoco.MjData]:
+    """The scene with the wrist at its grasp pose and the hand in the reference's final
+    (closed) pose, contacts found."""
+    sc, d, _ = _at_grasp_pose(obj, hand)
     d.qpos[sc.dof_qpos] = load_default_reference().dof[-1]
     mujoco.mj_kinematics(sc.model, d)
     mujoco.mj_collision(sc.model, d)
+    return sc, d
+
+
+def _depth_into(sc: Scene, d: mujoco.MjData, geom: int) -> float:
+    """m: the deepest hand contact with ``geom`` (0 when none)."""
     hand = set(sc.hand_geoms.tolist())
     depths = [
-        -c.dist
-        for c in d.contact[: d.ncon]
-        if sc.table_geom in (c.geom1, c.geom2) and {c.geom1, c.geom2} & hand
+        -c.dist for c in d.contact[: d.ncon] if geom in (c.geom1, c.geom2) and {c.geom1, c.geom2} & hand
     ]
     return max(depths, default=0.0)
 
 
-@pytest.mark.parametrize("shape", SHAPES)
-def test_small_objects_leave_the_reference_wrap_above_the_table(shape: str) -> None:
+def test_the_median_ball_leaves_the_reference_wrap_above_the_table() -> None:
     """With the palm only a clearance above a 2-3 cm object, the reference's closed pose
-    would sink 37-46 mm into the table; at the median ball's depth, under 2 cm (and 0 for
-    the median ball itself)."""
-    assert _table_depth_of_the_closed_reference(MEDIAN_BALL) == 0.0
-    assert 0.0 < _table_depth_of_the_closed_reference(ObjectSpec(shape, 0.3)) < 0.020
+    would sink 37-46 mm into the table (which is why small objects are not wrapped under the
+    palm); at the median ball's depth, not at all."""
+    sc, d = _closed_reference(MEDIAN_BALL)
+    assert _depth_into(sc, d, sc.table_geom) == 0.0
+
+
+def test_objects_below_the_band_are_pinched_and_the_rest_wrapped() -> None:
+    assert PINCH_BELOW_SCALE == 0.475
+    assert all(pinched(ObjectSpec(s, x)) for s in SHAPES for x in (0.25, 0.3, 0.47, 0.474))
+    assert not any(pinched(ObjectSpec(s, x)) for s in SHAPES for x in (0.475, 0.5, 1.0, 1.5))
+
+
+@pytest.mark.parametrize("hand", HAND_PRESETS)
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("scale", [0.25, 0.3, 0.4, 0.47])
+def test_a_small_object_sits_between_the_thumb_and_index_of_the_closed_reference(
+    hand: str, shape: str, scale: float
+) -> None:
+    """Measured in the compiled scene, for every hand: the object's centre is the midpoint of
+    the thumb and index fingertips in the reference's closed pose, so the two close on it a
+    little past that pose (a pinch) while the other fingers keep it; for the smallest objects
+    the wrist rises a few mm, so that the closed pose stays clear of the table; and of the
+    object itself up to lambda 0.4."""
+    obj = ObjectSpec(shape, scale, offset=(0.006, -0.004))
+    sc, d = _closed_reference(obj, HAND_PRESETS[hand])
+    tips = d.site_xpos[sc.tip_site]
+    rise = (tips[0] + tips[1]) / 2.0 - d.xpos[sc.object_body]
+    np.testing.assert_allclose(rise[:2], 0.0, atol=1e-9)
+    assert -1e-9 <= rise[2] < 0.008
+    assert _depth_into(sc, d, sc.table_geom) == 0.0
+    if scale <= 0.4:
+        assert _depth_into(sc, d, sc.object_geom) == 0.0

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import functools
 
+import mujoco
 import numpy as np
 
-from .hand import PALM_HALF, HandSpec
-from .joints import FINGERS
+from .hand import PALM_HALF, HandSpec, add_hand
+from .joints import DOF_NAMES, FINGERS
 from .objects import ObjectSpec
-from .reference import Timeline, min_jerk
+from .reference import Timeline, load_default_reference, min_jerk
 
 # Rotation of 180 degrees about Y: (w, x, y, z).
 PALM_DOWN_QUAT = (0.0, 0.0, 1.0, 0.0)
@@ -41,6 +42,11 @@ GRASP_BACKOFF_RADII = 0.1
 # around, with the standard hand's fingers; the wrap grows with their length (DESIGN.md
 # "Wrist"). The object's centre sits at least this far below the palm's face, plus the gap.
 WRAP_RADIUS_M = 0.0375
+# Objects below this size factor are pinched instead of wrapped: their centre sits at the
+# pinch point (below), between the thumb and index fingertips of the reference's closed pose,
+# where those two close on it within a few hundredths of a rad^2 of that pose (DESIGN.md
+# "Wrist"). The lower edge of the default policy's core band (compose.py) is the same lambda.
+PINCH_BELOW_SCALE = 0.475
 
 
 def _total_finger_length(hand: HandSpec) -> float:
@@ -60,12 +66,47 @@ def wrap_centre_depth(hand: HandSpec) -> float:
     return WRAP_RADIUS_M * finger_reach(hand) + PALM_CLEARANCE_M
 
 
+@functools.lru_cache(maxsize=64)
+def pinch_point(hand: HandSpec) -> tuple[float, float, float, float]:
+    """Hand frame, m: the midpoint (x, y, z) of the thumb and index fingertip centres in the
+    default reference's final (closed) pose on this hand, and the hand Z (palmar) of the
+    lowest fingertip surface in that pose; by forward kinematics of the hand alone."""
+    spec = mujoco.MjSpec()
+    add_hand(spec.worldbody, hand)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    for name, angle in zip(DOF_NAMES, load_default_reference().dof[-1], strict=True):
+        data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)]] = angle
+    mujoco.mj_kinematics(model, data)
+    palm = data.body("palm")
+    to_hand = palm.xmat.reshape(3, 3).T
+    tips = np.array([to_hand @ (data.site(f"{f}_tip").xpos - palm.xpos) for f in FINGERS])
+    lowest = max(tips[i, 2] + hand.tip_radius(f) for i, f in enumerate(FINGERS))
+    x, y, z = (tips[FINGERS.index("thumb")] + tips[FINGERS.index("index")]) / 2.0
+    return float(x), float(y), float(z), float(lowest)
+
+
+def pinched(obj: ObjectSpec) -> bool:
+    """Whether the wrist places ``obj`` for a pinch (at the pinch point) instead of a wrap."""
+    return obj.scale < PINCH_BELOW_SCALE
+
+
+def grasp_centre(obj: ObjectSpec, hand: HandSpec) -> tuple[float, float, float]:
+    """Where the object's centre sits at the grasp pose, m: hand X and Y of the palm origin,
+    and depth below the palm's face (hand Z less the palm's half thickness)."""
+    if pinched(obj):
+        # At the pinch point, unless the closed pose's lowest fingertip would then be lower
+        # than the table's clearance: the wrist then rises, the object a little under it.
+        px, py, pz, lowest = pinch_point(hand)
+        return px, py, max(pz, lowest + PALM_CLEARANCE_M - obj.half_height) - PALM_HALF[2]
+    radius = obj.size / 2.0
+    depth = max(radius + PALM_CLEARANCE_M, wrap_centre_depth(hand))
+    return GRASP_X_M, MCP_LINE_Y_M - GRASP_BACKOFF_RADII * radius, depth
+
+
 def wrist_grasp_pos(obj: ObjectSpec, hand: HandSpec) -> np.ndarray:
     """float64 [3], world m: the palm origin (wrist centre) at the grasp pose."""
-    radius = obj.size / 2.0
-    x_hand = GRASP_X_M
-    y_hand = MCP_LINE_Y_M - GRASP_BACKOFF_RADII * radius
-    depth = max(radius + PALM_CLEARANCE_M, wrap_centre_depth(hand))
+    x_hand, y_hand, depth = grasp_centre(obj, hand)
     # hand X = world -X, hand Y = world +Y (see module doc); the object rests on the table.
     x, y = obj.offset
     return np.array([x + x_hand, y - y_hand, obj.half_height + depth + PALM_HALF[2]])

@@ -3,12 +3,13 @@ size factor lambda (observation field ``scale``) and, optionally, by the hand's 
 segment lengths that the observation's joint anchors show). docs/TRAINING.md "Composition".
 
 The inner run acts while lambda lies in its band, the outer run everywhere else; with
-``--hands``, a third run takes the inner run's place in the band for every hand other than
-the standard one. The graph's inputs, outputs and contract are a single policy's, so the
+``--hands``, another run takes the inner run's place in the band for every hand other than
+the standard one, and with ``--above``, another takes the outer run's above the band. The
+graph's inputs, outputs and contract are a single policy's, so the
 core, the server and the evaluation load it like any other; the metadata names every run.
 
     mimicgrasp-compose runs/wrap-c runs/chain-3 --band 0.475 1.075 --hands runs/hands-a \
-        --name default --out policies/default.onnx
+        --above runs/large-a --name default --out policies/default.onnx
 """
 
 from __future__ import annotations
@@ -84,12 +85,13 @@ class ComposedPolicy(nn.Module):
     """What is exported: raw observation float32 [B, 199] -> velocities float32 [B, 20].
 
     Inside the lambda band, ``inner``'s actions for the standard hand and ``hands``'s for any
-    other (``inner``'s for every hand when there is no hands run); outside it, ``outer``'s.
+    other (``inner``'s for every hand when there is no hands run); above it, ``above``'s
+    (``outer``'s when there is no above run); below it, ``outer``'s.
     When every row of a batch goes to one run, as the one observation of a grasp's control
     step does, only that run's network runs (an ONNX ``If``); a mixed batch runs all of them
     and picks per row. Scripted (torch.jit.script) so that the branches reach the graph."""
 
-    __constants__ = ("has_hands",)  # resolved when scripted: no hands run, no hand gate
+    __constants__ = ("has_hands", "has_above")  # resolved when scripted: no run, no branch
 
     def __init__(
         self,
@@ -98,6 +100,7 @@ class ComposedPolicy(nn.Module):
         band: tuple[float, float],
         head: ActionHead,
         hands: ActorCritic | None = None,
+        above: ActorCritic | None = None,
     ) -> None:
         super().__init__()
         example = torch.zeros(2, OBS_SIZE)
@@ -108,6 +111,8 @@ class ComposedPolicy(nn.Module):
         self.inner, self.outer = traced(inner), traced(outer)
         self.hands = traced(hands if hands is not None else inner)
         self.has_hands = hands is not None
+        self.above = traced(above if above is not None else outer)
+        self.has_above = above is not None
         self.standard_hand = StandardHand()
         self.head = torch.jit.trace(head.eval(), (example, torch.zeros(2, N_DOFS)))
         self.lo, self.hi = float(band[0]), float(band[1])
@@ -126,10 +131,15 @@ class ComposedPolicy(nn.Module):
                 u = self.hands(obs)
             else:
                 u = torch.where(standard, self.inner(obs), self.hands(obs))
-        elif not bool(inside.any()):
+        elif self.has_above and bool((lam > self.hi).all()):
+            u = self.above(obs)
+        elif not bool(inside.any()) and not (self.has_above and bool((lam > self.hi).any())):
             u = self.outer(obs)
         else:
-            u = torch.where(inside, torch.where(standard, self.inner(obs), self.hands(obs)), self.outer(obs))
+            out = self.outer(obs)
+            if self.has_above:
+                out = torch.where(lam > self.hi, self.above(obs), out)
+            u = torch.where(inside, torch.where(standard, self.inner(obs), self.hands(obs)), out)
         return self.head(obs, u)
 
 
@@ -162,11 +172,13 @@ def compose(
     name: str,
     out: Path,
     hands_run: Path | None = None,
+    above_run: Path | None = None,
 ) -> Path:
     """Write ``out``, the composition of finished runs (folders with config.json and
     checkpoint.pt): ``inner_run`` inside the lambda band (for the standard hand only when
-    ``hands_run`` is given, which acts there for every other hand), ``outer_run`` outside it.
-    Parity-checked like a single run's export."""
+    ``hands_run`` is given, which acts there for every other hand), ``outer_run`` outside it
+    (below it only when ``above_run`` is given, which acts above it). Parity-checked like a
+    single run's export."""
     lo, hi = band
     if not 0.0 < lo < hi:
         raise ValueError(f"band must be 0 < lo < hi (lambda), got {band}")
@@ -182,10 +194,21 @@ def compose(
             {**inner_meta, "scale_band": [lo, hi], "hands": "standard"},
             {**hands_meta, "scale_band": [lo, hi], "hands": "retargeted"},
         ]
-    components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
+    above_model = None
+    if above_run is not None:
+        above_model, above_meta = _load("above", above_run)
+        models["above"] = above_model
+        components += [
+            {**outer_meta, "scale_band": "below", "hands": "all"},
+            {**above_meta, "scale_band": "above", "hands": "all"},
+        ]
+    else:
+        components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
     head = _shared_head(models)
     with legacy_export():  # torch.jit (trace inside, script here) is deprecated; export.py
-        policy = torch.jit.script(ComposedPolicy(inner_model, outer_model, (lo, hi), head, hands_model))
+        policy = torch.jit.script(
+            ComposedPolicy(inner_model, outer_model, (lo, hi), head, hands_model, above_model)
+        )
     settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,
@@ -205,11 +228,14 @@ def compose(
 
 def _check_branches(policy: nn.Module, path: Path, band: tuple[float, float]) -> None:
     """Parity of each branch that a single observation takes (a grasp's control step): a
-    standard and a short hand inside the band, the standard hand on either side of it."""
+    standard and a short hand inside the band, the standard and the long hand on either side
+    of it."""
     lo, hi = band
     rng = np.random.default_rng(0)
     mid = (lo + hi) / 2
-    cases = [("normal", mid), ("short", mid), ("normal", lo - 0.05), ("normal", hi + 0.05)]
+    cases = [("normal", mid), ("short", mid)] + [
+        (h, x) for h in ("normal", "long") for x in (lo - 0.05, hi + 0.05)
+    ]
     for hand, scale in [(h, round(x, 3)) for h, x in cases if SCALE_MIN <= x <= SCALE_MAX]:
         _, obs = env.reset(rng, ObjectSpec("cube", scale), HAND_PRESETS[hand])
         err = parity_error(policy, path, obs.astype(np.float32)[None])
@@ -232,10 +258,18 @@ def main(argv: list[str] | None = None) -> None:
         metavar="RUN",
         help="run folder whose policy acts inside the band for every hand but the standard one",
     )
+    ap.add_argument(
+        "--above",
+        type=Path,
+        metavar="RUN",
+        help="run folder whose policy acts above the band, for every hand (the outer run then acts below it)",
+    )
     ap.add_argument("--name", required=True, help="the policy's name (metadata)")
     ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     args = ap.parse_args(argv)
-    path = compose(args.inner, args.outer, (args.band[0], args.band[1]), args.name, args.out, args.hands)
+    path = compose(
+        args.inner, args.outer, (args.band[0], args.band[1]), args.name, args.out, args.hands, args.above
+    )
     print(f"exported {path}")
 
 

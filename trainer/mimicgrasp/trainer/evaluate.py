@@ -332,8 +332,8 @@ def _preset_words(cfg: dict[str, object]) -> str:
 def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
     """The runs in an exported policy: its components if composed (compose.py), else itself
     (with the band lambda covers entirely). Each names its lambda band ("scale_band": [lo, hi],
-    "outside" or "all") and the hands it acts for ("hands": "standard", "retargeted" or "all";
-    compositions written before the hand gate have none, so "all")."""
+    "outside", "below", "above" or "all") and the hands it acts for ("hands": "standard",
+    "retargeted" or "all"; compositions written before the hand gate have none, so "all")."""
     if "components" in metadata:
         parts: list[dict[str, Any]] = json.loads(metadata["components"])
         return [{"hands": "all", **part} for part in parts]
@@ -347,7 +347,9 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     wall = float(meta.get("training_wall_s", "nan"))
     band = meta["scale_band"]
     scope = [
-        {"all": "", "outside": "lambda outside the band"}.get(str(band), f"lambda in {band}"),
+        {"all": "", **{side: f"lambda {side} the band" for side in ("outside", "below", "above")}}.get(
+            str(band), f"lambda in {band}"
+        ),
         {"standard": "the standard hand", "retargeted": "every other hand"}.get(meta["hands"], ""),
     ]
     where = f" ({', '.join(filter(None, scope))})" if any(scope) else ""
