@@ -98,6 +98,7 @@ def test_every_setting_weights(setting: str) -> None:
         "ours-hold": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),
         "ours-grip": (np.ones_like(phase), np.minimum(phase / WEIGHTS.phi_trans, 1.0)),
         "ours-track": (np.ones_like(phase), 0.5 * np.minimum(phase / WEIGHTS.phi_trans, 1.0)),
+        "pinch": (np.ones_like(phase), np.zeros_like(phase)),
     }[setting]
     assert np.allclose(terms["w_imitation"], expected[0])
     assert np.allclose(terms["w_adaptive"], expected[1])

@@ -72,6 +72,10 @@ SETTINGS: dict[str, RewardSetting] = {
     # ours-grip with half the adaptive weight, for a last stage: the fingers close on the
     # object less far past the reference (run chain-4b, README "Numbers").
     "ours-track": RewardSetting("ours-track", 1.0, 0.5, "ramp", w_hold=0.1, w_pen=0.2),
+    # Imitation with the hold and penetration terms and no adaptive term, for the pinched
+    # objects (wrist.py): the paper's adaptive terms ask all five fingertips to touch and
+    # their centroid to meet the object's, a power grasp, where a pinch uses two.
+    "pinch": RewardSetting("pinch", 1.0, 0.0, w_hold=0.1, w_pen=0.2),
 }
 PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours")
 WEIGHTS = RewardWeights()
