@@ -70,8 +70,9 @@ class TrainConfig:
     """Run name: the folder under ``out_dir`` and the exported policy's name."""
     setting: str = "ours"
     """Reward setting: imitation, adaptation, deepmimic, ours (the paper's four), ours-hold
-    (ours plus the hold term) or ours-grip (plus the hold and penetration terms;
-    reward.SETTINGS)."""
+    (ours plus the hold term), ours-grip (plus the hold and penetration terms), ours-track
+    (ours-grip with half the adaptive weight) or pinch (imitation with the hold and
+    penetration terms, for pinched objects; reward.SETTINGS)."""
     task: TaskConfig = field(default_factory=TaskConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     num_envs: int = 32
@@ -140,6 +141,8 @@ OURS_WRAP = replace(
     init_from="runs/ours-grip/checkpoint.pt",
 )
 
+SIZES_GRIP = replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt")
+
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 
@@ -173,7 +176,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "sizes-grip": (
         "Stage 3 with the current wrist: the sizes grasp with the hold and penetration terms.",
         # paper-ours (3.3 min) + sizes (13 min) + this (13 min): 29.4 min in all on 2 cores.
-        replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt"),
+        SIZES_GRIP,
     ),
     "hands": (
         "The ours-wrap grasp fine-tuned on smaller, larger and uneven hands (8 min).",
@@ -187,6 +190,20 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             max_minutes=8.0,
             seed=2,
             init_from="runs/wrap-c/checkpoint.pt",
+        ),
+    ),
+    "small": (
+        "The sizes-grip grasp made a pinch for the objects below lambda 0.475 (12 min).",
+        # From chain-3 (the sizes-grip run) with the pinch setting, over the sizes that the
+        # wrist pinches (wrist.py): the default's policy below its core band (compose.py).
+        replace(
+            SIZES_GRIP,
+            name="small-c",
+            setting="pinch",
+            task=replace(OURS_TASK, scale_range=(0.25, 0.47)),
+            max_minutes=12.0,
+            seed=1,
+            init_from="runs/chain-3/checkpoint.pt",
         ),
     ),
     "paper-ours": (
