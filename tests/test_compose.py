@@ -54,12 +54,22 @@ def hand_gated(three: list[Path]) -> Path:
 
 
 @pytest.fixture(scope="module")
-def four(three: list[Path]) -> list[Path]:
-    """The three runs and a fourth (seed 3), for the run above the band."""
-    cfg = replace(PRESETS["smoke"][1], out_dir=str(three[0].parent), name="s3", seed=3, total_steps=4 * 180)
-    run = train(cfg)
-    export_run(run, cfg)
-    return [*three, run]
+def five(three: list[Path]) -> list[Path]:
+    """The three runs, a fourth (seed 3) and a fifth (seed 4), for the runs above the band."""
+    more = []
+    for seed in (3, 4):
+        cfg = replace(
+            PRESETS["smoke"][1], out_dir=str(three[0].parent), name=f"s{seed}", seed=seed, total_steps=4 * 180
+        )
+        run = train(cfg)
+        export_run(run, cfg)
+        more.append(run)
+    return [*three, *more]
+
+
+@pytest.fixture(scope="module")
+def four(five: list[Path]) -> list[Path]:
+    return five[:4]
 
 
 @pytest.fixture(scope="module")
@@ -258,3 +268,36 @@ def test_a_missing_above_run_is_refused(three: list[Path], tmp_path: Path) -> No
         args = ["--band", "0.5", "1", "--above", "/nonexistent", "--name", "x"]
         main([str(three[0]), str(three[1]), *args, "--out", str(tmp_path / "x.onnx")])
     assert not (tmp_path / "x.onnx").exists()
+
+
+@pytest.fixture(scope="module")
+def five_gated(five: list[Path]) -> Path:
+    """above_gated's runs, with s4 above the band for every hand but the standard one."""
+    out = five[0].parent / "all5.onnx"
+    return compose(five[0], five[1], BAND, "all5", out, five[2], above_run=five[3], above_hands_run=five[4])
+
+
+def test_above_the_band_the_hand_gate_picks_too(five: list[Path], five_gated: Path) -> None:
+    gated = OnnxPolicy(five_gated)
+    s0, s1, s2, s3, s4 = (_alone(r) for r in five)
+    lams = [0.3, 0.75, 1.2]
+    for hand, expected in ((HandSpec(), [s1, s0, s3]), (HAND_PRESETS["long"], [s1, s2, s4])):
+        obs = np.stack([_first_obs(hand, lam) for lam in lams])
+        got = gated.act_batch(obs)
+        for row, run in enumerate(expected):
+            alone = run.act_batch(obs[row : row + 1])[0]
+            np.testing.assert_allclose(got[row], alone, atol=1e-6, err_msg=str(lams[row]))
+            # One observation at a time: the single-run branch.
+            np.testing.assert_allclose(gated.act_batch(obs[row : row + 1])[0], alone, atol=1e-6)
+    assert not np.allclose(s3.act_batch(obs[-1:]), s4.act_batch(obs[-1:]))  # the two do differ
+    parts = components(OnnxPolicy(five_gated).info.metadata)
+    assert [(p["name"], p["scale_band"], p["hands"]) for p in parts] == [
+        ("s0", list(BAND), "standard"),
+        ("s2", list(BAND), "retargeted"),
+        ("s1", "below", "all"),
+        ("s3", "above", "standard"),
+        ("s4", "above", "retargeted"),
+    ]
+    card = model_card(str(five_gated), {}, sphere_only=True, measured_with="0.1.0+test")
+    assert "`s3` (lambda above the band, the standard hand)" in card
+    assert "`s4` (lambda above the band, every other hand)" in card

@@ -2,14 +2,15 @@
 size factor lambda (observation field ``scale``) and, optionally, by the hand's size (the
 segment lengths that the observation's joint anchors show). docs/TRAINING.md "Composition".
 
-The inner run acts while lambda lies in its band, the outer run everywhere else; with
-``--hands``, another run takes the inner run's place in the band for every hand other than
-the standard one, and with ``--above``, another takes the outer run's above the band. The
-graph's inputs, outputs and contract are a single policy's, so the
-core, the server and the evaluation load it like any other; the metadata names every run.
+The inner run acts while lambda lies in its band, the outer run everywhere else. Three
+options take parts of that: ``--hands``, the band for every hand other than the standard
+one; ``--above``, above the band; ``--above-hands``, above the band for every hand other
+than the standard one. The graph's inputs, outputs and contract are a single policy's, so
+the core, the server and the evaluation load it like any other; the metadata names every
+run.
 
-    mimicgrasp-compose runs/wrap-c runs/chain-3 --band 0.475 1.075 --hands runs/hands-a \
-        --above runs/large-a --name default --out policies/default.onnx
+    mimicgrasp-compose runs/wrap-c runs/small-d --band 0.475 1.075 --hands runs/hands-a \
+        --above runs/large-a --above-hands runs/chain-3 --name default --out policies/default.onnx
 """
 
 from __future__ import annotations
@@ -81,65 +82,54 @@ class StandardHand(nn.Module):
         return outside.flatten(1).amax(dim=1, keepdim=True) <= 0.0
 
 
+# lambda's regions (below, inside and above the band) by the hand (the standard one, any
+# other): the slots that compose() fills, each with one run.
+REGIONS = ("below", "band", "above")
+HAND_KINDS = ("standard", "retargeted")
+
+
 class ComposedPolicy(nn.Module):
     """What is exported: raw observation float32 [B, 199] -> velocities float32 [B, 20].
 
-    Inside the lambda band, ``inner``'s actions for the standard hand and ``hands``'s for any
-    other (``inner``'s for every hand when there is no hands run); above it, ``above``'s
-    (``outer``'s when there is no above run); below it, ``outer``'s.
-    When every row of a batch goes to one run, as the one observation of a grasp's control
-    step does, only that run's network runs (an ONNX ``If``); a mixed batch runs all of them
-    and picks per row. Scripted (torch.jit.script) so that the branches reach the graph."""
+    ``runs`` are the distinct runs; ``slots[r][h]`` is the index in ``runs`` of the run that
+    acts in region r of REGIONS for hand kind h of HAND_KINDS. When every row of a batch goes
+    to one run, as the one observation of a grasp's control step does, only that run's
+    network runs (ONNX ``If`` nodes); a mixed batch runs all of them and picks per row. The
+    hand gate runs only when some region's two hands differ. Scripted (torch.jit.script) so
+    that the branches reach the graph."""
 
-    __constants__ = ("has_hands", "has_above")  # resolved when scripted: no run, no branch
+    __constants__ = ("gated",)  # resolved when scripted: no hand difference, no hand gate
 
     def __init__(
-        self,
-        inner: ActorCritic,
-        outer: ActorCritic,
-        band: tuple[float, float],
-        head: ActionHead,
-        hands: ActorCritic | None = None,
-        above: ActorCritic | None = None,
+        self, runs: list[ActorCritic], slots: list[list[int]], band: tuple[float, float], head: ActionHead
     ) -> None:
         super().__init__()
         example = torch.zeros(2, OBS_SIZE)
-
-        def traced(model: ActorCritic) -> torch.jit.ScriptModule:
-            return torch.jit.trace(Actor(model).eval(), example)
-
-        self.inner, self.outer = traced(inner), traced(outer)
-        self.hands = traced(hands if hands is not None else inner)
-        self.has_hands = hands is not None
-        self.above = traced(above if above is not None else outer)
-        self.has_above = above is not None
+        self.runs = nn.ModuleList([torch.jit.trace(Actor(m).eval(), example) for m in runs])
+        self.slot: torch.Tensor  # int64 [6]: region * 2 + (hand is not the standard one)
+        self.register_buffer("slot", torch.tensor([i for region in slots for i in region], dtype=torch.int64))
+        self.gated = any(std != other for std, other in slots)
         self.standard_hand = StandardHand()
         self.head = torch.jit.trace(head.eval(), (example, torch.zeros(2, N_DOFS)))
         self.lo, self.hi = float(band[0]), float(band[1])
-        self.scale = SCALE_INDEX
+        self.scale, self.n_dofs = SCALE_INDEX, N_DOFS
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        lam = obs[:, self.scale : self.scale + 1]
-        inside = (lam >= self.lo) & (lam <= self.hi)
-        standard = torch.ones_like(inside)
-        if self.has_hands:
-            standard = self.standard_hand(obs)
-        if bool(inside.all()):
-            if bool(standard.all()):
-                u = self.inner(obs)
-            elif not bool(standard.any()):
-                u = self.hands(obs)
-            else:
-                u = torch.where(standard, self.inner(obs), self.hands(obs))
-        elif self.has_above and bool((lam > self.hi).all()):
-            u = self.above(obs)
-        elif not bool(inside.any()) and not (self.has_above and bool((lam > self.hi).any())):
-            u = self.outer(obs)
+        lam = obs[:, self.scale]
+        region = (lam >= self.lo).long() + (lam > self.hi).long()  # 0 below, 1 inside, 2 above
+        other = torch.zeros_like(region)
+        if self.gated:
+            other = (~self.standard_hand(obs)[:, 0]).long()
+        k = torch.index_select(self.slot, 0, 2 * region + other).unsqueeze(1)  # [B, 1]
+        u = torch.zeros(obs.shape[0], self.n_dofs, dtype=obs.dtype)
+        if obs.shape[0] > 0 and bool((k == k[:1]).all()):
+            chosen = int(k[0, 0])
+            for i, run in enumerate(self.runs):
+                if i == chosen:
+                    u = run(obs)
         else:
-            out = self.outer(obs)
-            if self.has_above:
-                out = torch.where(lam > self.hi, self.above(obs), out)
-            u = torch.where(inside, torch.where(standard, self.inner(obs), self.hands(obs)), out)
+            for i, run in enumerate(self.runs):
+                u = torch.where(k == i, run(obs), u)
         return self.head(obs, u)
 
 
@@ -165,6 +155,28 @@ def _shared_head(models: dict[str, ActorCritic]) -> ActionHead:
     return first.head
 
 
+def _scopes(slots: list[list[int]], run: int, band: list[float]) -> list[tuple[Any, str]]:
+    """The (``scale_band``, ``hands``) metadata of the slots that run index ``run`` fills:
+    regions with the same hands together where a word names them, else one by one."""
+    words: dict[tuple[str, ...], Any] = {
+        ("band",): band,
+        ("below",): "below",
+        ("above",): "above",
+        ("below", "above"): "outside",
+        REGIONS: "all",
+    }
+    groups: dict[str, list[str]] = {}  # hands -> the regions where the run acts for them
+    for region, pair in zip(REGIONS, slots, strict=True):
+        hands = [h for h, i in zip(HAND_KINDS, pair, strict=True) if i == run]
+        if hands:
+            groups.setdefault(hands[0] if len(hands) == 1 else "all", []).append(region)
+    scopes = []
+    for kind, regions in groups.items():
+        key = tuple(regions)
+        scopes += [(words[key], kind)] if key in words else [(words[(r,)], kind) for r in regions]
+    return scopes
+
+
 def compose(
     inner_run: Path,
     outer_run: Path,
@@ -173,51 +185,49 @@ def compose(
     out: Path,
     hands_run: Path | None = None,
     above_run: Path | None = None,
+    above_hands_run: Path | None = None,
 ) -> Path:
     """Write ``out``, the composition of finished runs (folders with config.json and
-    checkpoint.pt): ``inner_run`` inside the lambda band (for the standard hand only when
-    ``hands_run`` is given, which acts there for every other hand), ``outer_run`` outside it
-    (below it only when ``above_run`` is given, which acts above it). Parity-checked like a
+    checkpoint.pt): ``inner_run`` inside the lambda band and ``outer_run`` outside it;
+    ``hands_run`` takes the inner run's place for every hand but the standard one,
+    ``above_run`` the outer run's above the band (for every hand), and ``above_hands_run``
+    the place above the band of every hand but the standard one. Parity-checked like a
     single run's export."""
     lo, hi = band
     if not 0.0 < lo < hi:
         raise ValueError(f"band must be 0 < lo < hi (lambda), got {band}")
-    inner_model, inner_meta = _load("inner", inner_run)
-    outer_model, outer_meta = _load("outer", outer_run)
-    models = {"inner": inner_model, "outer": outer_model}
-    hands_model = None
-    components: list[dict[str, Any]] = [{**inner_meta, "scale_band": [lo, hi], "hands": "all"}]
-    if hands_run is not None:
-        hands_model, hands_meta = _load("hands", hands_run)
-        models["hands"] = hands_model
-        components = [
-            {**inner_meta, "scale_band": [lo, hi], "hands": "standard"},
-            {**hands_meta, "scale_band": [lo, hi], "hands": "retargeted"},
-        ]
-    above_model = None
-    if above_run is not None:
-        above_model, above_meta = _load("above", above_run)
-        models["above"] = above_model
-        components += [
-            {**outer_meta, "scale_band": "below", "hands": "all"},
-            {**above_meta, "scale_band": "above", "hands": "all"},
-        ]
-    else:
-        components.append({**outer_meta, "scale_band": "outside", "hands": "all"})
+    above = above_run or outer_run
+    chosen = {  # (region, hand kind) -> (role, run folder); the band's first
+        ("band", "standard"): ("inner", inner_run),
+        ("band", "retargeted"): ("hands", hands_run) if hands_run else ("inner", inner_run),
+        ("below", "standard"): ("outer", outer_run),
+        ("below", "retargeted"): ("outer", outer_run),
+        ("above", "standard"): ("above", above) if above_run else ("outer", outer_run),
+        ("above", "retargeted"): ("above hands", above_hands_run)
+        if above_hands_run
+        else (("above", above) if above_run else ("outer", outer_run)),
+    }
+    roles = list(dict.fromkeys(chosen.values()))  # distinct, in slot order
+    loaded = [_load(role, run) for role, run in roles]
+    models = {role: model for (role, _), (model, _) in zip(roles, loaded, strict=True)}
     head = _shared_head(models)
+    slots = [[roles.index(chosen[(r, h)]) for h in HAND_KINDS] for r in REGIONS]
+    components = [
+        {**meta, "scale_band": band_word, "hands": hands}
+        for i, (_, meta) in enumerate(loaded)
+        for band_word, hands in _scopes(slots, i, [lo, hi])
+    ]
     with legacy_export():  # torch.jit (trace inside, script here) is deprecated; export.py
-        policy = torch.jit.script(
-            ComposedPolicy(inner_model, outer_model, (lo, hi), head, hands_model, above_model)
-        )
+        policy = torch.jit.script(ComposedPolicy([m for m, _ in loaded], slots, (lo, hi), head))
     settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,
         "reward_setting": "+".join(settings),
-        "training_steps": str(sum(int(m["training_steps"]) for m in components)),
-        "training_wall_s": str(sum(int(m["training_wall_s"]) for m in components)),
-        "training_machine": inner_meta["training_machine"],
-        "code_version": inner_meta["code_version"],
-        "torch_version": inner_meta["torch_version"],
+        "training_steps": str(sum(int(meta["training_steps"]) for _, meta in loaded)),
+        "training_wall_s": str(sum(int(meta["training_wall_s"]) for _, meta in loaded)),
+        "training_machine": loaded[0][1]["training_machine"],
+        "code_version": loaded[0][1]["code_version"],
+        "torch_version": loaded[0][1]["torch_version"],
         "components": json.dumps(components),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -264,11 +274,18 @@ def main(argv: list[str] | None = None) -> None:
         metavar="RUN",
         help="run folder whose policy acts above the band, for every hand (the outer run then acts below it)",
     )
+    ap.add_argument(
+        "--above-hands",
+        type=Path,
+        metavar="RUN",
+        help="run folder whose policy acts above the band for every hand but the standard one",
+    )
     ap.add_argument("--name", required=True, help="the policy's name (metadata)")
     ap.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     args = ap.parse_args(argv)
+    band = (args.band[0], args.band[1])
     path = compose(
-        args.inner, args.outer, (args.band[0], args.band[1]), args.name, args.out, args.hands, args.above
+        args.inner, args.outer, band, args.name, args.out, args.hands, args.above, args.above_hands
     )
     print(f"exported {path}")
 

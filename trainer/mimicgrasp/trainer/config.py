@@ -143,6 +143,16 @@ OURS_WRAP = replace(
 
 SIZES_GRIP = replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt")
 
+SMALL = replace(
+    SIZES_GRIP,
+    name="small-c",
+    setting="pinch",
+    task=replace(OURS_TASK, scale_range=(0.25, 0.47)),
+    max_minutes=12.0,
+    seed=1,
+    init_from="runs/chain-3/checkpoint.pt",
+)
+
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 
@@ -195,13 +205,24 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "small": (
         "The sizes-grip grasp made a pinch for the objects below lambda 0.475 (12 min).",
         # From chain-3 (the sizes-grip run) with the pinch setting, over the sizes that the
-        # wrist pinches (wrist.py): the default's policy below its core band (compose.py).
+        # wrist pinches (wrist.py).
+        SMALL,
+    ),
+    "small-2": (
+        "The small run's pinch trained 8 min more, seed 2.",
+        # The default's policy below its core band (compose.py).
+        replace(SMALL, name="small-d", max_minutes=8.0, seed=2, init_from="runs/small-c/checkpoint.pt"),
+    ),
+    "large": (
+        "The sizes-grip grasp fine-tuned on the objects above lambda 1.05 (10 min).",
+        # From chain-3 with half the adaptive weight (ours-track), lambda in [1.05, 1.35]: the
+        # default's policy above its core band for the standard hand (compose.py).
         replace(
             SIZES_GRIP,
-            name="small-c",
-            setting="pinch",
-            task=replace(OURS_TASK, scale_range=(0.25, 0.47)),
-            max_minutes=12.0,
+            name="large-a",
+            setting="ours-track",
+            task=replace(OURS_TASK, scale_range=(1.05, 1.35)),
+            max_minutes=10.0,
             seed=1,
             init_from="runs/chain-3/checkpoint.pt",
         ),
