@@ -13,6 +13,7 @@ from mimicgrasp.core.hand import HAND_PRESETS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
+from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
 from mimicgrasp.trainer.config import preset_of
 from mimicgrasp.trainer.evaluate import components
 
@@ -52,14 +53,38 @@ def test_default_policy_holds_small_target_objects(shape: str) -> None:
     assert res.metrics.max_penetration_mm <= 2.0
 
 
-@pytest.mark.parametrize(("shape", "scale"), [("sphere", 0.3), ("cylinder", 0.3), ("cylinder", 1.2)])
+SMALL_AND_LARGE = [("sphere", 0.3), ("cylinder", 0.3), ("cube", 0.4), ("cylinder", 1.2)]
+
+
+@pytest.mark.parametrize(("shape", "scale"), SMALL_AND_LARGE)
 def test_default_policy_holds_small_and_large_objects(shape: str, scale: float) -> None:
-    """The 3 cm ball, the 2.1 cm and the 8.4 cm cylinders: the stage-4 run alone (the default's
-    policy inside its size band) held none of them; outside the band the default is the
-    chain trained with the current wrist (docs/TRAINING.md "Composition")."""
+    """The 3 cm ball, the 2.1 cm cylinder, the 3.2 cm cube and the 8.4 cm cylinder: the
+    stage-4 run alone (the default's policy inside its size band) held none of the first two
+    and the last; below and above the band the default has runs of their own
+    (docs/TRAINING.md "Composition")."""
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), seed=0)
     assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0
+    assert res.metrics.sim >= 0.8
+
+
+@pytest.mark.parametrize("shape", ["sphere", "cube", "cylinder"])
+def test_default_policy_pinches_small_objects(shape: str) -> None:
+    """Below the band the wrist places the object between the thumb and index fingertips
+    (docs/DESIGN.md "Wrist"): those two hold it, the other three keep the reference's pose and
+    touch nothing, and every frame stays within eq. 15's d_min of the reference."""
+    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, 0.35), seed=1)
+    thumb, index, *others = res.metrics.fingertip_contacts
+    assert res.metrics.hold_success and thumb > 0.5 and index > 0.5
+    assert others == [0.0, 0.0, 0.0]
+    assert res.metrics.sim == 1.0
+
+
+def test_the_default_pinches_exactly_where_the_wrist_does() -> None:
+    parts = components(OnnxPolicy(POLICIES / "default.onnx").info.metadata)
+    bands = {p["scale_band"][0] for p in parts if isinstance(p["scale_band"], list)}
+    assert bands == {PINCH_BELOW_SCALE}
+    assert [p["name"] for p in parts if p["scale_band"] == "below"] == ["small-d"]
 
 
 @pytest.mark.parametrize(("hand", "shape", "scale"), [("long", "cylinder", 0.5), ("short", "cylinder", 1.0)])
