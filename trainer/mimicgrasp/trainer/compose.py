@@ -88,15 +88,20 @@ REGIONS = ("below", "band", "above")
 HAND_KINDS = ("standard", "retargeted")
 
 
+MAX_RUNS = len(REGIONS) * len(HAND_KINDS)  # one run a slot at most
+
+
 class ComposedPolicy(nn.Module):
     """What is exported: raw observation float32 [B, 199] -> velocities float32 [B, 20].
 
     ``runs`` are the distinct runs; ``slots[r][h]`` is the index in ``runs`` of the run that
     acts in region r of REGIONS for hand kind h of HAND_KINDS. When every row of a batch goes
     to one run, as the one observation of a grasp's control step does, only that run's
-    network runs (ONNX ``If`` nodes); a mixed batch runs all of them and picks per row. The
-    hand gate runs only when some region's two hands differ. Scripted (torch.jit.script) so
-    that the branches reach the graph."""
+    network runs: nested ONNX ``If`` nodes, so that run i costs i + 1 tests (the band's
+    standard-hand run is run 0). A mixed batch runs all of them and picks per row. The hand
+    gate runs only when some region's two hands differ. Scripted (torch.jit.script) so that
+    the branches reach the graph; the runs are attributes r0-r5, None where there are fewer,
+    which scripting drops with their branches."""
 
     __constants__ = ("gated",)  # resolved when scripted: no hand difference, no hand gate
 
@@ -104,15 +109,56 @@ class ComposedPolicy(nn.Module):
         self, runs: list[ActorCritic], slots: list[list[int]], band: tuple[float, float], head: ActionHead
     ) -> None:
         super().__init__()
+        if not 1 <= len(runs) <= MAX_RUNS:
+            raise ValueError(f"a composition has 1 to {MAX_RUNS} runs, got {len(runs)}")
         example = torch.zeros(2, OBS_SIZE)
-        self.runs = nn.ModuleList([torch.jit.trace(Actor(m).eval(), example) for m in runs])
+        traced = [torch.jit.trace(Actor(m).eval(), example) for m in runs]
+        traced += [None] * (MAX_RUNS - len(runs))
+        self.r0, self.r1, self.r2, self.r3, self.r4, self.r5 = traced
         self.slot: torch.Tensor  # int64 [6]: region * 2 + (hand is not the standard one)
         self.register_buffer("slot", torch.tensor([i for region in slots for i in region], dtype=torch.int64))
         self.gated = any(std != other for std, other in slots)
         self.standard_hand = StandardHand()
         self.head = torch.jit.trace(head.eval(), (example, torch.zeros(2, N_DOFS)))
         self.lo, self.hi = float(band[0]), float(band[1])
-        self.scale, self.n_dofs = SCALE_INDEX, N_DOFS
+        self.scale = SCALE_INDEX
+
+    def _one(self, obs: torch.Tensor, i: int) -> torch.Tensor:
+        """Run i's normalised action, the others untouched (each early return nests the next
+        test in the previous one's else branch)."""
+        if i == 0:
+            return self.r0(obs)
+        if self.r1 is not None:  # noqa: SIM102 (scripting drops a None run by this test alone)
+            if i == 1:
+                return self.r1(obs)
+        if self.r2 is not None:  # noqa: SIM102 (scripting drops a None run by this test alone)
+            if i == 2:
+                return self.r2(obs)
+        if self.r3 is not None:  # noqa: SIM102 (scripting drops a None run by this test alone)
+            if i == 3:
+                return self.r3(obs)
+        if self.r4 is not None:  # noqa: SIM102 (scripting drops a None run by this test alone)
+            if i == 4:
+                return self.r4(obs)
+        if self.r5 is not None:  # noqa: SIM102 (scripting drops a None run by this test alone)
+            if i == 5:
+                return self.r5(obs)
+        return self.r0(obs)  # not reached: the slot table holds run indices only
+
+    def _each(self, obs: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Row by row, the normalised action of the run k names ([B, 1] run indices)."""
+        u = self.r0(obs)
+        if self.r1 is not None:
+            u = torch.where(k == 1, self.r1(obs), u)
+        if self.r2 is not None:
+            u = torch.where(k == 2, self.r2(obs), u)
+        if self.r3 is not None:
+            u = torch.where(k == 3, self.r3(obs), u)
+        if self.r4 is not None:
+            u = torch.where(k == 4, self.r4(obs), u)
+        if self.r5 is not None:
+            u = torch.where(k == 5, self.r5(obs), u)
+        return u
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         lam = obs[:, self.scale]
@@ -121,15 +167,10 @@ class ComposedPolicy(nn.Module):
         if self.gated:
             other = (~self.standard_hand(obs)[:, 0]).long()
         k = torch.index_select(self.slot, 0, 2 * region + other).unsqueeze(1)  # [B, 1]
-        u = torch.zeros(obs.shape[0], self.n_dofs, dtype=obs.dtype)
         if obs.shape[0] > 0 and bool((k == k[:1]).all()):
-            chosen = int(k[0, 0])
-            for i, run in enumerate(self.runs):
-                if i == chosen:
-                    u = run(obs)
+            u = self._one(obs, int(k[0, 0]))
         else:
-            for i, run in enumerate(self.runs):
-                u = torch.where(k == i, run(obs), u)
+            u = self._each(obs, k)
         return self.head(obs, u)
 
 
