@@ -384,7 +384,8 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
         lines.append(
             f"- composed of {len(parts)} runs in one graph, chosen by the object's size lambda"
             + (" and the hand's size" if any(p["hands"] != "all" for p in parts) else "")
-            + ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"):'
+            + ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"), with the reward settings'
+            + f" `{meta.get('reward_setting', '?')}` between them:"
         )
     for part in parts:
         lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
