@@ -143,15 +143,23 @@ OURS_WRAP = replace(
 
 SIZES_GRIP = replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt")
 
-SMALL = replace(
-    SIZES_GRIP,
-    name="small-c",
-    setting="pinch",
-    task=replace(OURS_TASK, scale_range=(0.25, 0.47)),
-    max_minutes=12.0,
-    seed=1,
-    init_from="runs/chain-3/checkpoint.pt",
-)
+
+def from_chain3(name: str, setting: str, scale_range: tuple[float, float], minutes: float) -> TrainConfig:
+    """A stage from chain-3 (the sizes-grip run) over one lambda range, seed 1: the default's
+    runs outside its core band (compose.py)."""
+    task = replace(OURS_TASK, scale_range=scale_range)
+    return replace(
+        SIZES_GRIP,
+        name=name,
+        setting=setting,
+        task=task,
+        max_minutes=minutes,
+        seed=1,
+        init_from="runs/chain-3/checkpoint.pt",
+    )
+
+
+SMALL = from_chain3("small-c", "pinch", (0.25, 0.47), 12.0)
 
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
@@ -217,15 +225,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "The sizes-grip grasp fine-tuned on the objects above lambda 1.05 (10 min).",
         # From chain-3 with half the adaptive weight (ours-track), lambda in [1.05, 1.35]: the
         # default's policy above its core band for the standard hand (compose.py).
-        replace(
-            SIZES_GRIP,
-            name="large-a",
-            setting="ours-track",
-            task=replace(OURS_TASK, scale_range=(1.05, 1.35)),
-            max_minutes=10.0,
-            seed=1,
-            init_from="runs/chain-3/checkpoint.pt",
-        ),
+        from_chain3("large-a", "ours-track", (1.05, 1.35), 10.0),
     ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
