@@ -22,7 +22,7 @@ import numpy as np
 from . import observation as obs_mod
 from .config import MAX_QVEL, SUBSTEPS
 from .errors import InvalidInputError, SimulationDiverged, SimulationFailed
-from .hand import MAX_DOF_SPEED, HandSpec
+from .hand import MAX_DOF_SPEED, HandSpec, to_hand_frame
 from .joints import DOF_EULER_SLOT, DOF_LOWER, DOF_UPPER, FINGERS, N_DOFS, N_JOINTS
 from .metrics import phase_grid
 from .objects import ObjectSpec
@@ -92,12 +92,6 @@ class StepResult:  # read-only by convention, as Sensed
     done: bool
 
 
-def _to_hand(d: mujoco.MjData, palm: int, points: np.ndarray) -> np.ndarray:
-    """World points float [k, 3] -> hand frame."""
-    rot = d.xmat[palm].reshape(3, 3)
-    return (points - d.xpos[palm]) @ rot
-
-
 def reference_tips(scene: Scene, ref: Reference) -> np.ndarray:
     """float [n + 1, 5, 3] m, hand frame: fingertips of the reference pose on this hand."""
     return _reference_tips(scene, ref.name, ref.dof.tobytes())
@@ -112,7 +106,7 @@ def _reference_tips(scene: Scene, name: str, dof_bytes: bytes) -> np.ndarray:
     for k, q in enumerate(dof):
         d.qpos[scene.dof_qpos] = q
         mujoco.mj_kinematics(scene.model, d)
-        out[k] = _to_hand(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
+        out[k] = to_hand_frame(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
     out.setflags(write=False)
     return out
 

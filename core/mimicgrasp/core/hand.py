@@ -162,6 +162,12 @@ def _frame_quat(y_axis: Sequence[float], z_hint: Sequence[float]) -> np.ndarray:
 HAND_CONTYPE, HAND_CONAFFINITY = 1, 2  # hand geoms collide with object and table, not itself
 
 
+def to_hand_frame(d: mujoco.MjData, palm: int, points: np.ndarray) -> np.ndarray:
+    """World points float [k, 3] -> the hand frame (the palm body's, ``palm`` its id)."""
+    rot = d.xmat[palm].reshape(3, 3)
+    return (points - d.xpos[palm]) @ rot
+
+
 def add_hand(parent: mujoco.MjsBody, hand: HandSpec) -> mujoco.MjsBody:
     """Add the palm and 15 finger segments under ``parent``; return the palm body.
 

@@ -13,7 +13,7 @@ import functools
 import mujoco
 import numpy as np
 
-from .hand import PALM_HALF, HandSpec, add_hand
+from .hand import PALM_HALF, HandSpec, add_hand, to_hand_frame
 from .joints import DOF_NAMES, FINGERS
 from .objects import ObjectSpec
 from .reference import Timeline, load_default_reference, min_jerk
@@ -78,9 +78,9 @@ def pinch_point(hand: HandSpec) -> tuple[float, float, float, float]:
     for name, angle in zip(DOF_NAMES, load_default_reference().dof[-1], strict=True):
         data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)]] = angle
     mujoco.mj_kinematics(model, data)
-    palm = data.body("palm")
-    to_hand = palm.xmat.reshape(3, 3).T
-    tips = np.array([to_hand @ (data.site(f"{f}_tip").xpos - palm.xpos) for f in FINGERS])
+    sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{f}_tip") for f in FINGERS]
+    palm = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "palm")
+    tips = to_hand_frame(data, palm, data.site_xpos[sites])
     lowest = max(tips[i, 2] + hand.tip_radius(f) for i, f in enumerate(FINGERS))
     x, y, z = (tips[FINGERS.index("thumb")] + tips[FINGERS.index("index")]) / 2.0
     return float(x), float(y), float(z), float(lowest)

@@ -86,8 +86,6 @@ class StandardHand(nn.Module):
 # other): the slots that compose() fills, each with one run.
 REGIONS = ("below", "band", "above")
 HAND_KINDS = ("standard", "retargeted")
-
-
 MAX_RUNS = len(REGIONS) * len(HAND_KINDS)  # one run a slot at most
 
 
@@ -237,16 +235,15 @@ def compose(
     lo, hi = band
     if not 0.0 < lo < hi:
         raise ValueError(f"band must be 0 < lo < hi (lambda), got {band}")
-    above = above_run or outer_run
+    inner, outer = ("inner", inner_run), ("outer", outer_run)
+    above = ("above", above_run) if above_run else outer
     chosen = {  # (region, hand kind) -> (role, run folder); the band's first
-        ("band", "standard"): ("inner", inner_run),
-        ("band", "retargeted"): ("hands", hands_run) if hands_run else ("inner", inner_run),
-        ("below", "standard"): ("outer", outer_run),
-        ("below", "retargeted"): ("outer", outer_run),
-        ("above", "standard"): ("above", above) if above_run else ("outer", outer_run),
-        ("above", "retargeted"): ("above hands", above_hands_run)
-        if above_hands_run
-        else (("above", above) if above_run else ("outer", outer_run)),
+        ("band", "standard"): inner,
+        ("band", "retargeted"): ("hands", hands_run) if hands_run else inner,
+        ("below", "standard"): outer,
+        ("below", "retargeted"): outer,
+        ("above", "standard"): above,
+        ("above", "retargeted"): ("above hands", above_hands_run) if above_hands_run else above,
     }
     roles = list(dict.fromkeys(chosen.values()))  # distinct, in slot order
     loaded = [_load(role, run) for role, run in roles]
