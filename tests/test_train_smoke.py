@@ -11,6 +11,7 @@ import numpy as np
 
 from mimicgrasp.core.observation import OBS_SIZE
 from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.trainer import evaluate
 from mimicgrasp.trainer.config import PRESETS, preset_of
 from mimicgrasp.trainer.evaluate import Cell, run_cells
 from mimicgrasp.trainer.export import export_run
@@ -112,3 +113,38 @@ def test_the_reports_other_hands_are_real_hands() -> None:
     assert hand_of("short") == HandSpec.from_scale(0.7)
     result = run_cell((Cell("replay", "sphere", 0.75, "per-finger B (1.25, 0.9, 1.1, 0.8, 1.0)"), 1))
     assert 0.0 <= result.sim <= 1.0 and result.pen_mm >= 0.0
+
+
+def _log(path: Path, returns: list[float], holds: list[float]) -> None:
+    path.mkdir(parents=True)
+    with (path / "log.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "episode/return", "episode/hold_success"])
+        for i, (r, h) in enumerate(zip(returns, holds, strict=True)):
+            w.writerow([(i + 1) * 1000, r, h])
+
+
+def test_convergence_reads_every_seed_of_a_setting(tmp_path: Path) -> None:
+    """Fig. 6 in numbers over seeds: the 5-update moving averages cross 90% of the gain and
+    hold 0.8 where the synthetic logs put them, a run that never holds is named, and a
+    setting's reruns (name-s1, ...) are found beside it."""
+    ramp = [0.0] * 10 + [float(i) for i in range(1, 11)] + [10.0] * 20
+    _log(tmp_path / "paper-ours", ramp, [0.0] * 15 + [1.0] * 25)
+    _log(tmp_path / "paper-ours-s1", ramp[5:] + [10.0] * 5, [0.0] * 10 + [1.0] * 30)
+    _log(tmp_path / "paper-deepmimic", ramp, [0.5] * 40)
+    c = evaluate.run_convergence(list(csv.DictReader((tmp_path / "paper-ours" / "log.csv").open())))
+    # Average j covers rows j..j+4 and is logged at row j + 4 ((j + 5) * 1000 steps). 90% of
+    # the 0 -> 10 gain is first reached at j = 17 (8, 9, 10, 10, 10: 9.4).
+    assert c.first_return == 0.0 and c.final_return == 10.0
+    assert c.steps_to_gain == 22_000
+    # Hold >= 0.8 needs four of five ones: rows 15.. are ones, so j = 14.
+    assert c.steps_to_hold == 19_000
+    assert [p.parent.name for p in evaluate.seed_runs(tmp_path, "paper-ours")] == [
+        "paper-ours",
+        "paper-ours-s1",
+    ]
+    rows = {line.split(" | ")[0].strip("| "): line for line in evaluate.convergence(tmp_path)[2:]}
+    assert set(rows) == {"ours", "deepmimic"}
+    # The rerun is 5 updates ahead: 17k to the gain, 14k to the hold.
+    assert "| 2 |" in rows["ours"] and "(22k, 17k)" in rows["ours"] and "(19k, 14k)" in rows["ours"]
+    assert "| 1 |" in rows["deepmimic"] and rows["deepmimic"].endswith("| 22k | never |")

@@ -241,7 +241,8 @@ def target_summary(policies: Sequence[str], episodes: int, workers: int) -> list
 
 
 def return_curves(logs: Path, out: Path) -> Path | None:
-    """Fig. 6: mean episode return per update of the four reward settings."""
+    """Fig. 6: mean episode return per update of the four reward settings (reruns with
+    other seeds as thin lines of the same colour)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -249,16 +250,23 @@ def return_curves(logs: Path, out: Path) -> Path | None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     drawn = False
-    for name in ABLATION:
-        path = logs / name / "log.csv"
-        if not path.exists():
-            continue
-        rows = list(csv.DictReader(path.open()))
-        steps = [float(r["env_steps"]) for r in rows]
-        # Curves on one scale: the imitation part and the adaptive part as in eq. 4 with w = 1.
-        ret = [float(r["episode/return"]) for r in rows]
-        ax.plot(steps, ret, label=name.removeprefix("paper-"))
-        drawn = True
+    for i, name in enumerate(ABLATION):
+        # The shipped run's curve, and thin ones for its reruns with other seeds.
+        for k, path in enumerate(seed_runs(logs, name)):
+            rows = list(csv.DictReader(path.open()))
+            steps = [float(r["env_steps"]) for r in rows]
+            ret = [float(r["episode/return"]) for r in rows]
+            shipped = k == 0
+            label = name.removeprefix("paper-") if shipped else None
+            ax.plot(
+                steps,
+                ret,
+                color=f"C{i}",
+                lw=1.5 if shipped else 0.6,
+                alpha=1.0 if shipped else 0.6,
+                label=label,
+            )
+            drawn = True
     if not drawn:
         plt.close(fig)
         return None
@@ -273,28 +281,65 @@ def return_curves(logs: Path, out: Path) -> Path | None:
     return target
 
 
+@dataclass(frozen=True)
+class Convergence:
+    """How soon one training run got good (5-update moving averages of its log)."""
+
+    first_return: float
+    final_return: float  # mean of the last 10 averaged updates
+    steps_to_gain: float | None  # first step at 90% of its own return gain; None: never
+    steps_to_hold: float | None  # first step with hold success >= 0.8 in training; None: never
+
+
+def run_convergence(rows: Sequence[dict[str, str]]) -> Convergence:
+    """The two criteria of Fig. 6 in numbers, from one run's log.csv rows."""
+    steps = np.array([float(r["env_steps"]) for r in rows])[4:]
+    ret = np.convolve([float(r["episode/return"]) for r in rows], np.ones(5) / 5, mode="valid")
+    hold = np.convolve([float(r["episode/hold_success"]) for r in rows], np.ones(5) / 5, mode="valid")
+    final = float(ret[-10:].mean())
+    gain = ret >= ret[0] + 0.9 * (final - ret[0])
+    to_gain = float(steps[int(np.argmax(gain))]) if final > ret[0] else None
+    to_hold = float(steps[int(np.argmax(hold >= 0.8))]) if np.any(hold >= 0.8) else None
+    return Convergence(float(ret[0]), final, to_gain, to_hold)
+
+
+def seed_runs(logs: Path, name: str) -> list[Path]:
+    """The log.csv of run ``name`` and of its reruns with other seeds (``name-s1``, ...)."""
+    found = [logs / name / "log.csv", *sorted(logs.glob(f"{name}-s[0-9]*/log.csv"))]
+    return [p for p in found if p.exists()]
+
+
+def _steps_cell(values: Sequence[float | None]) -> str:
+    """Mean over the runs and each run's figure; a run that never got there is named."""
+    each = ", ".join("never" if v is None else f"{v / 1000:,.0f}k" for v in values)
+    reached = [v for v in values if v is not None]
+    if len(values) == 1:
+        return each
+    if len(reached) < len(values):
+        return f"never in {len(values) - len(reached)} of {len(values)} ({each})"
+    return f"{np.mean(reached) / 1000:,.0f}k ({each})"
+
+
 def convergence(logs: Path) -> list[str]:
-    """Fig. 6 in numbers: how soon each Table 2 run got good, by two criteria (5-update
-    moving averages): 90% of its own return gain, and hold success >= 0.8 in training."""
+    """Fig. 6 in numbers: how soon each Table 2 setting got good, by two criteria (5-update
+    moving averages): 90% of its own return gain, and hold success >= 0.8 in training; over
+    every seed of the setting found (mean, then each run's)."""
     out = [
-        "| setting | return first -> last | steps to 90% of the gain | steps to hold success >= 80% |",
-        "|---|---|---|---|",
+        "| setting | runs (seeds) | return first -> last | steps to 90% of the gain | "
+        "steps to hold success >= 80% |",
+        "|---|---|---|---|---|",
     ]
     for name in ABLATION:
-        path = logs / name / "log.csv"
-        if not path.exists():
+        paths = seed_runs(logs, name)
+        if not paths:
             continue
-        rows = list(csv.DictReader(path.open()))
-        steps = np.array([float(r["env_steps"]) for r in rows])[4:]
-        ret = np.convolve([float(r["episode/return"]) for r in rows], np.ones(5) / 5, mode="valid")
-        hold = np.convolve([float(r["episode/hold_success"]) for r in rows], np.ones(5) / 5, mode="valid")
-        final = float(ret[-10:].mean())
-        gain = ret >= ret[0] + 0.9 * (final - ret[0])
-        first_gain = f"{steps[int(np.argmax(gain))]:,.0f}" if final > ret[0] else "never"
-        first_hold = f"{steps[int(np.argmax(hold >= 0.8))]:,.0f}" if np.any(hold >= 0.8) else "never"
-        out.append(
-            f"| {name.removeprefix('paper-')} | {ret[0]:.1f} -> {final:.1f} | {first_gain} | {first_hold} |"
-        )
+        runs = [run_convergence(list(csv.DictReader(p.open()))) for p in paths]
+        first = np.mean([r.first_return for r in runs])
+        final = np.mean([r.final_return for r in runs])
+        to_gain = _steps_cell([r.steps_to_gain for r in runs])
+        to_hold = _steps_cell([r.steps_to_hold for r in runs])
+        setting = name.removeprefix("paper-")
+        out.append(f"| {setting} | {len(runs)} | {first:.1f} -> {final:.1f} | {to_gain} | {to_hold} |")
     return out
 
 
