@@ -95,10 +95,15 @@ def test_a_run_is_known_by_its_preset() -> None:
     assert preset_of(as_json(cfg)) == "ours-wrap"
     assert preset_of(as_json(replace(cfg, seed=2))) is None
     assert preset_of(as_json(replace(cfg, ppo=replace(cfg.ppo, learning_rate=5e-5)))) is None
-    # A run older than a field (here the task's uniform_hand_share) had its default.
+    # A run older than a field (here the task's uniform_hand_share and per-size settings)
+    # had its default.
     older = as_json(cfg)
-    del older["task"]["uniform_hand_share"]  # type: ignore[attr-defined]
+    for key in ("uniform_hand_share", "pinch_setting", "large_setting", "large_from"):
+        del older["task"][key]  # type: ignore[attr-defined]
     assert preset_of(older) == "ours-wrap"
+    sizes_all = as_json(replace(PRESETS["sizes-all"][1], name="chain-3m"))
+    assert preset_of(sizes_all) == "sizes-all"
+    assert preset_of({**sizes_all, "task": {**sizes_all["task"], "pinch_setting": ""}}) is None  # type: ignore[dict-item]
     assert preset_of({**as_json(cfg), "no_such_field": 1}) is None
 
 

@@ -1,13 +1,19 @@
-"""The trainer's batched environments when an episode's physics breaks, or a worker fails."""
+"""The trainer's batched environments: task draws, per-episode reward settings, and what
+happens when an episode's physics breaks or a worker fails."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.reference import load_default_reference
-from mimicgrasp.trainer.config import TaskConfig
+from mimicgrasp.core.reward import SETTINGS
+from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
+from mimicgrasp.trainer.config import PRESETS, TaskConfig, episode_setting, run_settings
+from mimicgrasp.trainer.train import check_settings
 from mimicgrasp.trainer.vecenv import FAILURE_REWARD, TERM_NAMES, VecEnv, sample_task
 
 from .conftest import starve_arena
@@ -79,3 +85,30 @@ def test_uniform_hands_are_whole_hands_and_leave_other_runs_draws_alone() -> Non
     expected = [round(float(v), 2) for v in rng.uniform(0.7, 1.3, 5)]
     assert [row[0] for row in hand.finger_scale] == expected
     assert len({row[0] for row in hand.finger_scale}) == 5
+
+
+def test_a_task_can_reward_pinched_and_large_objects_with_their_own_settings() -> None:
+    """pinch_setting rewards the episodes the wrist pinches, large_setting those above
+    large_from, the run's setting the rest; the environments reset with each episode's
+    setting, the export names them all, and a setting that does not exist is refused."""
+    task = TaskConfig(scale_range=(0.25, 1.35), pinch_setting="pinch", large_setting="ours-track")
+    assert episode_setting(task, "ours-grip", 0.3) == "pinch"
+    assert episode_setting(task, "ours-grip", PINCH_BELOW_SCALE) == "ours-grip"
+    assert episode_setting(task, "ours-grip", 1.075) == "ours-grip"
+    assert episode_setting(task, "ours-grip", 1.2) == "ours-track"
+    assert {episode_setting(TaskConfig(), "ours", s) for s in (0.3, 0.75, 1.2)} == {"ours"}
+    assert run_settings(task, "ours-grip") == "ours-grip+ours-track+pinch"
+    assert run_settings(TaskConfig(), "ours") == "ours"
+
+    with VecEnv(8, 0, task, "ours-grip", seed=0) as vec:
+        vec.reset()
+        shard = vec._local
+        assert shard is not None
+        by_setting = {st.setting.name for st in shard.states}
+        for st, (obj, _) in zip(shard.states, shard.specs, strict=True):
+            assert st.setting is SETTINGS[episode_setting(task, "ours-grip", obj.scale)]
+    assert len(by_setting) >= 2  # eight draws over [0.25, 1.35] span more than one region
+
+    bad = replace(PRESETS["smoke"][1], task=replace(task, large_setting="ours-typo"))
+    with pytest.raises(ValueError, match=r"task.large_setting must be one of .*'ours-typo'"):
+        check_settings(bad)

@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from mimicgrasp.core.objects import SHAPES
+from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,29 @@ class TaskConfig:
     per finger."""
     offset_jitter_m: float = 0.0
     """Uniform +/- jitter of the object's position on the table."""
+    pinch_setting: str = ""
+    """Reward setting of the episodes whose object the wrist pinches (lambda below
+    wrist.PINCH_BELOW_SCALE); empty: the run's setting."""
+    large_setting: str = ""
+    """Reward setting of the episodes with lambda above large_from; empty: the run's setting."""
+    large_from: float = 1.075
+    """lambda above which large_setting applies (the default's band edge, compose.py)."""
+
+
+def episode_setting(task: TaskConfig, setting: str, scale: float) -> str:
+    """The reward setting of one episode of ``task`` with size factor ``scale``: the run's
+    ``setting`` unless the task names another for pinched or large objects."""
+    if task.pinch_setting and scale < PINCH_BELOW_SCALE:
+        return task.pinch_setting
+    if task.large_setting and scale > task.large_from:
+        return task.large_setting
+    return setting
+
+
+def run_settings(task: TaskConfig, setting: str) -> str:
+    """Every reward setting a run's episodes use, '+'-joined as compose.py names a
+    composition's (one name when the task names no other)."""
+    return "+".join(sorted({setting, *(s for s in (task.pinch_setting, task.large_setting) if s)}))
 
 
 @dataclass(frozen=True)
@@ -195,6 +219,26 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "Stage 3 with the current wrist: the sizes grasp with the hold and penetration terms.",
         # paper-ours (3.3 min) + sizes (13 min) + this (13 min): 29.4 min in all on 2 cores.
         SIZES_GRIP,
+    ),
+    "sizes-all": (
+        "Stage 3 with the current wrist over every size, each with its own reward (11 min).",
+        # As sizes-grip, over lambda [0.25, 1.35], with the pinch setting for the objects the
+        # wrist pinches and ours-track above the band, so that one network learns all three
+        # (TaskConfig.pinch_setting, large_setting). paper-ours (3.3 min) + sizes (13.0) +
+        # this (10.6 min, step-limited): the 27-minute chain (README "Numbers").
+        replace(
+            SIZES_GRIP,
+            name="chain-3m",
+            task=replace(
+                OURS_TASK, scale_range=(0.25, 1.35), pinch_setting="pinch", large_setting="ours-track"
+            ),
+        ),
+    ),
+    "sizes-all-pinch": (
+        "The sizes-all grasp's pinch trained 2.9 min more: the 30-minute chain's last stage.",
+        # From chain-3m with the small preset's task and setting; composed below the band
+        # with chain-3m everywhere else (docs/TRAINING.md "The 30-minute chain").
+        replace(SMALL, name="small-3m", max_minutes=2.9, init_from="runs/chain-3m/checkpoint.pt"),
     ),
     "hands": (
         "The ours-wrap grasp fine-tuned on smaller, larger and uneven hands (8 min).",

@@ -18,7 +18,7 @@ import torch
 from mimicgrasp.core.observation import OBS_SIZE, layout_document
 from mimicgrasp.core.policy import INPUT_NAME, OUTPUT_NAME, PREFIX, OnnxPolicy, core_contract
 
-from .config import TrainConfig
+from .config import TrainConfig, run_settings
 from .model import ActorCritic, DeterministicPolicy
 from .train import build_model
 from .version import code_version
@@ -93,7 +93,7 @@ def load_run(run: Path, cfg: TrainConfig) -> tuple[ActorCritic, dict[str, str]]:
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
     return model, {
         "name": cfg.name,
-        "reward_setting": cfg.setting,
+        "reward_setting": run_settings(cfg.task, cfg.setting),
         "training_steps": str(ck["steps"]),
         "training_wall_s": f"{ck['wall']:.0f}",
         "training_machine": summary.get("machine", ""),

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from mimicgrasp.core.reference import load_default_reference
+from mimicgrasp.core.reward import SETTINGS
 
 from .config import PRESETS, TrainConfig
 from .model import ActorCritic
@@ -158,8 +159,17 @@ def save_checkpoint(
     )
 
 
+def check_settings(cfg: TrainConfig) -> None:
+    """Refuse, before any work, a reward setting that reward.SETTINGS does not have."""
+    named = (("setting", cfg.setting), ("task.pinch_setting", cfg.task.pinch_setting))
+    for where, name in (*named, ("task.large_setting", cfg.task.large_setting)):
+        if name and name not in SETTINGS:
+            raise ValueError(f"{where} must be one of {list(SETTINGS)}, got {name!r}")
+
+
 def train(cfg: TrainConfig) -> Path:
     """Run one training; returns the run folder (log.csv, checkpoint.pt, config.json)."""
+    check_settings(cfg)
     seed_everything(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     run = Path(cfg.out_dir) / cfg.name

@@ -33,7 +33,7 @@ from mimicgrasp.core.reference import Reference, load_default_reference
 from mimicgrasp.core.reward import TERM_RANGES
 from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
 
-from .config import TaskConfig
+from .config import TaskConfig, episode_setting
 
 TERM_NAMES = ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "imitation", "adaptive", "total")
 # The reward of the step at which an episode's physics broke: the lowest a step can earn.
@@ -83,7 +83,8 @@ class _Shard:
 
     def _start(self, i: int) -> np.ndarray:
         obj, hand = sample_task(self.rngs[i], self.task)
-        state, obs = env.reset(self.rngs[i], obj, hand, self.ref, self.setting)
+        setting = episode_setting(self.task, self.setting, obj.scale)
+        state, obs = env.reset(self.rngs[i], obj, hand, self.ref, setting)
         rec = EpisodeRecorder(state.reference.n_steps)
         rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
         if i < len(self.states):
