@@ -301,3 +301,24 @@ def test_above_the_band_the_hand_gate_picks_too(five: list[Path], five_gated: Pa
     card = model_card(str(five_gated), {}, sphere_only=True, measured_with="0.1.0+test")
     assert "`s3` (lambda above the band, the standard hand)" in card
     assert "`s4` (lambda above the band, every other hand)" in card
+
+
+def test_a_run_that_fills_two_regions_is_one_network_counted_once(three: list[Path]) -> None:
+    """The 30-minute chain's shape: s0 inside the band and above it, s1 below. s0 is loaded
+    once, so the graph holds two networks, its steps count once, and the setting names do
+    not repeat; it still acts as s0 on both sides of s1."""
+    out = compose(three[0], three[1], BAND, "twice", three[0].parent / "twice.onnx", above_run=three[0])
+    policy = OnnxPolicy(out)
+    meta = policy.info.metadata
+    assert int(meta["training_steps"]) == 2 * 4 * 180
+    assert meta["reward_setting"] == "ours"
+    assert [(p["name"], p["scale_band"]) for p in components(meta)] == [
+        ("s0", list(BAND)),
+        ("s0", "above"),
+        ("s1", "below"),
+    ]
+    s0, s1 = _alone(three[0]), _alone(three[1])
+    obs = np.stack([_first_obs(HandSpec(), lam) for lam in (0.3, 0.75, 1.2)])
+    got = policy.act_batch(obs)
+    for row, run in enumerate((s1, s0, s0)):
+        np.testing.assert_allclose(got[row], run.act_batch(obs[row : row + 1])[0], atol=1e-6)

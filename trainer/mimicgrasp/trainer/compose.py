@@ -30,7 +30,7 @@ from mimicgrasp.core.joints import FINGERS, N_DOFS
 from mimicgrasp.core.objects import SCALE_MAX, SCALE_MIN, ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE, SLICES
 
-from .config import config_from_json
+from .config import config_from_json, settings_name
 from .export import PARITY_ATOL, export_checked, legacy_export, load_run, parity_error
 from .model import ActionHead, ActorCritic
 
@@ -245,11 +245,17 @@ def compose(
         ("above", "standard"): above,
         ("above", "retargeted"): ("above hands", above_hands_run) if above_hands_run else above,
     }
-    roles = list(dict.fromkeys(chosen.values()))  # distinct, in slot order
+    # Each run folder is loaded once, under the first role (in slot order) that names it,
+    # however many slots it fills: one network in the graph, its steps counted once.
+    first: dict[Path, tuple[str, Path]] = {}
+    for role, run in chosen.values():
+        first.setdefault(run.resolve(), (role, run))
+    roles = list(first.values())
+    index = {key: i for i, key in enumerate(first)}
     loaded = [_load(role, run) for role, run in roles]
     models = {role: model for (role, _), (model, _) in zip(roles, loaded, strict=True)}
     head = _shared_head(models)
-    slots = [[roles.index(chosen[(r, h)]) for h in HAND_KINDS] for r in REGIONS]
+    slots = [[index[chosen[(r, h)][1].resolve()] for h in HAND_KINDS] for r in REGIONS]
     components = [
         {**meta, "scale_band": band_word, "hands": hands}
         for i, (_, meta) in enumerate(loaded)
@@ -257,10 +263,9 @@ def compose(
     ]
     with legacy_export():  # torch.jit (trace inside, script here) is deprecated; export.py
         policy = torch.jit.script(ComposedPolicy([m for m, _ in loaded], slots, (lo, hi), head))
-    settings = sorted({str(m["reward_setting"]) for m in components})
     extra = {
         "name": name,
-        "reward_setting": "+".join(settings),
+        "reward_setting": settings_name(str(m["reward_setting"]) for m in components),
         "training_steps": str(sum(int(meta["training_steps"]) for _, meta in loaded)),
         "training_wall_s": str(sum(int(meta["training_wall_s"]) for _, meta in loaded)),
         "training_machine": loaded[0][1]["training_machine"],

@@ -4,6 +4,7 @@ presets (a dict of configs, never if/elif chains)."""
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -50,10 +51,15 @@ def episode_setting(task: TaskConfig, setting: str, scale: float) -> str:
     return setting
 
 
+def settings_name(names: Iterable[str]) -> str:
+    """One name for several reward settings: each once, sorted, '+'-joined. A name that is
+    already such a join (a run's, or a composition's) counts as its parts."""
+    return "+".join(sorted({part for name in names for part in name.split("+") if part}))
+
+
 def run_settings(task: TaskConfig, setting: str) -> str:
-    """Every reward setting a run's episodes use, '+'-joined as compose.py names a
-    composition's (one name when the task names no other)."""
-    return "+".join(sorted({setting, *(s for s in (task.pinch_setting, task.large_setting) if s)}))
+    """Every reward setting a run's episodes use (one name when the task names no other)."""
+    return settings_name((setting, task.pinch_setting, task.large_setting))
 
 
 @dataclass(frozen=True)
@@ -224,8 +230,8 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "Stage 3 with the current wrist over every size, each with its own reward (11 min).",
         # As sizes-grip, over lambda [0.25, 1.35], with the pinch setting for the objects the
         # wrist pinches and ours-track above the band, so that one network learns all three
-        # (TaskConfig.pinch_setting, large_setting). paper-ours (3.3 min) + sizes (13.0) +
-        # this (10.6 min, step-limited): the 27-minute chain (README "Numbers").
+        # (TaskConfig.pinch_setting, large_setting). Stage 3 of the 30-minute chain
+        # (docs/TRAINING.md): 10.6 min when its step count stopped it.
         replace(
             SIZES_GRIP,
             name="chain-3m",

@@ -161,8 +161,12 @@ def save_checkpoint(
 
 def check_settings(cfg: TrainConfig) -> None:
     """Refuse, before any work, a reward setting that reward.SETTINGS does not have."""
-    named = (("setting", cfg.setting), ("task.pinch_setting", cfg.task.pinch_setting))
-    for where, name in (*named, ("task.large_setting", cfg.task.large_setting)):
+    named = {
+        "setting": cfg.setting,
+        "task.pinch_setting": cfg.task.pinch_setting,
+        "task.large_setting": cfg.task.large_setting,
+    }
+    for where, name in named.items():
         if name and name not in SETTINGS:
             raise ValueError(f"{where} must be one of {list(SETTINGS)}, got {name!r}")
 
