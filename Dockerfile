@@ -14,12 +14,12 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
 COPY pyproject.toml setup.py README.md ./
-COPY client ./client
+COPY client/mimicgrasp/wire ./client/mimicgrasp/wire
 COPY core ./core
 COPY server ./server
 COPY trainer ./trainer
+# One install: the main distribution carries the wire contract (client/mimicgrasp/wire) too.
 RUN python -m venv /opt/venv \
-    && /opt/venv/bin/pip install ./client \
     && /opt/venv/bin/pip install '.[server]'
 
 FROM python:3.11-slim

@@ -1,11 +1,22 @@
 # The README's two commands: `make serve` and `make test`. Everything is set up from nothing.
 PYTHON ?= python3
+HOST ?= 127.0.0.1
+PORT ?= 8000
+# The test environment: the server, the trainer (torch), the SDK and the dev tools.
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The serving environment: only what `pip install '.[server]'` brings (no torch, no dev tools).
+SERVE_VENV := .venv-serve
+SERVE_STAMP := $(SERVE_VENV)/.installed
 WEB_STAMP := web/node_modules/.installed
+# The viewer's bundle, built from web/src (tests/test_viewer.py checks the committed copy).
+BUNDLE ?= server/mimicgrasp/server/static/viewer.js
+# Debian packages the tests drive for real: the browser (tests/test_viewer.py) and the proxy
+# (tests/test_deploy.py).
+SYSTEM_PACKAGES := chromium nginx
 
-.PHONY: test test-slow lint audit fuzz bench serve clean
+.PHONY: test test-slow lint audit fuzz bench serve bundle runs system-deps clean
 
 $(STAMP): pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,9 +24,32 @@ $(STAMP): pyproject.toml client/pyproject.toml
 	$(PY) -m pip install --quiet -e ./client -e '.[server,trainer,dev]'
 	touch $(STAMP)
 
+$(SERVE_STAMP): pyproject.toml
+	$(PYTHON) -m venv $(SERVE_VENV)
+	$(SERVE_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(SERVE_VENV)/bin/python -m pip install --quiet -e '.[server]'
+	touch $(SERVE_STAMP)
+
 $(WEB_STAMP): web/package.json web/package-lock.json
 	cd web && npm ci --no-audit --no-fund --loglevel=error
 	touch $(WEB_STAMP)
+
+# Installs what is missing with apt-get when run as root; otherwise says what to install.
+system-deps:
+	@missing=""; \
+	command -v chromium >/dev/null 2>&1 || missing="$$missing chromium"; \
+	{ command -v nginx >/dev/null 2>&1 || [ -x /usr/sbin/nginx ]; } || missing="$$missing nginx"; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing$$missing (apt-get)"; \
+	    export DEBIAN_FRONTEND=noninteractive; \
+	    apt-get update -qq && apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
+	  else \
+	    echo "make test needs the Debian packages:$$missing (the browser and proxy tests run them)." >&2; \
+	    echo "Install them with: sudo apt-get install$$missing   (or run make test as root)" >&2; \
+	    exit 1; \
+	  fi; \
+	fi
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
@@ -31,19 +65,29 @@ audit: $(STAMP)
 fuzz: $(STAMP)
 	$(PY) bench/fuzz.py --max-examples 300
 
-# Every benchmark figure in one run (minutes; not part of the tests).
+# Every benchmark figure in one run (minutes; not part of the tests); writes docs/BENCH.md.
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e '.[bench]'
-	$(PY) bench/all.py
+	$(PY) bench/all.py --out docs/BENCH.md
 
-test: lint $(WEB_STAMP)
+# The table of every training run, from the logs in reports/logs (tests check it is current).
+runs: $(STAMP)
+	$(VENV)/bin/mimicgrasp-eval --runs reports/logs --out docs
+
+# The viewer's bundle from web/src (deterministic: the same source gives the same bytes).
+bundle: $(WEB_STAMP)
+	cd web && node_modules/.bin/esbuild src/viewer.js --bundle --minify --format=esm --target=es2020 \
+	  --legal-comments=none --log-level=warning --outfile=$(abspath $(BUNDLE))
+
+test: system-deps lint $(WEB_STAMP)
 	$(PY) -m pytest -n 2
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -n 2 -m slow
 
-serve: $(STAMP)
-	$(VENV)/bin/mimicgrasp-server --host 127.0.0.1 --port 8000 --policies policies
+serve: $(SERVE_STAMP)
+	@echo "viewer: http://$(HOST):$(PORT)/   API docs: http://$(HOST):$(PORT)/docs"
+	$(SERVE_VENV)/bin/mimicgrasp-server --host $(HOST) --port $(PORT) --policies policies
 
 clean:
-	rm -rf $(VENV) web/node_modules .mypy_cache .ruff_cache .pytest_cache
+	rm -rf $(VENV) $(SERVE_VENV) web/node_modules .mypy_cache .ruff_cache .pytest_cache

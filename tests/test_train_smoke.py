@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mimicgrasp.core import env
+from mimicgrasp.core.joints import N_DOFS
+from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.trainer import evaluate
@@ -25,8 +28,12 @@ def test_smoke_train_export_evaluate(tmp_path: Path) -> None:
     rows = list(csv.DictReader((run / "log.csv").open()))
     assert [int(r["update"]) for r in rows] == [1, 2]
     assert all(np.isfinite(float(r["loss/value"])) for r in rows)
-    for term in ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "total"):
-        assert f"reward/{term}" in rows[0]
+    # Every term the reward returns on a real step is a column of the log, none left out.
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec("sphere", 0.75))
+    returned = env.step(state, np.zeros(N_DOFS)).terms
+    assert {f"reward/{k}" for k in returned} <= set(rows[0]), set(returned) - {
+        c.removeprefix("reward/") for c in rows[0]
+    }
     summary = json.loads((run / "summary.json").read_text())
     assert summary["code_version"] == code_version()  # recorded when the run started
     # The card names the code the run was trained with, not the code at export time.
@@ -91,7 +98,7 @@ def test_a_run_is_known_by_its_preset() -> None:
     def as_json(cfg: object) -> dict[str, object]:
         return json.loads(json.dumps(asdict(cfg)))  # type: ignore[call-overload]
 
-    cfg = replace(PRESETS["ours-wrap"][1], name="wrap-c", progress=False, out_dir="elsewhere")
+    cfg = replace(PRESETS["ours-wrap"][1], name="a-run", progress=False, out_dir="elsewhere")
     assert preset_of(as_json(cfg)) == "ours-wrap"
     assert preset_of(as_json(replace(cfg, seed=2))) is None
     assert preset_of(as_json(replace(cfg, ppo=replace(cfg.ppo, learning_rate=5e-5)))) is None
@@ -101,7 +108,7 @@ def test_a_run_is_known_by_its_preset() -> None:
     for key in ("uniform_hand_share", "pinch_setting", "large_setting", "large_from"):
         del older["task"][key]  # type: ignore[attr-defined]
     assert preset_of(older) == "ours-wrap"
-    sizes_all = as_json(replace(PRESETS["sizes-all"][1], name="chain-3m"))
+    sizes_all = as_json(replace(PRESETS["sizes-all"][1], name="another-run"))
     assert preset_of(sizes_all) == "sizes-all"
     assert preset_of({**sizes_all, "task": {**sizes_all["task"], "pinch_setting": ""}}) is None  # type: ignore[dict-item]
     assert preset_of({**as_json(cfg), "no_such_field": 1}) is None

@@ -9,8 +9,8 @@ than the standard one. The graph's inputs, outputs and contract are a single pol
 the core, the server and the evaluation load it like any other; the metadata names every
 run.
 
-    mimicgrasp-compose runs/wrap-c runs/small-d --band 0.475 1.075 --hands runs/hands-a \
-        --above runs/large-a --above-hands runs/chain-3 --name default --out policies/default.onnx
+    mimicgrasp-compose runs/ours-wrap runs/small-2 --band 0.475 1.075 --hands runs/hands \
+        --above runs/large --above-hands runs/sizes-grip --name default --out policies/default.onnx
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 from mimicgrasp.core.objects import SHAPES
@@ -127,8 +128,9 @@ class TrainConfig:
     resume: str = ""
     """Checkpoint to resume from."""
     init_from: str = ""
-    """Checkpoint whose network (weights and observation normaliser) this run starts from: the
-    earlier stage of a curriculum. The optimiser, step count and log start afresh."""
+    """The earlier stage of a curriculum, whose network (weights and observation normaliser)
+    this run starts from: a preset's name (its run's ``<out_dir>/<preset>/checkpoint.pt``) or a
+    checkpoint's path. The optimiser, step count and log start afresh."""
     torch_threads: int = 1
     """Torch intra-op threads in the learner."""
     progress: bool = True
@@ -150,7 +152,7 @@ OURS_GRIP = TrainConfig(
     ppo=PPOConfig(learning_rate=5e-5),
     total_steps=1_100_000,
     max_minutes=12.0,
-    init_from="runs/ours/checkpoint.pt",
+    init_from="ours",
 )
 
 OURS_STAGE2 = TrainConfig(
@@ -159,7 +161,7 @@ OURS_STAGE2 = TrainConfig(
     task=OURS_TASK,
     total_steps=2_000_000,
     max_minutes=22.0,
-    init_from="runs/paper-ours/checkpoint.pt",
+    init_from="paper-ours",
 )
 
 OURS_WRAP = replace(
@@ -168,15 +170,15 @@ OURS_WRAP = replace(
     ppo=PPOConfig(learning_rate=2e-5),
     max_minutes=10.0,
     seed=1,
-    init_from="runs/ours-grip/checkpoint.pt",
+    init_from="ours-grip",
 )
 
-SIZES_GRIP = replace(OURS_GRIP, name="chain-3", max_minutes=13.0, init_from="runs/chain-2/checkpoint.pt")
+SIZES_GRIP = replace(OURS_GRIP, name="sizes-grip", max_minutes=13.0, init_from="sizes")
 
 
-def from_chain3(name: str, setting: str, scale_range: tuple[float, float], minutes: float) -> TrainConfig:
-    """A stage from chain-3 (the sizes-grip run) over one lambda range, seed 1: the default's
-    runs outside its core band (compose.py)."""
+def from_sizes_grip(name: str, setting: str, scale_range: tuple[float, float], minutes: float) -> TrainConfig:
+    """A stage from the sizes-grip run over one lambda range, seed 1: the default's runs
+    outside its core band (compose.py)."""
     task = replace(OURS_TASK, scale_range=scale_range)
     return replace(
         SIZES_GRIP,
@@ -185,11 +187,11 @@ def from_chain3(name: str, setting: str, scale_range: tuple[float, float], minut
         task=task,
         max_minutes=minutes,
         seed=1,
-        init_from="runs/chain-3/checkpoint.pt",
+        init_from="sizes-grip",
     )
 
 
-SMALL = from_chain3("small-c", "pinch", (0.25, 0.47), 12.0)
+SMALL = from_sizes_grip("small", "pinch", (0.25, 0.47), 12.0)
 
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
@@ -216,10 +218,9 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "sizes": (
         "Stage 2 with the current wrist: every shape, size and hand, from paper-ours (13 min).",
-        # The first stage of the chain trained from the start with the current wrist placement;
-        # named as its shipped run was. With sizes-grip, the default's policy outside its
-        # core size band (compose.py).
-        replace(OURS_STAGE2, name="chain-2", max_minutes=13.0),
+        # The first stage of the chain trained from the start with the current wrist placement.
+        # With sizes-grip, the default's policy outside its core size band (compose.py).
+        replace(OURS_STAGE2, name="sizes", max_minutes=13.0),
     ),
     "sizes-grip": (
         "Stage 3 with the current wrist: the sizes grasp with the hold and penetration terms.",
@@ -234,7 +235,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # (docs/TRAINING.md): 10.6 min when its step count stopped it.
         replace(
             SIZES_GRIP,
-            name="chain-3m",
+            name="sizes-all",
             task=replace(
                 OURS_TASK, scale_range=(0.25, 1.35), pinch_setting="pinch", large_setting="ours-track"
             ),
@@ -242,40 +243,40 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "sizes-all-pinch": (
         "The sizes-all grasp's pinch trained 2.9 min more: the 30-minute chain's last stage.",
-        # From chain-3m with the small preset's task and setting; composed below the band
-        # with chain-3m everywhere else (docs/TRAINING.md "The 30-minute chain").
-        replace(SMALL, name="small-3m", max_minutes=2.9, init_from="runs/chain-3m/checkpoint.pt"),
+        # From sizes-all with the small preset's task and setting; composed below the band
+        # with sizes-all everywhere else (docs/TRAINING.md "The 30-minute chain").
+        replace(SMALL, name="sizes-all-pinch", max_minutes=2.9, init_from="sizes-all"),
     ),
     "hands": (
         "The ours-wrap grasp fine-tuned on smaller, larger and uneven hands (8 min).",
-        # From wrap-c (the ours-wrap run): three episodes in four get a randomised hand, six
+        # From the ours-wrap run: three episodes in four get a randomised hand, six
         # in ten of those a whole hand of one scale; lambda only over the band where the
         # default uses this run, for the hands other than the standard one (compose.py).
         replace(
             OURS_WRAP,
-            name="hands-a",
+            name="hands",
             task=replace(OURS_TASK, scale_range=(0.45, 1.1), hand_randomisation=0.75, uniform_hand_share=0.6),
             max_minutes=8.0,
             seed=2,
-            init_from="runs/wrap-c/checkpoint.pt",
+            init_from="ours-wrap",
         ),
     ),
     "small": (
         "The sizes-grip grasp made a pinch for the objects below lambda 0.475 (12 min).",
-        # From chain-3 (the sizes-grip run) with the pinch setting, over the sizes that the
+        # From the sizes-grip run with the pinch setting, over the sizes that the
         # wrist pinches (wrist.py).
         SMALL,
     ),
     "small-2": (
         "The small run's pinch trained 8 min more, seed 2.",
         # The default's policy below its core band (compose.py).
-        replace(SMALL, name="small-d", max_minutes=8.0, seed=2, init_from="runs/small-c/checkpoint.pt"),
+        replace(SMALL, name="small-2", max_minutes=8.0, seed=2, init_from="small"),
     ),
     "large": (
         "The sizes-grip grasp fine-tuned on the objects above lambda 1.05 (10 min).",
-        # From chain-3 with half the adaptive weight (ours-track), lambda in [1.05, 1.35]: the
-        # default's policy above its core band for the standard hand (compose.py).
-        from_chain3("large-a", "ours-track", (1.05, 1.35), 10.0),
+        # From sizes-grip with half the adaptive weight (ours-track), lambda in [1.05, 1.35]:
+        # the default's policy above its core band for the standard hand (compose.py).
+        from_sizes_grip("large", "ours-track", (1.05, 1.35), 10.0),
     ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
@@ -309,8 +310,10 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 }
 
 
-# Fields that say where and how a run was watched, not what it learned.
-RUN_ONLY_FIELDS = ("name", "out_dir", "checkpoint_every", "resume", "progress", "torch_threads")
+# Fields that say where and how a run was watched, not what it learned; and where it started,
+# its lineage (a preset names the preset it starts from; a shipped run's card and
+# docs/TRAINING.md say which run that was).
+RUN_ONLY_FIELDS = ("name", "out_dir", "checkpoint_every", "resume", "progress", "torch_threads", "init_from")
 
 
 def preset_of(run_config: dict[str, object]) -> str | None:
@@ -329,6 +332,16 @@ def preset_of(run_config: dict[str, object]) -> str | None:
         if learned(json.loads(json.dumps(asdict(cfg)))) == target:
             return name
     return None
+
+
+def init_checkpoint(cfg: TrainConfig) -> Path | None:
+    """The checkpoint ``cfg.init_from`` names: a preset's run folder under ``cfg.out_dir``, or
+    a path; None when the run starts from scratch."""
+    if not cfg.init_from:
+        return None
+    if cfg.init_from in PRESETS:
+        return Path(cfg.out_dir) / PRESETS[cfg.init_from][1].name / "checkpoint.pt"
+    return Path(cfg.init_from)
 
 
 def with_overrides(cfg: TrainConfig, **kw: object) -> TrainConfig:

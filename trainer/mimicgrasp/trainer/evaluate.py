@@ -3,6 +3,7 @@ model), side by side with the paper's figures and the two baselines; writes a ma
 report and PNG figures.
 
     mimicgrasp-eval policies/default.onnx --ablation policies --logs runs --out reports
+    mimicgrasp-eval --runs reports/logs --out docs      (docs/RUNS.md: every training log)
 """
 
 from __future__ import annotations
@@ -343,6 +344,45 @@ def convergence(logs: Path) -> list[str]:
     return out
 
 
+RUNS_HEADER = """# Training runs
+
+Written by `make runs` (`mimicgrasp-eval --runs reports/logs --out docs`) from the training
+logs in `reports/logs/`; do not edit by hand. One row a log: its updates, environment steps
+and wall time, and its training episodes' means over the last 10 updates (each update is one
+episode from each of its environments, on the run's own task and hands, so runs of different
+tasks do not compare). How the shipped policies were chosen: `docs/TRAINING.md`; their
+measured figures: `reports/EVAL.md`.
+"""
+
+
+def runs_table(logs: Path) -> list[str]:
+    """Markdown table of every ``<run>.csv`` training log in ``logs`` (log.csv's columns)."""
+    out = [
+        "| run | updates | env steps | minutes | return | Sim | hold success | max penetration mm |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(logs.glob("*.csv")):
+        rows = list(csv.DictReader(path.open()))
+        if not rows:
+            continue
+        last = rows[-10:]
+
+        def mean(key: str, rows: Sequence[dict[str, str]] = last) -> float:
+            return float(np.mean([float(r[key]) for r in rows]))
+
+        out.append(
+            f"| {path.stem} | {rows[-1]['update']} | {int(float(rows[-1]['env_steps'])):,} | "
+            f"{float(rows[-1]['wall_s']) / 60:.1f} | {mean('episode/return'):.1f} | "
+            f"{mean('episode/sim'):.1%} | {mean('episode/hold_success'):.0%} | "
+            f"{mean('episode/max_penetration_mm'):.1f} |"
+        )
+    return out
+
+
+def runs_page(logs: Path) -> str:
+    return RUNS_HEADER + "\n" + "\n".join(runs_table(logs)) + "\n"
+
+
 def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Path:
     import matplotlib
 
@@ -459,7 +499,7 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="mimicgrasp-eval", description=__doc__.splitlines()[0])
-    ap.add_argument("policy", help="the ONNX policy to evaluate (or a baseline: replay, curl)")
+    ap.add_argument("policy", nargs="?", help="the ONNX policy to evaluate (or a baseline: replay, curl)")
     ap.add_argument(
         "--ablation", type=Path, help="folder holding paper-{imitation,adaptation,deepmimic,ours}.onnx"
     )
@@ -476,7 +516,16 @@ def main(argv: list[str] | None = None) -> None:
         metavar="ONNX",
         help="only compare the policy with these candidates on the target cells (writes nothing)",
     )
+    ap.add_argument(
+        "--runs", type=Path, metavar="LOGS", help="only write RUNS.md, the table of the training logs in LOGS"
+    )
     args = ap.parse_args(argv)
+    if args.runs:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "RUNS.md").write_text(runs_page(args.runs))
+        return
+    if args.policy is None:
+        ap.error("a policy is needed (or --runs LOGS)")
     if args.against:
         for p in [args.policy, *args.against]:
             make_policy(p)  # refuse a missing or mismatched policy before any work

@@ -22,7 +22,7 @@ import torch
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS
 
-from .config import PRESETS, TrainConfig
+from .config import PRESETS, TrainConfig, init_checkpoint
 from .model import ActorCritic
 from .ppo import gae, ppo_loss
 from .vecenv import TERM_NAMES, VecEnv
@@ -185,13 +185,15 @@ def train(cfg: TrainConfig) -> Path:
     T = load_default_reference().n_steps
     n_updates = max(1, cfg.total_steps // (T * cfg.num_envs))
     start, steps, wall0 = 0, 0, 0.0
-    if cfg.init_from and not cfg.resume:
-        if not Path(cfg.init_from).exists():
+    init = init_checkpoint(cfg)
+    if init is not None and not cfg.resume:
+        if not init.exists():
+            first = f"mimicgrasp-train {cfg.init_from}" if cfg.init_from in PRESETS else "that run"
             raise FileNotFoundError(
-                f"init_from {cfg.init_from!r} does not exist: train the curriculum's earlier stage first "
-                "(for the ours preset: mimicgrasp-train paper-ours), or pass --init-from ''"
+                f"init_from {cfg.init_from!r}: {init} does not exist; train the curriculum's earlier "
+                f"stage first ({first}), or pass --init-from ''"
             )
-        model.load_state_dict(torch.load(cfg.init_from, weights_only=True)["model"])
+        model.load_state_dict(torch.load(init, weights_only=True)["model"])
     if cfg.resume:
         ck = torch.load(cfg.resume, weights_only=True)  # tensors and numbers only: no pickled code
         model.load_state_dict(ck["model"])

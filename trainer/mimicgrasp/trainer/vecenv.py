@@ -35,7 +35,9 @@ from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
 
 from .config import TaskConfig, episode_setting
 
-TERM_NAMES = ("r_p", "r_v", "r_e", "r_rho", "r_c", "r_a", "imitation", "adaptive", "total")
+# Every term reward.reward_terms returns (TERM_RANGES holds one range per term; a test keeps
+# them equal), logged as reward/<name>: none missing from the log.
+TERM_NAMES = tuple(TERM_RANGES)
 # The reward of the step at which an episode's physics broke: the lowest a step can earn.
 FAILURE_REWARD = TERM_RANGES["total"][0]
 
