@@ -1,8 +1,10 @@
-"""Shared test grid: every primitive x the paper's scales x the paper's hands."""
+"""Shared fixtures: the test grid (every primitive x the paper's scales x the paper's hands),
+a folder with a real exported policy, and the Prometheus reader."""
 
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import pytest
 
@@ -28,6 +30,27 @@ def baseline_rollout(policy: str, shape: str, scale: float, hand: str, seed: int
 @pytest.fixture(params=GRID, ids=GRID_IDS)
 def cell(request: pytest.FixtureRequest) -> tuple[str, float, str]:
     return request.param  # type: ignore[no-any-return]
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real exported policy: zero corrections, i.e. the reference replayed closed-loop; and
+    a file that is not one (the server refuses it and serves the other)."""
+    import torch
+
+    from mimicgrasp.trainer.config import PRESETS
+    from mimicgrasp.trainer.export import export_onnx
+    from mimicgrasp.trainer.train import build_model
+
+    folder = tmp_path_factory.mktemp("policies")
+    model = build_model(PRESETS["smoke"][1])
+    with torch.no_grad():
+        for p in model.actor.parameters():
+            p.zero_()
+    export_onnx(model, folder / "default.onnx", {"name": "default", "version": "test"})
+    (folder / "default.md").write_text("# card\n")
+    (folder / "broken.onnx").write_bytes(b"junk")
+    return folder
 
 
 def hand_of(name: str) -> HandSpec:

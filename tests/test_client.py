@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from mimicgrasp import wire
 from mimicgrasp.client import (
     AsyncGraspClient,
     BadRequest,
@@ -20,18 +24,20 @@ from mimicgrasp.client import (
     LocalValidationError,
     NotFound,
     Overloaded,
+    ServerError,
 )
 from mimicgrasp.client import _constants as C
 from mimicgrasp.client.cli import main as cli
 from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
 
-from .test_server import policy_dir  # noqa: F401
 from .test_server_uvicorn import running_server
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def app_client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
+def app_client(policy_dir: Path) -> Iterator[TestClient]:
     with TestClient(create_app(Settings(policies=policy_dir))) as tc:
         yield tc
 
@@ -55,7 +61,7 @@ def test_grasp_json_glb_and_numpy(sdk: GraspClient, tmp_path: Path) -> None:
     assert path.read_bytes() == glb
 
 
-def test_sync_and_async_give_identical_results(policy_dir: Path, sdk: GraspClient) -> None:  # noqa: F811
+def test_sync_and_async_give_identical_results(policy_dir: Path, sdk: GraspClient) -> None:
     async def run() -> bytes:
         app = create_app(Settings(policies=policy_dir))
         async with app.router.lifespan_context(app):
@@ -93,6 +99,7 @@ def test_cheap_mistakes_fail_before_io_with_the_servers_message(app_client: Test
                 },
             )
             assert err.value.problem["detail"] == server.json()["detail"]
+            assert isinstance(err.value, BadRequest) and err.value.status == server.status_code == 422
     assert calls == []
 
 
@@ -174,7 +181,7 @@ def test_environment_supplies_url_and_key(monkeypatch: pytest.MonkeyPatch) -> No
     assert str(seen[0].url).startswith("http://example.invalid:9/") and seen[0].headers["x-api-key"] == "k"
 
 
-def test_cli_end_to_end(policy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: F811
+def test_cli_end_to_end(policy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with running_server(policy_dir) as base:
         assert cli(["--url", base, "grasp", "sphere", "--scale", "0.75", "-o", str(tmp_path / "g.glb")]) == 0
         assert (tmp_path / "g.glb").read_bytes()[:4] == b"glTF"
@@ -193,6 +200,139 @@ def test_cli_end_to_end(policy_dir: Path, tmp_path: Path, capsys: pytest.Capture
         assert err.startswith("error: 422: object.shape") and "Traceback" not in err
 
 
-def test_bad_request_class(sdk: GraspClient) -> None:
-    assert issubclass(LocalValidationError, BadRequest)
-    assert np.isfinite(sdk.grasp("sphere", 0.3).metrics.eta)
+def test_the_sdk_sends_every_request_field(sdk: GraspClient) -> None:
+    """Every field of the wire's request is a keyword of build_request (a field added to the
+    contract and not to the SDK fails here), and each reaches the server as sent."""
+    params = set(inspect.signature(GraspClient.build_request).parameters)
+    fields = set(wire.ObjectRequest.model_fields) | set(wire.HandRequest.model_fields)
+    fields |= set(wire.GraspRequest.model_fields) - {"object", "hand"}
+    assert fields - {"position"} <= params and "position" in params, fields - params
+    sent = dict(position=(0.02, -0.01), yaw=0.4, finger_scale=[1.0, 1.1, 1.0, 0.9, 1.0], seed=3, fps=25)
+    res = sdk.grasp("cube", 0.7, **sent, skeleton="mixamo", include_reference=True)  # type: ignore[arg-type]
+    echoed = res.response.request
+    assert echoed.object.position == (0.02, -0.01) and echoed.object.yaw == 0.4
+    assert echoed.hand.finger_scale == [1.0, 1.1, 1.0, 0.9, 1.0]
+    assert (echoed.seed, echoed.fps, echoed.skeleton) == (3, 25, "mixamo")
+    assert res.response.reference is not None
+    # The object stands where it was asked to: its first frame is at the requested (x, y).
+    assert res.frames.object_pos[0][:2] == pytest.approx([0.02, -0.01], abs=1e-3)
+
+
+def _answering(status: int, headers: dict[str, str]) -> tuple[Any, list[str]]:
+    """A real ASGI app that answers every request with ``status`` and ``headers`` (the
+    server's diverged-simulation answer), counting the requests."""
+    seen: list[str] = []
+
+    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "lifespan":  # nothing to start or stop
+            while (message := await receive())["type"] != "lifespan.shutdown":
+                await send({"type": "lifespan.startup.complete"})
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+        seen.append(scope["path"])
+        body = json.dumps({"title": "Simulation diverged", "status": status, "detail": "at step 57"})
+        raw = [(b"content-type", b"application/problem+json")]
+        raw += [(k.encode(), v.encode()) for k, v in headers.items()]
+        await send({"type": "http.response.start", "status": status, "headers": raw})
+        await send({"type": "http.response.body", "body": body.encode()})
+
+    return app, seen
+
+
+def test_a_500_the_server_says_not_to_retry_is_raised_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    slept: list[float] = []
+    monkeypatch.setattr("mimicgrasp.client._sync.time.sleep", slept.append)
+    app, seen = _answering(500, {"x-should-retry": "false"})
+    with (
+        TestClient(app) as tc,
+        GraspClient("http://testserver", transport=tc._transport) as c,
+        pytest.raises(ServerError) as err,
+    ):
+        c.grasp("sphere", 0.75)
+    assert seen == ["/grasp"] and slept == [] and err.value.status == 500
+    assert "diverged" in str(err.value.problem["title"])
+    # Without the header a 500 is retried; with "true" even a 400 is.
+    for status, headers in ((500, {}), (400, {"x-should-retry": "true"})):
+        app, seen = _answering(status, headers)
+        with (
+            TestClient(app) as tc,
+            GraspClient("http://testserver", transport=tc._transport) as c,
+            pytest.raises(ServerError if status == 500 else BadRequest),
+        ):
+            c.grasp("sphere", 0.75)
+        assert len(seen) == C.MAX_RETRIES + 1
+
+
+def test_the_async_client_honours_the_same_header() -> None:
+    async def run() -> list[str]:
+        app, seen = _answering(500, {"x-should-retry": "false"})
+        async with AsyncGraspClient("http://testserver", transport=httpx.ASGITransport(app=app)) as c:
+            with pytest.raises(ServerError):
+                await c.grasp("sphere", 0.75)
+        return seen
+
+    assert asyncio.run(run()) == ["/grasp"]
+
+
+def test_batch_writes_glb_and_names_the_row_and_column_of_a_mistake(
+    policy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = tmp_path / "good.csv"
+    good.write_text(
+        'shape,scale,finger_scale,x,yaw,name\nsphere,0.6,,,,ball\ncube,0.7,"[1,1,1,1,0.9]",0.01,0.3,\n'
+    )
+    with running_server(policy_dir) as base:
+        assert cli(["--url", base, "batch", str(good), "-o", str(tmp_path / "out"), "--format", "glb"]) == 0
+    written = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert written == ["0002_cube_0.7.glb", "ball.glb"]
+    assert all((tmp_path / "out" / n).read_bytes()[:4] == b"glTF" for n in written)
+    assert "2 succeeded, 0 failed" in capsys.readouterr().out
+    cases = {
+        "shape,scale\nsphere,0.6\ncube,9\n": "bad.csv row 3, column scale: Input should be less",
+        "shape,scale\nsphere,big\n": "bad.csv row 2, column scale: expected a number, got 'big'",
+        "shape,scale,x\nsphere,0.6,0.5\n": "bad.csv row 2, column x: ",
+        "shape,scale,seed\ntorus,0.6,1\n": "bad.csv row 2, column shape: ",
+        "shape,scale,colour\nsphere,0.6,red\n": "bad.csv row 1, column colour: unknown column",
+        "shape,size\nsphere,0.6\n": "bad.csv row 1, column scale: the header row has no 'scale' column",
+    }
+    bad = tmp_path / "bad.csv"
+    for text, message in cases.items():
+        bad.write_text(text)
+        assert cli(["--url", "http://127.0.0.1:9", "batch", str(bad), "-o", str(tmp_path / "x")]) == 2
+        assert capsys.readouterr().err.startswith(f"error: {message}"), text
+
+
+def _readme_block(heading: str, language: str) -> str:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split(f"\n## {heading}\n", 1)[1]
+    return section.split(f"```{language}\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readmes_sdk_example_runs_in_a_client_only_venv(policy_dir: Path, tmp_path: Path) -> None:
+    """`pip install ./client` into a fresh venv (httpx and pydantic: no numpy, no MuJoCo),
+    then the README's SDK example, as printed, against a real server on loopback."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    subprocess.run(
+        [str(py), "-m", "pip", "install", "--quiet", str(ROOT / "client")],
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
+    absent = "import importlib.util as u; print([m for m in ('numpy', 'mujoco', 'torch') if u.find_spec(m)])"
+    assert subprocess.run([str(py), "-c", absent], capture_output=True, text=True).stdout.strip() == "[]"
+    script = tmp_path / "example.py"
+    script.write_text(_readme_block("SDK", "python"))
+    with running_server(policy_dir) as base:
+        out = subprocess.run(
+            [str(py), str(script)],
+            cwd=tmp_path,
+            env={"MIMICGRASP_URL": base, "PATH": "/usr/bin:/bin"},
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.startswith("Sim ") and "frames of 20 joint angles" in out.stdout
+    assert (tmp_path / "grasp.glb").read_bytes()[:4] == b"glTF"

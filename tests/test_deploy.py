@@ -21,7 +21,6 @@ import yaml
 
 from mimicgrasp.server.cli import GRACEFUL_SHUTDOWN_S
 
-from .test_server import policy_dir  # noqa: F401
 from .test_server_uvicorn import running_server
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,7 +101,7 @@ def _nginx(tmp_path: Path, upstreams: list[str]) -> Iterator[str]:
     """Debian's nginx with the production proxy.conf in front of ``upstreams``."""
     nginx = shutil.which("nginx") or "/usr/sbin/nginx"
     if not Path(nginx).exists():
-        pytest.fail("Debian's nginx is missing: .ci/run installs it (apt-get install nginx)")
+        pytest.fail("Debian's nginx is missing: make test installs it (apt-get install nginx)")
     port = _port()
     servers = "".join(f"server {u.removeprefix('http://')} max_fails=1 fail_timeout=30s; " for u in upstreams)
     conf = tmp_path / "nginx.conf"
@@ -132,7 +131,7 @@ http {{
 
 
 def test_nginx_spreads_skips_a_stopped_replica_and_reflects_the_pool(
-    policy_dir: Path,  # noqa: F811
+    policy_dir: Path,
     tmp_path: Path,
 ) -> None:
     with running_server(policy_dir) as a:
@@ -170,6 +169,10 @@ def test_image_install_steps_in_a_fresh_venv(tmp_path: Path) -> None:
     out = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"  # the server's image has no torch
     assert (tmp_path / "venv" / "bin" / "mimicgrasp-server").exists()
+    # '.[server]' alone carries the wire contract, and none of the SDK.
+    probe = "import importlib.util as u, mimicgrasp.wire; print(u.find_spec('mimicgrasp.client') is None)"
+    out = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, check=True, cwd=tmp_path)
+    assert out.stdout.strip() == "True"
     # The compiled step is built and used there (from site-packages, not this tree).
     probe = "from mimicgrasp.core import env, _step; print(env.kernel_available(), _step.__file__)"
     out = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, check=True, cwd=tmp_path)
@@ -177,5 +180,13 @@ def test_image_install_steps_in_a_fresh_venv(tmp_path: Path) -> None:
     assert available == "True" and where.startswith(str(tmp_path / "venv")), out.stdout
     # Every file that install reads is copied into the build stage.
     copied = " ".join(re.findall(r"^COPY (?!--from)(.*)$", text, re.M))
-    for needed in ("pyproject.toml", "setup.py", "README.md", "client", "core", "server", "trainer"):
+    for needed in (
+        "pyproject.toml",
+        "setup.py",
+        "README.md",
+        "client/mimicgrasp/wire",
+        "core",
+        "server",
+        "trainer",
+    ):
         assert needed in copied.split(), needed

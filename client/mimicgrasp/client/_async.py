@@ -70,7 +70,12 @@ class AsyncGraspClient(BaseClient):
         return target
 
     async def grasp_request(self, req: GraspRequest) -> GraspResult:
+        """One grasp as JSON, for a request built with ``build_request``."""
         return self.result(await self._send(self.grasp_call(req, JSON)))
+
+    async def grasp_request_glb(self, req: GraspRequest) -> bytes:
+        """One grasp as an animated GLB, for a request built with ``build_request``."""
+        return (await self._send(self.grasp_call(req, GLB))).content
 
     async def grasp_many(
         self, requests: Sequence[GraspRequest], concurrency: int = C.DEFAULT_CONCURRENCY

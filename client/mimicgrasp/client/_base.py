@@ -15,7 +15,7 @@ from typing import Any
 import httpx
 from pydantic import ValidationError
 
-from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyList, describe_errors
+from mimicgrasp.wire import Frames, GraspRequest, GraspResponse, Metrics, PolicyList, describe_errors
 
 from . import _constants as C
 from .errors import LocalValidationError, error_for
@@ -33,11 +33,13 @@ class GraspResult:
     request_id: str | None
 
     @property
-    def metrics(self) -> Any:
+    def metrics(self) -> Metrics:
+        """Sim, eta, hold success, ... (docs/API.md "JSON response")."""
         return self.response.metrics
 
     @property
-    def frames(self) -> Any:
+    def frames(self) -> Frames:
+        """Per-frame arrays: time, dof [n][20] rad, euler, joint_quat, wrist and object poses."""
         return self.response.frames
 
     def to_numpy(self) -> dict[str, Any]:
@@ -85,6 +87,8 @@ class BaseClient:
         shape: str,
         scale: float,
         *,
+        position: Sequence[float] = (0.0, 0.0),
+        yaw: float = 0.0,
         finger_scale: FingerScale = 1.0,
         policy: str = "default",
         seed: int = 0,
@@ -92,9 +96,11 @@ class BaseClient:
         skeleton: str = "native",
         include_reference: bool = False,
     ) -> GraspRequest:
-        """Validate locally: a cheap mistake fails here, with the server's own message."""
+        """Every field of the request (docs/API.md "POST /grasp"), validated locally: a cheap
+        mistake fails here, with the server's own message. ``position`` is the object's
+        centre (x, y) on the table in metres, ``yaw`` its rotation about up in radians."""
         data = {
-            "object": {"shape": shape, "scale": scale},
+            "object": {"shape": shape, "scale": scale, "position": _plain(position), "yaw": yaw},
             "hand": {"finger_scale": _plain(finger_scale)},
             "policy": policy,
             "seed": seed,
@@ -130,8 +136,12 @@ class BaseClient:
         ``response`` is None for a connection error."""
         if attempt > self.max_retries:
             return None
-        if response is not None and response.status_code not in C.RETRY_STATUSES:
-            return None
+        if response is not None:
+            # The server's word first: a diverged simulation is a 500 that the same request
+            # meets again (x-should-retry: false); openai-python and Stainless SDKs read it too.
+            hint = response.headers.get(C.SHOULD_RETRY_HEADER, "").strip().lower()
+            if hint == "false" or (hint != "true" and response.status_code not in C.RETRY_STATUSES):
+                return None
         backoff = min(C.BACKOFF_MAX_S, C.BACKOFF_BASE_S * 2 ** (attempt - 1))
         delay = backoff * (0.5 + 0.5 * self._rng.random())  # jitter
         if response is not None:

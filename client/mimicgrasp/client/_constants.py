@@ -10,4 +10,7 @@ BACKOFF_BASE_S = 0.25
 BACKOFF_MAX_S = 8.0
 RETRY_AFTER_CAP_S = 30.0
 RETRY_STATUSES = frozenset({408, 409, 429, 500, 502, 503, 504})
+# "false": the server knows a retry would fail the same way (a diverged simulation); "true":
+# retry even a status not listed above.
+SHOULD_RETRY_HEADER = "x-should-retry"
 DEFAULT_CONCURRENCY = 4

@@ -65,7 +65,7 @@ class GraspClient(BaseClient):
 
     def grasp_glb(self, shape: str, scale: float, **kw: Any) -> bytes:
         """One grasp as an animated GLB."""
-        return self._send(self.grasp_call(self.build_request(shape, scale, **kw), GLB)).content
+        return self.grasp_request_glb(self.build_request(shape, scale, **kw))
 
     def save_glb(self, path: str | Path, shape: str, scale: float, **kw: Any) -> Path:
         target = Path(path)
@@ -73,7 +73,12 @@ class GraspClient(BaseClient):
         return target
 
     def grasp_request(self, req: GraspRequest) -> GraspResult:
+        """One grasp as JSON, for a request built with ``build_request``."""
         return self.result(self._send(self.grasp_call(req, JSON)))
+
+    def grasp_request_glb(self, req: GraspRequest) -> bytes:
+        """One grasp as an animated GLB, for a request built with ``build_request``."""
+        return self._send(self.grasp_call(req, GLB)).content
 
     def grasp_many(
         self, requests: Sequence[GraspRequest], concurrency: int = C.DEFAULT_CONCURRENCY

@@ -1,7 +1,7 @@
 """``mimicgrasp``: the SDK on the command line.
 
 mimicgrasp grasp sphere --scale 0.75 -o grasp.glb      (format from the suffix)
-mimicgrasp batch objects.csv -o out/                    (CSV: shape,scale[,finger_scale,seed,policy,fps,name])
+mimicgrasp batch objects.csv -o out/ --format glb       (CSV with a header row: BATCH_COLUMNS)
 mimicgrasp policies
 mimicgrasp health
 """
@@ -36,6 +36,8 @@ def _metrics_of_glb(data: bytes) -> dict[str, Any]:
 
 def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
     kw = {
+        "position": tuple(a.position),
+        "yaw": a.yaw,
         "finger_scale": _finger_scale(a.finger_scale),
         "seed": a.seed,
         "policy": a.policy,
@@ -57,19 +59,91 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
     return 0
 
 
+# The batch CSV's columns (a header row names them, in any order): shape and scale are
+# required; a column left empty in a row takes the request's default.
+BATCH_COLUMNS = (
+    "shape",
+    "scale",
+    "finger_scale",
+    "seed",
+    "policy",
+    "fps",
+    "skeleton",
+    "x",
+    "y",
+    "yaw",
+    "name",
+)
+_REQUIRED_COLUMNS = ("shape", "scale")
+# Where each request field comes from (the field's dotted name in the server's problem).
+_COLUMN_OF_FIELD = {
+    "object.shape": "shape",
+    "object.scale": "scale",
+    "object.position": "x",
+    "object.yaw": "yaw",
+    "hand.finger_scale": "finger_scale",
+}
+
+
+class BatchError(ValueError):
+    """A CSV mistake, named by row (as a spreadsheet numbers them: the header is row 1) and
+    column."""
+
+    def __init__(self, path: Path, row: int, column: str | None, message: str) -> None:
+        where = f"{path.name} row {row}" + (f", column {column}" if column else "")
+        super().__init__(f"{where}: {message}")
+
+
+def _cell(path: Path, row: int, column: str, text: str, parse: Any) -> Any:
+    try:
+        return parse(text)
+    except (ValueError, json.JSONDecodeError):
+        kind = {float: "a number", int: "an integer"}.get(parse, "a number or a JSON list")
+        raise BatchError(path, row, column, f"expected {kind}, got {text!r}") from None
+
+
+def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> GraspRequest:
+    def get(column: str, parse: Any, default: Any) -> Any:
+        text = (cells.get(column) or "").strip()
+        return _cell(path, row, column, text, parse) if text else default
+
+    try:
+        return GraspClient.build_request(
+            (cells.get("shape") or "").strip(),
+            get("scale", float, float("nan")),
+            position=(get("x", float, 0.0), get("y", float, 0.0)),
+            yaw=get("yaw", float, 0.0),
+            finger_scale=get("finger_scale", _finger_scale, 1.0),
+            seed=get("seed", int, 0),
+            policy=(cells.get("policy") or "").strip() or "default",
+            fps=get("fps", int, 30),
+            skeleton=(cells.get("skeleton") or "").strip() or "native",
+        )
+    except MimicGraspClientError as exc:
+        problem = getattr(exc, "problem", {})
+        errors = problem.get("errors") or [{}]
+        field = str(errors[0].get("field", ""))
+        column = next((c for f, c in _COLUMN_OF_FIELD.items() if field.startswith(f)), field or None)
+        raise BatchError(path, row, column, str(errors[0].get("message") or exc)) from None
+
+
 def _read_batch(path: Path) -> list[tuple[str, GraspRequest]]:
+    """(output name, request) for every data row of the CSV at ``path``."""
     items = []
     with path.open(newline="") as f:
-        for i, row in enumerate(csv.DictReader(f), start=1):
-            name = row.get("name") or f"{i:04d}_{row.get('shape')}_{row.get('scale')}"
-            req = GraspClient.build_request(
-                str(row.get("shape", "")),
-                float(row.get("scale") or "nan"),
-                finger_scale=_finger_scale(row.get("finger_scale") or "1.0"),
-                seed=int(row.get("seed") or 0),
-                policy=row.get("policy") or "default",
-                fps=int(row.get("fps") or 30),
-            )
+        reader = csv.DictReader(f)
+        header = [c.strip() for c in reader.fieldnames or []]
+        for column in _REQUIRED_COLUMNS:
+            if column not in header:
+                raise BatchError(path, 1, column, f"the header row has no {column!r} column: {header}")
+        for column in header:
+            if column not in BATCH_COLUMNS:
+                raise BatchError(path, 1, column, f"unknown column; the columns are {list(BATCH_COLUMNS)}")
+        reader.fieldnames = header
+        for k, cells in enumerate(reader, start=1):
+            row = reader.line_num
+            req = _request_of_row(path, row, cells)
+            name = (cells.get("name") or "").strip() or f"{k:04d}_{req.object.shape}_{req.object.scale}"
             items.append((name, req))
     return items
 
@@ -77,29 +151,20 @@ def _read_batch(path: Path) -> list[tuple[str, GraspRequest]]:
 def cmd_batch(c: GraspClient, a: argparse.Namespace) -> int:
     try:
         items = _read_batch(Path(a.csv))
-    except (MimicGraspClientError, ValueError) as exc:
-        print(f"error in {a.csv}: {exc}", file=sys.stderr)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(a.output)
     out.mkdir(parents=True, exist_ok=True)
     failed = 0
     rows = []
     for k, (name, req) in enumerate(items, start=1):
-        results = c.grasp_many([req], concurrency=1)
-        res = results[0]
-        if isinstance(res, MimicGraspClientError):
+        try:
+            text = _one_of_batch(c, req, out / f"{name}.{a.format}", a.format)
+        except MimicGraspClientError as exc:
             failed += 1
-            rows.append((name, f"FAILED: {res}"))
-        else:
-            (out / f"{name}.json").write_text(res.response.model_dump_json())
-            m = res.response.metrics
-            rows.append(
-                (
-                    name,
-                    f"sim {m.sim:.1%}  eta {m.eta:.1%}  hold {'yes' if m.hold_success else 'no'}  "
-                    f"penetration {m.max_penetration_mm:.1f} mm",
-                )
-            )
+            text = f"FAILED: {exc}"
+        rows.append((name, text))
         bar = "#" * (30 * k // len(items))
         print(f"\r[{bar:<30}] {k}/{len(items)}", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
@@ -108,6 +173,21 @@ def cmd_batch(c: GraspClient, a: argparse.Namespace) -> int:
         print(f"{name:<{width}}  {text}")
     print(f"{len(items) - failed} succeeded, {failed} failed")
     return 1 if failed else 0
+
+
+def _one_of_batch(c: GraspClient, req: GraspRequest, target: Path, fmt: str) -> str:
+    """Write one grasp of a batch to ``target``; its metrics in one line."""
+    if fmt == "glb":
+        target.write_bytes(c.grasp_request_glb(req))
+        m: dict[str, Any] = _metrics_of_glb(target.read_bytes())
+    else:
+        res = c.grasp_request(req)
+        target.write_text(res.response.model_dump_json())
+        m = res.metrics.model_dump()
+    return (
+        f"sim {m['sim']:.1%}  eta {m['eta']:.1%}  hold {'yes' if m['hold_success'] else 'no'}  "
+        f"penetration {m['max_penetration_mm']:.1f} mm"
+    )
 
 
 def cmd_policies(c: GraspClient, a: argparse.Namespace) -> int:
@@ -133,14 +213,30 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("shape", help="sphere, cube or cylinder")
     g.add_argument("--scale", type=float, required=True, help="the paper's lambda")
     g.add_argument("--finger-scale", default="1.0", help="a number, or JSON: 5 numbers or 5 lists of 3")
+    g.add_argument(
+        "--position",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("X", "Y"),
+        help="object centre on the table, metres",
+    )
+    g.add_argument("--yaw", type=float, default=0.0, help="object rotation about up, radians")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--policy", default="default")
     g.add_argument("--fps", type=int, default=30)
     g.add_argument("--skeleton", default="native", help="GLB bone names: native or mixamo")
     g.add_argument("-o", "--output", required=True, help="output file, .glb or .json")
-    b = sub.add_parser("batch", help="grasps for every row of a CSV")
+    b = sub.add_parser(
+        "batch",
+        help="grasps for every row of a CSV",
+        description="A header row names the columns: "
+        + ", ".join(BATCH_COLUMNS)
+        + " (shape and scale required; x, y in metres, yaw in radians; name: the output file's).",
+    )
     b.add_argument("csv")
     b.add_argument("-o", "--output", required=True, help="output folder")
+    b.add_argument("--format", choices=("json", "glb"), default="json", help="one <name>.json or .glb a row")
     sub.add_parser("policies", help="list the server's policies")
     sub.add_parser("health", help="the server's readiness")
     a = ap.parse_args(argv)

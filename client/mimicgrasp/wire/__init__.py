@@ -158,7 +158,12 @@ class Metrics(BaseModel):
     sim: float = Field(description="Naturalness, eq. 15 of the paper, fraction 0..1.")
     eta: float = Field(description="Centroid offset ratio, eq. 16, fraction of the object's size.")
     contact_time: float | None = Field(
-        description="t', s: first moment all five fingertips touch; null if never."
+        description=(
+            "t', s: the first moment all five fingertips touch the object at once, where eta is "
+            "read. null when that never happens: every pinch (thumb and index only) and a wrap "
+            "that keeps a finger off; eta is then read at the end of closing (fingertip_contacts "
+            "says which fingers touched)."
+        )
     )
     hold_success: bool
     slip_mm: float
