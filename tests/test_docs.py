@@ -1,18 +1,189 @@
-"""The README's joint table is the joint table."""
+"""The documents are true and stand alone: the README's tables are the joint table and the
+evaluation report, generated pages are what their commands write, every document they name
+exists, nothing points outside the repository, and the two commands do what they say."""
 
 from __future__ import annotations
 
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
+
 from mimicgrasp.core.joints import markdown_table
+from mimicgrasp.trainer.evaluate import runs_page
 
 ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+README_MAX_BYTES = 12 * 1024
+
+
+def _tracked(*patterns: str) -> list[Path]:
+    out = subprocess.run(["git", "ls-files", *patterns], cwd=ROOT, capture_output=True, text=True, check=True)
+    return [ROOT / p for p in out.stdout.split()]
 
 
 def test_readme_joint_table_is_current() -> None:
-    assert markdown_table() in (ROOT / "README.md").read_text(encoding="utf-8")
+    assert markdown_table() in README
 
 
-def test_ci_runs_the_readme_test_command() -> None:
-    assert "make test" in (ROOT / ".ci" / "run").read_text(encoding="utf-8")
-    assert "make test" in (ROOT / "README.md").read_text(encoding="utf-8")
+def test_readme_is_for_users_and_short() -> None:
+    assert len(README.encode("utf-8")) <= README_MAX_BYTES
+
+
+def _eval_rows() -> dict[str, dict[str, str]]:
+    """reports/EVAL.md's rows by label: {column: cell}."""
+    rows: dict[str, dict[str, str]] = {}
+    header: list[str] = []
+    for line in (ROOT / "reports" / "EVAL.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| |"):
+            header = cells
+        elif line.startswith("| ") and len(cells) == len(header):
+            rows[cells[0]] = dict(zip(header, cells, strict=True))
+    return rows
+
+
+def test_readme_headline_table_is_the_evaluation_reports() -> None:
+    """Each figure of the README's table of the default is reports/EVAL.md's, rounded."""
+    rows = _eval_rows()
+
+    def sim(label: str) -> str:
+        return f"{float(rows[label]['Sim'].rstrip('%')):.1f}%".replace("100.0%", "100%")
+
+    def hold(label: str) -> str:
+        return rows[label]["hold success"]
+
+    def pen(labels: list[str]) -> str:
+        return " / ".join(rows[x]["max penetration mm"] for x in labels) + " mm"
+
+    expected = {
+        "spheres": ["sphere, learned"],
+        "cubes / cylinders": ["cube, learned", "cylinder, learned"],
+        "lambda 0.3 / 1.2": ["lambda 0.3, learned", "lambda 1.2, learned"],
+        "short / long / mixed hands": ["short hand, learned", "long hand, learned", "mixed hand, learned"],
+    }
+    table = README.split("## The default policy", 1)[1].split("\n\n", 2)[1]
+    found = 0
+    for line in table.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        labels = next(v for k, v in expected.items() if cells[0].startswith(k))
+        assert cells[1:] == [" / ".join(map(sim, labels)), " / ".join(map(hold, labels)), pen(labels)], line
+        found += 1
+    assert found == len(expected)
+
+
+def test_runs_page_is_generated_from_the_logs() -> None:
+    assert (ROOT / "docs" / "RUNS.md").read_text() == runs_page(ROOT / "reports" / "logs"), "run `make runs`"
+    assert "| wrap-c |" in runs_page(ROOT / "reports" / "logs")  # the default's band run is listed
+
+
+def test_bench_page_is_written_by_bench_all(tmp_path: Path) -> None:
+    """bench/all.py --out writes the page that docs/BENCH.md is (one section, measured here)."""
+    out = tmp_path / "BENCH.md"
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "all.py"), "--sections", "core", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    page = out.read_text()
+    head = page.split("```\n", 1)[0]
+    assert (ROOT / "docs" / "BENCH.md").read_text().startswith(head)
+    body = page.split("```\n", 1)[1]
+    assert body.startswith("# bench/all.py, ") and "\n## core (bench/core.py)\n" in body
+    assert re.search(r"mj_step with the hand in contact: [0-9.]+ us", body)
+    assert run.stdout.strip() == body.removesuffix("```\n").strip()  # printed as written
+
+
+def test_every_document_named_exists() -> None:
+    texts = [README, *(p.read_text() for p in _tracked("docs/*.md", "client/README.md"))]
+    named = set().union(
+        *(re.findall(r"`?((?:docs|reports|policies)/[A-Za-z0-9_./-]+\.(?:md|png))", t) for t in texts)
+    )
+    missing = sorted(n for n in named if not (ROOT / n).exists())
+    assert not missing
+
+
+_OUTSIDE = re.compile(r"\.\./shared|(?<![\w.])shared/METHOD|/work/|seed/000_")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="docs/DESIGN.md still names ../shared/METHOD.md (another helper's file): it must name "
+    "docs/METHOD.md; then this mark goes",
+)
+def test_nothing_points_outside_the_repository() -> None:
+    files = _tracked(
+        "*.md", "*.py", "*.toml", "*.mjs", "*.yml", "*.yaml", "Makefile", "Dockerfile", ".ci/run"
+    )
+    pointing = [
+        f"{p.relative_to(ROOT)}:{n}"
+        for p in files
+        if p.name != "test_docs.py"
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if _OUTSIDE.search(line)
+    ]
+    assert not pointing
+
+
+# Names of training runs (the logs in reports/logs/): lineage, kept in docs/TRAINING.md, the
+# generated docs/RUNS.md and the shipped policies' own metadata, never in code.
+_RUN_NAME = re.compile(
+    r"\b(?:wrap-[a-e]|chain-[234][a-z]?|small-[a-d]|small-3m|large-[a-c]|hands-[a-cr]|hands-3m|t-[234]"
+    r"|ft-hold[\w-]*|ours-v1|ours-seed1)\b"
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core/mimicgrasp/core/reward.py names runs chain-4b and small-b in comments (another "
+    "helper's file): they must say what those runs tried; then this mark goes",
+)
+def test_no_run_names_in_code() -> None:
+    files = [p for p in _tracked("*.py", "*.mjs", "Makefile", "*.toml") if p.name != "test_docs.py"]
+    named = [
+        f"{p.relative_to(ROOT)}:{n}: {line.strip()}"
+        for p in files
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if _RUN_NAME.search(line)
+    ]
+    assert not named
+
+
+def test_ci_runs_make_test_from_the_repository_root(tmp_path: Path) -> None:
+    """.ci/run, started from elsewhere, runs `make test` in the repository root and fails with
+    it (a `make` on PATH that records how it was called and fails)."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    record = tmp_path / "called"
+    (bin_dir / "make").write_text(f'#!/bin/sh\necho "$PWD $*" > {record}\nexit 3\n')
+    (bin_dir / "make").chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:/usr/bin:/bin"}
+    run = subprocess.run([str(ROOT / ".ci" / "run")], cwd=tmp_path, env=env, capture_output=True, timeout=30)
+    assert run.returncode == 3
+    assert record.read_text().split() == [str(ROOT), "test"]
+
+
+def test_make_test_says_which_system_packages_to_install(tmp_path: Path) -> None:
+    """Where it cannot install them (no apt-get on PATH here), `make system-deps` stops and
+    names the missing package and the command."""
+    empty = tmp_path / "bin"
+    empty.mkdir()
+    run = subprocess.run(
+        ["/usr/bin/make", "-s", "system-deps"],
+        cwd=ROOT,
+        env={"PATH": str(empty), "HOME": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert run.returncode != 0
+    assert "chromium" in run.stderr and "apt-get install" in run.stderr
+    # With the packages there (this machine, its PATH), it does nothing and succeeds.
+    ok = subprocess.run(["make", "-s", "system-deps"], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert ok.returncode == 0 and ok.stdout == ""

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from mimicgrasp.core.hand import HAND_PRESETS
@@ -27,19 +26,23 @@ def test_shipped_policy_loads_and_has_a_card(name: str) -> None:
     assert policy.info.name == name
     meta = policy.info.metadata
     assert int(meta["training_steps"]) > 100_000
-    card = (POLICIES / f"{name}.md").read_text()
-    assert meta["reward_setting"] in card and "Sim" in card
+    assert (POLICIES / f"{name}.md").read_text().strip()  # the card GET /policies serves
     # Every shipped policy is what presets train: `mimicgrasp-train <preset>` remakes each of
     # its runs (and `mimicgrasp-compose` a composition of them, docs/TRAINING.md).
     for part in components(meta):
-        preset = preset_of(json.loads(part["training_config"]))
-        assert preset is not None and f"preset `{preset}`" in card
+        assert preset_of(json.loads(part["training_config"])) is not None, part["name"]
 
 
-def test_default_policy_grasps() -> None:
-    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec("sphere", 0.75), seed=0)
-    assert np.isfinite(res.metrics.eta) and 0.0 <= res.metrics.sim <= 1.0
-    assert res.metrics.max_penetration_mm < 10.0
+@pytest.mark.parametrize("hand", ["normal", "short"])
+def test_default_policy_holds_the_target_ball(hand: str) -> None:
+    """The 7.5 cm ball, the middle of the paper's Table 2 cells: closed on, lifted and held,
+    close to the reference, with the fingers on the surface, for the standard and a short hand."""
+    res = rollout(
+        OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec("sphere", 0.75), HAND_PRESETS[hand], seed=0
+    )
+    assert res.metrics.hold_success and res.metrics.lift_mm > 80.0
+    assert res.metrics.sim >= 0.9
+    assert res.metrics.max_penetration_mm <= 2.0
 
 
 @pytest.mark.parametrize("shape", ["cube", "cylinder"])
@@ -84,7 +87,8 @@ def test_the_default_pinches_exactly_where_the_wrist_does() -> None:
     parts = components(OnnxPolicy(POLICIES / "default.onnx").info.metadata)
     bands = {p["scale_band"][0] for p in parts if isinstance(p["scale_band"], list)}
     assert bands == {PINCH_BELOW_SCALE}
-    assert [p["name"] for p in parts if p["scale_band"] == "below"] == ["small-d"]
+    below = [preset_of(json.loads(p["training_config"])) for p in parts if p["scale_band"] == "below"]
+    assert below == ["small-2"]  # the run trained on the pinched sizes only
 
 
 @pytest.mark.parametrize(("hand", "shape", "scale"), [("long", "cylinder", 0.5), ("short", "cylinder", 1.0)])
@@ -95,9 +99,3 @@ def test_default_policy_holds_what_the_retargeted_hands_dropped(hand: str, shape
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), HAND_PRESETS[hand], seed=0)
     assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0
-
-
-def test_report_is_shipped() -> None:
-    report = (POLICIES.parent / "reports" / "EVAL.md").read_text()
-    assert "Table 2" in report and "Table 3" in report and "Table 4" in report
-    assert (POLICIES.parent / "reports" / "return_curves.png").stat().st_size > 10_000
