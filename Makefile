@@ -12,19 +12,18 @@ SERVE_STAMP := $(SERVE_VENV)/.installed
 WEB_STAMP := web/node_modules/.installed
 # The viewer's bundle, built from web/src (tests/test_viewer.py checks the committed copy).
 BUNDLE ?= server/mimicgrasp/server/static/viewer.js
-# Debian packages the tests drive for real: the browser (tests/test_viewer.py) and the proxy
-# (tests/test_deploy.py).
-SYSTEM_PACKAGES := chromium nginx
+# Debian packages the tests drive for real: the browser (tests/test_viewer.py), the proxy
+# (tests/test_deploy.py), Node for web/ and, while setup.py builds a C extension, a compiler.
 
 .PHONY: test test-slow lint audit fuzz bench serve bundle runs system-deps clean
 
-$(STAMP): pyproject.toml client/pyproject.toml
+$(STAMP): pyproject.toml client/pyproject.toml $(wildcard setup.py)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ./client -e '.[server,trainer,dev]'
 	touch $(STAMP)
 
-$(SERVE_STAMP): pyproject.toml
+$(SERVE_STAMP): pyproject.toml $(wildcard setup.py)
 	$(PYTHON) -m venv $(SERVE_VENV)
 	$(SERVE_VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(SERVE_VENV)/bin/python -m pip install --quiet -e '.[server]'
@@ -39,13 +38,15 @@ system-deps:
 	@missing=""; \
 	command -v chromium >/dev/null 2>&1 || missing="$$missing chromium"; \
 	{ command -v nginx >/dev/null 2>&1 || [ -x /usr/sbin/nginx ]; } || missing="$$missing nginx"; \
+	command -v npm >/dev/null 2>&1 || missing="$$missing nodejs npm"; \
+	[ ! -f setup.py ] || command -v cc >/dev/null 2>&1 || missing="$$missing gcc libc6-dev"; \
 	if [ -n "$$missing" ]; then \
-	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	  if [ "$$(id -u 2>/dev/null)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
 	    echo "installing$$missing (apt-get)"; \
 	    export DEBIAN_FRONTEND=noninteractive; \
 	    apt-get update -qq && apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
 	  else \
-	    echo "make test needs the Debian packages:$$missing (the browser and proxy tests run them)." >&2; \
+	    echo "make test needs the Debian packages:$$missing (the tests run them)." >&2; \
 	    echo "Install them with: sudo apt-get install$$missing   (or run make test as root)" >&2; \
 	    exit 1; \
 	  fi; \

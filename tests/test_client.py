@@ -28,6 +28,10 @@ from mimicgrasp.client import (
 )
 from mimicgrasp.client import _constants as C
 from mimicgrasp.client.cli import main as cli
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import rollout
 from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
 
@@ -48,9 +52,18 @@ def sdk(app_client: TestClient) -> Iterator[GraspClient]:
         yield c
 
 
-def test_grasp_json_glb_and_numpy(sdk: GraspClient, tmp_path: Path) -> None:
+def test_grasp_json_glb_and_numpy(sdk: GraspClient, policy_dir: Path, tmp_path: Path) -> None:
     res = sdk.grasp("sphere", 0.75, finger_scale=[1.0, 1.0, 1.1, 1.0, 0.9], seed=2, fps=20)
-    assert 0.0 <= res.metrics.sim <= 1.0
+    # The typed result is the core's rollout of the same request, as the wire rounds it.
+    core = rollout(
+        OnnxPolicy(policy_dir / "default.onnx"),
+        ObjectSpec("sphere", 0.75),
+        HandSpec.from_scale([1.0, 1.0, 1.1, 1.0, 0.9]),
+        seed=2,
+    ).metrics
+    assert res.metrics.sim == pytest.approx(core.sim, abs=1e-6)
+    assert res.metrics.hold_success == core.hold_success
+    assert res.metrics.max_penetration_mm == pytest.approx(core.max_penetration_mm, abs=1e-3)
     arrays = res.to_numpy()
     assert arrays["dof"].shape == (len(arrays["time"]), 20)
     assert arrays["joint_quat"].shape[1:] == (15, 4)

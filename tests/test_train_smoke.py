@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from mimicgrasp.core import env
+from mimicgrasp.core.baselines import ReplayPolicy
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE
 from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import rollout
 from mimicgrasp.trainer import evaluate
 from mimicgrasp.trainer.config import PRESETS, preset_of
 from mimicgrasp.trainer.evaluate import Cell, run_cells
@@ -46,8 +48,9 @@ def test_smoke_train_export_evaluate(tmp_path: Path) -> None:
     results = run_cells(
         [Cell(str(path), "sphere", 0.75), Cell(str(path), "cube", 0.5)], episodes=1, workers=1
     )
-    for r in results.values():
-        assert 0.0 <= r.sim <= 1.0 and np.isfinite(r.eta)
+    for cell, r in results.items():  # a cell's figures are its episodes' (seed 0 here)
+        m = rollout(OnnxPolicy(path), ObjectSpec(cell.shape, cell.scale), seed=0).metrics
+        assert (r.sim, r.eta, r.hold, r.pen_mm) == (m.sim, m.eta, float(m.hold_success), m.max_penetration_mm)
 
 
 def test_resume_continues_the_log(tmp_path: Path) -> None:
@@ -85,8 +88,10 @@ def test_against_compares_candidates_on_the_target_cells(capsys: object) -> None
     assert set(rows) == {"`replay`", "`curl`"}
     # Replay ignores the object: Sim 100% on every cell's reference, holds little.
     replay = rows["`replay`"].split("|")[2].strip()
-    sim, hold, pen = (float(v.strip().removesuffix("mm").strip().rstrip("%")) for v in replay.split("/"))
-    assert sim == pytest.approx(100.0, abs=20.0) and 0.0 <= hold <= 100.0 and 0.0 <= pen < 20.0
+    sim, _hold, pen = (float(v.strip().removesuffix("mm").strip().rstrip("%")) for v in replay.split("/"))
+    assert sim == pytest.approx(100.0, abs=20.0) and pen < 20.0
+    curl = rows["`curl`"].split("|")[2].strip()
+    assert float(curl.split("/")[0].strip().rstrip("%")) < sim  # curl ignores the reference
     with pytest.raises(Exception, match="cannot load"):
         main(["replay", "--against", "/nonexistent.onnx"])
 
@@ -123,8 +128,12 @@ def test_the_reports_other_hands_are_real_hands() -> None:
     for name, scale in OTHER_HANDS.items():
         assert hand_of(name) == HandSpec.from_scale(scale) != HandSpec()
     assert hand_of("short") == HandSpec.from_scale(0.7)
-    result = run_cell((Cell("replay", "sphere", 0.75, "per-finger B (1.25, 0.9, 1.1, 0.8, 1.0)"), 1))
-    assert 0.0 <= result.sim <= 1.0 and result.pen_mm >= 0.0
+    name = "per-finger B (1.25, 0.9, 1.1, 0.8, 1.0)"
+    result = run_cell((Cell("replay", "sphere", 0.75, name), 1))
+    m = rollout(
+        ReplayPolicy(), ObjectSpec("sphere", 0.75), HandSpec.from_scale(OTHER_HANDS[name]), seed=0
+    ).metrics
+    assert (result.sim, result.pen_mm) == (m.sim, m.max_penetration_mm)
 
 
 def _log(path: Path, returns: list[float], holds: list[float]) -> None:

@@ -305,8 +305,10 @@ def run_convergence(rows: Sequence[dict[str, str]]) -> Convergence:
 
 
 def seed_runs(logs: Path, name: str) -> list[Path]:
-    """The log.csv of run ``name`` and of its reruns with other seeds (``name-s1``, ...)."""
+    """The log of run ``name`` and of its reruns with other seeds (``name-s1``, ...): a runs
+    folder's ``<run>/log.csv`` or reports/logs' ``<run>.csv``."""
     found = [logs / name / "log.csv", *sorted(logs.glob(f"{name}-s[0-9]*/log.csv"))]
+    found += [logs / f"{name}.csv", *sorted(logs.glob(f"{name}-s[0-9]*.csv"))]
     return [p for p in found if p.exists()]
 
 
@@ -439,8 +441,7 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     ]
     where = f" ({', '.join(filter(None, scope))})" if any(scope) else ""
     lines = [
-        f"- run: `{cfg.get('name', '?')}`{where}, {_preset_words(cfg)},"
-        f" reward setting `{meta.get('reward_setting', '?')}`",
+        f"- {_preset_words(cfg)}{where}, reward setting `{meta.get('reward_setting', '?')}`",
         f"- training: {int(meta.get('training_steps', 0)):,} environment steps in {wall / 60:.1f} min "
         f"on {meta.get('training_machine', '?')}",
         f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
@@ -449,8 +450,8 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     ]
     if cfg.get("init_from"):
         lines.append(
-            f"- curriculum: this run started from `{cfg['init_from']}` (the earlier stage, trained on"
-            " its own card's task); the steps and time above are this stage's alone"
+            "- curriculum: this run started from the network of its preset's earlier stage"
+            ' (docs/TRAINING.md "Commands"); the steps and time above are this stage\'s alone'
         )
     return [indent + line for line in lines]
 
@@ -503,7 +504,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--ablation", type=Path, help="folder holding paper-{imitation,adaptation,deepmimic,ours}.onnx"
     )
-    ap.add_argument("--logs", type=Path, help="runs folder with each ablation run's log.csv (return curves)")
+    ap.add_argument(
+        "--logs", type=Path, help="runs folder, or reports/logs, with each ablation run's log (return curves)"
+    )
     ap.add_argument("--episodes", type=int, default=10, help="episodes per cell (the paper: 10)")
     ap.add_argument("--workers", type=int, default=2, help="evaluation processes")
     ap.add_argument("--out", type=Path, default=Path("reports"), help="where the report and figures go")
