@@ -352,15 +352,15 @@ Written by `make runs` (`mimicgrasp-eval --runs reports/logs --out docs`) from t
 logs in `reports/logs/`; do not edit by hand. One row a log: its updates, environment steps
 and wall time, and its training episodes' means over the last 10 updates (each update is one
 episode from each of its environments, on the run's own task and hands, so runs of different
-tasks do not compare). How the shipped policies were chosen: `docs/TRAINING.md`; their
-measured figures: `reports/EVAL.md`.
+tasks do not compare; the penetration is each episode's worst, averaged). How the shipped
+policies were chosen: `docs/TRAINING.md`; their measured figures: `reports/EVAL.md`.
 """
 
 
 def runs_table(logs: Path) -> list[str]:
     """Markdown table of every ``<run>.csv`` training log in ``logs`` (log.csv's columns)."""
     out = [
-        "| run | updates | env steps | minutes | return | Sim | hold success | max penetration mm |",
+        "| run | updates | env steps | minutes | return | Sim | hold success | worst penetration mm |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for path in sorted(logs.glob("*.csv")):
