@@ -411,9 +411,12 @@ def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Pa
     return target
 
 
-def _preset_words(cfg: dict[str, object]) -> str:
+def _run_words(cfg: dict[str, object], where: str) -> str:
+    """A run by its preset (the recipe that remakes it); a run of no preset by its name."""
     name = preset_of(cfg)
-    return f"preset `{name}`" if name else "no preset (its config is in the ONNX metadata)"
+    if name:
+        return f"preset `{name}`{where}"
+    return f"run `{cfg.get('name', '?')}`{where}, no preset (its config is in the ONNX metadata)"
 
 
 def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
@@ -441,7 +444,7 @@ def _run_lines(meta: dict[str, Any], indent: str) -> list[str]:
     ]
     where = f" ({', '.join(filter(None, scope))})" if any(scope) else ""
     lines = [
-        f"- {_preset_words(cfg)}{where}, reward setting `{meta.get('reward_setting', '?')}`",
+        f"- {_run_words(cfg, where)}, reward setting `{meta.get('reward_setting', '?')}`",
         f"- training: {int(meta.get('training_steps', 0)):,} environment steps in {wall / 60:.1f} min "
         f"on {meta.get('training_machine', '?')}",
         f"- objects: {', '.join(task.get('shapes', []))}, lambda in {task.get('scale_range')}, "
