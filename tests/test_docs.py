@@ -187,3 +187,22 @@ def test_make_test_says_which_system_packages_to_install(tmp_path: Path) -> None
     # With the packages there (this machine, its PATH), it does nothing and succeeds.
     ok = subprocess.run(["make", "-s", "system-deps"], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert ok.returncode == 0 and ok.stdout == ""
+
+
+def test_make_serve_installs_the_server_alone_where_it_is_asked_to_listen() -> None:
+    """`make serve` (dry run, as if pyproject.toml had changed): its venv gets '.[server]'
+    only, no trainer (torch) and no dev tools, and the server listens on HOST:PORT."""
+    run = subprocess.run(
+        ["make", "-n", "-W", "pyproject.toml", "serve", "PORT=8123", "HOST=0.0.0.0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    )
+    installs = [
+        line for line in run.stdout.splitlines() if "pip install" in line and "--upgrade pip" not in line
+    ]
+    assert installs and all(line.endswith("-e '.[server]'") for line in installs), installs
+    assert ".venv-serve/bin/mimicgrasp-server --host 0.0.0.0 --port 8123" in run.stdout
+    assert "http://0.0.0.0:8123/" in run.stdout
