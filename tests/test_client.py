@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import json
+import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -17,6 +18,7 @@ from fastapi.testclient import TestClient
 
 from mimicgrasp import wire
 from mimicgrasp.client import (
+    APIError,
     AsyncGraspClient,
     BadRequest,
     ConnectionFailed,
@@ -89,13 +91,8 @@ def test_sync_and_async_give_identical_results(policy_dir: Path, sdk: GraspClien
 
 
 def test_cheap_mistakes_fail_before_io_with_the_servers_message(app_client: TestClient) -> None:
-    calls = []
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        calls.append(request)
-        return httpx.Response(500)
-
-    with GraspClient("http://x", transport=httpx.MockTransport(handler)) as c:
+    app, seen = _scripted([500])
+    with GraspClient("http://testserver", transport=_transport(app)) as c:
         for shape, scale in (("sphere", -1.0), ("torus", 0.5)):
             with pytest.raises(LocalValidationError) as err:
                 c.grasp(shape, scale)
@@ -113,58 +110,80 @@ def test_cheap_mistakes_fail_before_io_with_the_servers_message(app_client: Test
             )
             assert err.value.problem["detail"] == server.json()["detail"]
             assert isinstance(err.value, BadRequest) and err.value.status == server.status_code == 422
-    assert calls == []
+    assert seen == []
 
 
-def _flaky(statuses: list[int], retry_after: str | None = None) -> tuple[httpx.MockTransport, list[int]]:
-    seen: list[int] = []
+class _Seen(list[int]):
+    """The statuses a scripted app answered, and each request's headers."""
 
-    def handler(request: httpx.Request) -> httpx.Response:
+    headers: list[dict[str, str]]
+
+
+def _scripted(statuses: list[int], headers: dict[str, str] | None = None) -> tuple[Any, _Seen]:
+    """A real ASGI app that answers its requests with ``statuses`` in turn (then 200), each
+    error a problem body with ``headers`` (e.g. Retry-After); ``seen`` records them."""
+    seen = _Seen()
+    seen.headers = []
+
+    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "lifespan":  # nothing to start or stop
+            while (await receive())["type"] != "lifespan.shutdown":
+                await send({"type": "lifespan.startup.complete"})
+            await send({"type": "lifespan.shutdown.complete"})
+            return
         status = statuses[len(seen)] if len(seen) < len(statuses) else 200
         seen.append(status)
+        seen.headers.append({k.decode(): v.decode() for k, v in scope["headers"]})
+        body: dict[str, Any]
         if status == 200:
-            return httpx.Response(200, json={"status": "ready", "policies": ["default"]})
-        headers = {"Retry-After": retry_after} if retry_after else {}
-        return httpx.Response(
-            status, json={"title": "x", "status": status, "detail": f"status {status}"}, headers=headers
-        )
+            body, extra = {"status": "ready", "policies": []}, {}
+        else:
+            body = {"title": "Scripted", "status": status, "detail": f"status {status} on {scope['path']}"}
+            extra = headers or {}
+        raw = [(b"content-type", b"application/json")] + [(k.encode(), v.encode()) for k, v in extra.items()]
+        await send({"type": "http.response.start", "status": status, "headers": raw})
+        await send({"type": "http.response.body", "body": json.dumps(body).encode()})
 
-    return httpx.MockTransport(handler), seen
+    return app, seen
+
+
+def _transport(app: Any) -> httpx.BaseTransport:
+    """Starlette's transport: a sync httpx client runs the ASGI app in process."""
+    return TestClient(app)._transport
 
 
 def test_retries_honour_retry_after_and_never_retry_other_4xx(monkeypatch: pytest.MonkeyPatch) -> None:
     slept: list[float] = []
     monkeypatch.setattr("mimicgrasp.client._sync.time.sleep", slept.append)
-    transport, seen = _flaky([503, 429, 502], retry_after="2")
-    with GraspClient("http://x", transport=transport) as c:
+    app, seen = _scripted([503, 429, 502], {"Retry-After": "2"})
+    with GraspClient("http://testserver", transport=_transport(app)) as c:
         assert c.health()["status"] == "ready"
     assert seen == [503, 429, 502, 200] and slept == [2.0, 2.0, 2.0]
-    transport, seen = _flaky([503], retry_after="3600")
-    with GraspClient("http://x", transport=transport) as c:
+    app, seen = _scripted([503], {"Retry-After": "3600"})
+    with GraspClient("http://testserver", transport=_transport(app)) as c:
         c.health()
     assert slept[-1] == C.RETRY_AFTER_CAP_S
     for status in (400, 401, 404, 413, 422):
-        transport, seen = _flaky([status])
-        with GraspClient("http://x", transport=transport) as c, pytest.raises(Exception) as err:
+        app, seen = _scripted([status])
+        with GraspClient("http://testserver", transport=_transport(app)) as c, pytest.raises(APIError) as err:
             c.policies()
-        assert seen == [status] and err.value.status == status  # type: ignore[attr-defined]
+        assert seen == [status] and err.value.status == status
 
 
 def test_backoff_grows_with_jitter_and_gives_up(monkeypatch: pytest.MonkeyPatch) -> None:
     slept: list[float] = []
     monkeypatch.setattr("mimicgrasp.client._sync.time.sleep", slept.append)
-
-    def down(request: httpx.Request) -> httpx.Response:
-        raise httpx.ConnectError("refused", request=request)
-
-    with GraspClient("http://x", transport=httpx.MockTransport(down)) as c, pytest.raises(ConnectionFailed):
+    with socket.socket() as sock:  # a loopback port that nothing listens on: refused
+        sock.bind(("127.0.0.1", 0))
+        closed = sock.getsockname()[1]
+    with GraspClient(f"http://127.0.0.1:{closed}") as c, pytest.raises(ConnectionFailed):
         c.policies()
     assert len(slept) == C.MAX_RETRIES
     for k, s in enumerate(slept):
         base = C.BACKOFF_BASE_S * 2**k
         assert base / 2 <= s <= base
-    transport, seen = _flaky([503] * 10)
-    with GraspClient("http://x", transport=transport) as c, pytest.raises(Overloaded) as err:
+    app, seen = _scripted([503] * 10)
+    with GraspClient("http://testserver", transport=_transport(app)) as c, pytest.raises(Overloaded) as err:
         c.policies()
     assert len(seen) == C.MAX_RETRIES + 1 and err.value.status == 503
 
@@ -183,15 +202,11 @@ def test_grasp_many_keeps_order_and_per_item_errors(sdk: GraspClient) -> None:
 def test_environment_supplies_url_and_key(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MIMICGRASP_URL", "http://example.invalid:9")
     monkeypatch.setenv("MIMICGRASP_API_KEY", "k")
-    seen: list[httpx.Request] = []
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        seen.append(request)
-        return httpx.Response(200, json={"policies": []})
-
-    with GraspClient(transport=httpx.MockTransport(handler)) as c:
+    app, seen = _scripted([])
+    with GraspClient(transport=_transport(app)) as c:
+        assert c.base_url == "http://example.invalid:9"
         c.policies()
-    assert str(seen[0].url).startswith("http://example.invalid:9/") and seen[0].headers["x-api-key"] == "k"
+    assert seen.headers[0]["host"] == "example.invalid:9" and seen.headers[0]["x-api-key"] == "k"
 
 
 def test_cli_end_to_end(policy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -219,9 +234,9 @@ def test_the_sdk_sends_every_request_field(sdk: GraspClient) -> None:
     params = set(inspect.signature(GraspClient.build_request).parameters)
     fields = set(wire.ObjectRequest.model_fields) | set(wire.HandRequest.model_fields)
     fields |= set(wire.GraspRequest.model_fields) - {"object", "hand"}
-    assert fields - {"position"} <= params and "position" in params, fields - params
+    assert fields <= params, fields - params
     sent = dict(position=(0.02, -0.01), yaw=0.4, finger_scale=[1.0, 1.1, 1.0, 0.9, 1.0], seed=3, fps=25)
-    res = sdk.grasp("cube", 0.7, **sent, skeleton="mixamo", include_reference=True)  # type: ignore[arg-type]
+    res = sdk.grasp("cube", 0.7, **sent, skeleton="mixamo", include_reference=True)
     echoed = res.response.request
     assert echoed.object.position == (0.02, -0.01) and echoed.object.yaw == 0.4
     assert echoed.hand.finger_scale == [1.0, 1.1, 1.0, 0.9, 1.0]
@@ -231,45 +246,20 @@ def test_the_sdk_sends_every_request_field(sdk: GraspClient) -> None:
     assert res.frames.object_pos[0][:2] == pytest.approx([0.02, -0.01], abs=1e-3)
 
 
-def _answering(status: int, headers: dict[str, str]) -> tuple[Any, list[str]]:
-    """A real ASGI app that answers every request with ``status`` and ``headers`` (the
-    server's diverged-simulation answer), counting the requests."""
-    seen: list[str] = []
-
-    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
-        if scope["type"] == "lifespan":  # nothing to start or stop
-            while (await receive())["type"] != "lifespan.shutdown":
-                await send({"type": "lifespan.startup.complete"})
-            await send({"type": "lifespan.shutdown.complete"})
-            return
-        seen.append(scope["path"])
-        body = json.dumps({"title": "Simulation diverged", "status": status, "detail": "at step 57"})
-        raw = [(b"content-type", b"application/problem+json")]
-        raw += [(k.encode(), v.encode()) for k, v in headers.items()]
-        await send({"type": "http.response.start", "status": status, "headers": raw})
-        await send({"type": "http.response.body", "body": body.encode()})
-
-    return app, seen
-
-
 def test_a_500_the_server_says_not_to_retry_is_raised_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
     slept: list[float] = []
     monkeypatch.setattr("mimicgrasp.client._sync.time.sleep", slept.append)
-    app, seen = _answering(500, {"x-should-retry": "false"})
-    with (
-        TestClient(app) as tc,
-        GraspClient("http://testserver", transport=tc._transport) as c,
-        pytest.raises(ServerError) as err,
-    ):
+    # The server's answer to a diverged rollout (server/: "Simulation diverged", 500).
+    app, seen = _scripted([500] * 10, {"x-should-retry": "false"})
+    with GraspClient("http://testserver", transport=_transport(app)) as c, pytest.raises(ServerError) as err:
         c.grasp("sphere", 0.75)
-    assert seen == ["/grasp"] and slept == [] and err.value.status == 500
-    assert "diverged" in str(err.value.problem["title"])
+    assert seen == [500] and slept == [] and err.value.status == 500
+    assert "/grasp" in str(err.value.problem["detail"])
     # Without the header a 500 is retried; with "true" even a 400 is.
     for status, headers in ((500, {}), (400, {"x-should-retry": "true"})):
-        app, seen = _answering(status, headers)
+        app, seen = _scripted([status] * 10, headers)
         with (
-            TestClient(app) as tc,
-            GraspClient("http://testserver", transport=tc._transport) as c,
+            GraspClient("http://testserver", transport=_transport(app)) as c,
             pytest.raises(ServerError if status == 500 else BadRequest),
         ):
             c.grasp("sphere", 0.75)
@@ -277,14 +267,14 @@ def test_a_500_the_server_says_not_to_retry_is_raised_at_once(monkeypatch: pytes
 
 
 def test_the_async_client_honours_the_same_header() -> None:
-    async def run() -> list[str]:
-        app, seen = _answering(500, {"x-should-retry": "false"})
+    async def run() -> list[int]:
+        app, seen = _scripted([500] * 10, {"x-should-retry": "false"})
         async with AsyncGraspClient("http://testserver", transport=httpx.ASGITransport(app=app)) as c:
             with pytest.raises(ServerError):
                 await c.grasp("sphere", 0.75)
-        return seen
+        return list(seen)
 
-    assert asyncio.run(run()) == ["/grasp"]
+    assert asyncio.run(run()) == [500]
 
 
 def test_batch_writes_glb_and_names_the_row_and_column_of_a_mistake(
