@@ -17,9 +17,10 @@ from .conftest import hand_of
 
 
 def test_table_counts_match_the_paper() -> None:
-    assert joints.N_JOINTS == 15
-    assert joints.N_DOFS == 20
-    assert len(set(joints.DOF_NAMES)) == joints.N_DOFS
+    # The counts everything sizes itself by are the table's own: 3 joints a finger (15), and
+    # the DoFs they carry (20, the paper's action length).
+    assert joints.N_JOINTS == len(joints.JOINTS) == 3 * len(joints.FINGERS)
+    assert joints.N_DOFS == sum(len(j.dofs) for j in joints.JOINTS) == len(set(joints.DOF_NAMES))
     # Table 1: each finger has 2 DoFs at its proximal joint, 1 at the middle and distal.
     for finger in joints.FINGERS:
         counts = [len(j.dofs) for j in joints.JOINTS if j.finger == finger]

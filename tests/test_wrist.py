@@ -98,7 +98,6 @@ def test_the_median_ball_leaves_the_reference_wrap_above_the_table() -> None:
 
 
 def test_objects_below_the_band_are_pinched_and_the_rest_wrapped() -> None:
-    assert PINCH_BELOW_SCALE == 0.475
     assert all(pinched(ObjectSpec(s, x)) for s in SHAPES for x in (0.25, 0.3, 0.47, 0.474))
     assert not any(pinched(ObjectSpec(s, x)) for s in SHAPES for x in (0.475, 0.5, 1.0, 1.5))
 
