@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -290,6 +291,13 @@ def test_batch_writes_glb_and_names_the_row_and_column_of_a_mistake(
     assert written == ["0002_cube_0.7.glb", "ball.glb"]
     assert all((tmp_path / "out" / n).read_bytes()[:4] == b"glTF" for n in written)
     assert "2 succeeded, 0 failed" in capsys.readouterr().out
+    # The README's example CSV, as printed.
+    example = tmp_path / "objects.csv"
+    example.write_text(_readme_block("CLI", ""))
+    with running_server(policy_dir) as base:
+        assert cli(["--url", base, "batch", str(example), "-o", str(tmp_path / "readme")]) == 0
+    assert sorted(p.name for p in (tmp_path / "readme").iterdir()) == ["ball.json", "long-fingers.json"]
+    assert "2 succeeded, 0 failed" in capsys.readouterr().out
     cases = {
         "shape,scale\nsphere,0.6\ncube,9\n": "bad.csv row 3, column scale: Input should be less",
         "shape,scale\nsphere,big\n": "bad.csv row 2, column scale: expected a number, got 'big'",
@@ -306,9 +314,10 @@ def test_batch_writes_glb_and_names_the_row_and_column_of_a_mistake(
 
 
 def _readme_block(heading: str, language: str) -> str:
+    """The first code block in ``language`` ("" for none) of the README's section ``heading``."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    section = text.split(f"\n## {heading}\n", 1)[1]
-    return section.split(f"```{language}\n", 1)[1].split("```", 1)[0]
+    section = text.split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    return next(body for lang, body in re.findall(r"```(\w*)\n(.*?)```", section, re.S) if lang == language)
 
 
 def test_the_readmes_sdk_example_runs_in_a_client_only_venv(policy_dir: Path, tmp_path: Path) -> None:
