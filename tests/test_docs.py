@@ -206,3 +206,11 @@ def test_make_serve_installs_the_server_alone_where_it_is_asked_to_listen() -> N
     assert installs and all(line.endswith("-e '.[server]'") for line in installs), installs
     assert ".venv-serve/bin/mimicgrasp-server --host 0.0.0.0 --port 8123" in run.stdout
     assert "http://0.0.0.0:8123/" in run.stdout
+
+
+def test_the_readmes_core_example_runs() -> None:
+    code = README.split("\n## The simulation core\n", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    sim, held, pen = run.stdout.split()
+    assert float(sim) >= 0.9 and held == "True" and float(pen) <= 2.0  # the lambda 0.75 cube, held
