@@ -213,7 +213,8 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "Stage 4: the ours-grip grasp fine-tuned with the current wrist placement.",
         # The three earlier stages were trained with the wrist placement that put small
         # objects 3 mm under the palm (docs/DESIGN.md "Wrist"); this one, at a fifth of the
-        # ours run's step size, adapts the grasp to the wrap's depth. The shipped default.
+        # ours run's step size, adapts the grasp to the wrap's depth: the default's run inside its size
+        # band for the standard hand (compose.py).
         OURS_WRAP,
     ),
     "sizes": (
