@@ -198,7 +198,7 @@ ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
 
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "ours": (
-        "The default policy: all shapes, wide scales, randomised hands, eq. 5 weights.",
+        "Stage 2: all shapes, wide scales, randomised hands, eq. 5 weights (22 min).",
         # Stage 2 of a curriculum: stage 1 is the paper-ours run (spheres, 8 min), whose
         # grasp this run widens to every shape, size and hand within the 30-minute budget.
         OURS_STAGE2,
