@@ -39,7 +39,7 @@ def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def client(policy_dir: Path) -> Iterator[TestClient]:
-    app = create_app(Settings(policies=policy_dir, max_concurrency=2, cache_entries=8))
+    app = create_app(Settings(policies=policy_dir, max_concurrency=2, cache_bytes=8 << 20))
     with TestClient(app) as c:
         yield c
 
@@ -198,7 +198,7 @@ def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) 
 
     import httpx
 
-    app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_entries=0))
+    app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_bytes=0))
 
     async def run() -> list[tuple[int, float, httpx.Response]]:
         async with app.router.lifespan_context(app):
@@ -232,7 +232,7 @@ def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
     import time
 
     app = create_app(
-        Settings(policies=policy_dir, request_timeout_s=0.02, cache_entries=0, max_concurrency=1)
+        Settings(policies=policy_dir, request_timeout_s=0.02, cache_bytes=0, max_concurrency=1)
     )
     with TestClient(app) as c:
         t0 = time.perf_counter()
@@ -244,7 +244,7 @@ def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
         assert "mimicgrasp_rollouts_in_flight 0.0" in metrics
         assert "mimicgrasp_rollouts_total 0.0" in metrics
     # A whole episode is 180 control steps; stopping at the deadline takes a few of them.
-    full = Settings(policies=policy_dir, cache_entries=0)
+    full = Settings(policies=policy_dir, cache_bytes=0)
     with TestClient(create_app(full)) as c:
         t0 = time.perf_counter()
         assert c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}}).status_code == 200

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,12 +66,70 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
+# The largest policy file read (the shipped ones are well under 1 MiB).
+MAX_POLICY_BYTES = 256 << 20
+# A policy's digest lies beside it, ``<name>.onnx.sha256`` in sha256sum's format: the file
+# cannot hold its own digest. The exporter writes it (``record_digest``); loading refuses a
+# file that does not match it.
+DIGEST_SUFFIX = ".sha256"
+
+
+def read_regular(path: str | os.PathLike[str], limit: int) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes, without ever blocking: it is
+    opened with O_NONBLOCK (a FIFO opens at once instead of waiting for a writer) and
+    refused unless fstat says it is a regular file. PolicyLoadError names the reason."""
+    name = Path(path).name
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise PolicyLoadError(f"cannot read {name!r}: {exc.strerror}") from exc
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise PolicyLoadError(f"cannot read {name!r}: not a regular file")
+        if st.st_size > limit:
+            raise PolicyLoadError(f"cannot read {name!r}: {st.st_size} bytes, over {limit}")
+        chunks = []
+        while chunk := os.read(fd, 1 << 20):
+            chunks.append(chunk)
+        return b"".join(chunks)
+    except OSError as exc:
+        raise PolicyLoadError(f"cannot read {name!r}: {exc.strerror}") from exc
+    finally:
+        os.close(fd)
+
+
+def digest_path(path: str | os.PathLike[str]) -> Path:
+    p = Path(path)
+    return p.with_name(p.name + DIGEST_SUFFIX)
+
+
+def record_digest(path: str | os.PathLike[str]) -> Path:
+    """Write ``<path>.sha256`` for the policy file at ``path`` (``sha256sum -c`` reads it)."""
+    out = digest_path(path)
+    out.write_text(f"{file_sha256(path)}  {Path(path).name}\n")
+    return out
+
+
+def recorded_digest(path: str | os.PathLike[str]) -> str | None:
+    """The sha256 recorded beside the policy at ``path``, or None where none is."""
+    side = digest_path(path)
+    if not os.path.lexists(side):
+        return None
+    text = read_regular(side, 4096).decode("ascii", "replace")
+    digest = text.split(maxsplit=1)[0].lower() if text.strip() else ""
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        raise PolicyLoadError(f"{side.name}: expected a sha256 (64 hex digits), got {text[:80]!r}")
+    return digest
+
+
 @dataclass(frozen=True)
 class PolicyInfo:
     name: str
     path: str
     sha256: str
     metadata: dict[str, str]
+    digest_recorded: bool = False
 
     @property
     def version(self) -> str:
@@ -87,12 +146,24 @@ class OnnxPolicy:
         import onnxruntime as ort  # the runtime is only needed where policies run
 
         p = Path(path)
+        # One read: the bytes checked against the recorded digest are the bytes loaded.
+        try:
+            data = read_regular(p, MAX_POLICY_BYTES)
+        except PolicyLoadError as exc:
+            raise PolicyLoadError(f"cannot load policy {p.name!r}: {exc}") from exc
+        sha = hashlib.sha256(data).hexdigest()
+        want = recorded_digest(p)
+        if want is not None and want != sha:
+            raise PolicyLoadError(
+                f"policy {p.name!r}: sha256 {sha[:16]}... does not match the digest recorded at "
+                f"export ({digest_path(p).name}: {want[:16]}...); the file is corrupt or was changed"
+            )
         try:
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = threads
             opts.inter_op_num_threads = 1
             self._session = ort.InferenceSession(
-                str(p), sess_options=opts, providers=["CPUExecutionProvider"]
+                data, sess_options=opts, providers=["CPUExecutionProvider"]
             )
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad files
             raise PolicyLoadError(f"cannot load policy {p.name!r}: {exc}") from exc
@@ -101,7 +172,7 @@ class OnnxPolicy:
         _check_contract(p.name, found, core_contract(reference))
         self._check_io(p.name)
         # The file name is the policy's name (what requests use); the metadata keeps the run's.
-        self.info = PolicyInfo(p.stem, str(p), file_sha256(p), found)
+        self.info = PolicyInfo(p.stem, str(p), sha, found, digest_recorded=want is not None)
         self._ort = ort
         self._local = threading.local()  # each thread's bound buffers for act()
 

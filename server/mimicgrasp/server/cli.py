@@ -1,25 +1,31 @@
-"""``mimicgrasp-server``: run the grasp service with uvicorn."""
+"""``mimicgrasp-server``: run the grasp service with uvicorn, one process.
+
+One process per container behind the proxy (docs/DEPLOY.md): a grasp is CPU-bound and
+stateless, so replicas scale out, each with one consistent ``/metrics`` and no process of
+its own to supervise. More cores in one replica run more rollout threads
+(``MAX_CONCURRENCY``)."""
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
+from collections.abc import Callable
 from pathlib import Path
 
 import uvicorn
+from fastapi import FastAPI
 
+from .protocol import Limits, descriptor_budget, protocol_class
 from .settings import Settings
-from .supervisor import Supervisor
 
 # In-flight grasps get this long to finish after SIGTERM; orchestrators must wait longer.
 GRACEFUL_SHUTDOWN_S = 20
-# The supervisor waits this long for its workers (drain, then the graceful shutdown).
-STOP_TIMEOUT_S = GRACEFUL_SHUTDOWN_S + 10
+
+log = logging.getLogger("mimicgrasp.server")
 
 
 def configure_logging() -> None:
-    """The service's own log lines (policies loaded, SIGTERM drain), in every process."""
+    """The service's own log lines (policies loaded, SIGTERM drain, connection limits)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
@@ -28,7 +34,6 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="mimicgrasp-server", description="The MimicGrasp grasp service.")
     ap.add_argument("--host", default=base.host)
     ap.add_argument("--port", type=int, default=base.port)
-    ap.add_argument("--workers", type=int, default=base.workers)
     ap.add_argument("--policies", type=Path, default=base.policies, help="folder of <name>.onnx policies")
     ap.add_argument(
         "--access-log",
@@ -37,26 +42,41 @@ def main(argv: list[str] | None = None) -> None:
         help="log every request (default: off; the proxy in front logs requests)",
     )
     args = ap.parse_args(argv)
-    # Workers are separate processes that build their app from the environment.
-    os.environ["MIMICGRASP_POLICIES"] = str(args.policies)
-    os.environ["MIMICGRASP_WORKERS"] = str(args.workers)  # each worker's share of the cores
+    settings = base.model_copy(update={"policies": args.policies})
     configure_logging()
-    options = {
-        "timeout_graceful_shutdown": GRACEFUL_SHUTDOWN_S,
-        "log_level": "info",
-        "access_log": args.access_log,
-    }
-    if args.workers == 1:
-        uvicorn.run(
-            "mimicgrasp.server.app:create_app", factory=True, host=args.host, port=args.port, **options
+    connections, backlog = descriptor_budget(settings.max_connections)
+    if connections < settings.max_connections:
+        log.warning(
+            "at most %d connections (MAX_CONNECTIONS %d does not fit the descriptor limit)",
+            connections,
+            settings.max_connections,
         )
-        return
-    # Several workers: a socket each (SO_REUSEPORT), not uvicorn's one shared socket.
+    limits = Limits(settings.head_timeout_s, settings.body_timeout_s, connections, settings.max_head_bytes)
+    config = uvicorn.Config(
+        _app_factory(settings),
+        factory=True,
+        host=args.host,
+        port=args.port,
+        http=protocol_class(limits),
+        backlog=backlog,
+        timeout_keep_alive=settings.keep_alive_s,
+        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+        log_level="info",
+        access_log=args.access_log,
+    )
+    server = uvicorn.Server(config)
     try:
-        sup = Supervisor(args.host, args.port, args.workers, STOP_TIMEOUT_S, options)
-    except OSError as exc:
+        server.run()
+    except OSError as exc:  # the bind
         raise SystemExit(f"mimicgrasp-server: cannot bind {args.host}:{args.port}: {exc}") from exc
-    raise SystemExit(sup.run())
+    if not server.started:
+        raise SystemExit(3)
+
+
+def _app_factory(settings: Settings) -> Callable[[], FastAPI]:
+    from .app import create_app  # (imports the app only once the command line is read)
+
+    return lambda: create_app(settings)
 
 
 if __name__ == "__main__":

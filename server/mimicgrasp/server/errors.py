@@ -9,6 +9,7 @@ from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, PolicyOutputError, SimulationDiverged
 from mimicgrasp.wire import describe_errors
@@ -27,7 +28,9 @@ class ServiceError(Exception):
         self.status, self.title, self.detail, self.headers = status, title, detail, headers or {}
 
 
-# Domain error -> (status, title). Order matters: the first matching class wins.
+# Domain error -> (status, title). Order matters: the first matching class wins. Each is a
+# pure function of the request (same request and seed, same rollout), so a 500 from this
+# table carries ``x-should-retry: false``: a retry would fail the same way.
 STATUS_OF: tuple[tuple[type[Exception], int, str], ...] = (
     (InvalidInputError, 422, "Invalid input"),
     (SimulationDiverged, 500, "Simulation diverged"),
@@ -36,10 +39,12 @@ STATUS_OF: tuple[tuple[type[Exception], int, str], ...] = (
 )
 
 
-def problem(status: int, title: str, detail: str, request: Request | None = None, **extra: Any) -> Response:
+def problem(
+    status: int, title: str, detail: str, request: Request | None = None, instance: str | None = None, **extra: Any
+) -> Response:
     body = {"type": "about:blank", "title": title, "status": status, "detail": detail}
-    if request is not None:
-        body["instance"] = request.url.path
+    if request is not None or instance is not None:
+        body["instance"] = instance or request.url.path  # type: ignore[union-attr]
     body.update({k: v for k, v in extra.items() if k != "headers"})
     return Response(orjson.dumps(body), status_code=status, media_type=PROBLEM, headers=extra.get("headers"))
 
@@ -47,7 +52,9 @@ def problem(status: int, title: str, detail: str, request: Request | None = None
 async def validation_handler(request: Request, exc: Exception) -> Response:
     if not isinstance(exc, RequestValidationError):
         raise TypeError(f"expected RequestValidationError, got {type(exc).__name__}")
-    detail, items = describe_errors(list(exc.errors()))
+    # A query parameter is named as such (the body's fields are named from its root).
+    errs = [{**e, "loc": tuple(e.get("loc", ()))[1:]} if _in_query(e) else e for e in exc.errors()]
+    detail, items = describe_errors(errs)
     return problem(422, "Invalid request", detail, request, errors=items)
 
 
@@ -57,16 +64,38 @@ async def service_handler(request: Request, exc: Exception) -> Response:
     return problem(exc.status, exc.title, exc.detail, request, headers=exc.headers)
 
 
+def _in_query(error: Any) -> bool:
+    loc = tuple(error.get("loc", ()))
+    return len(loc) > 1 and loc[0] == "query"
+
+
 async def domain_handler(request: Request, exc: Exception) -> Response:
     for cls, status, title in STATUS_OF:
         if isinstance(exc, cls):
-            return problem(status, title, str(exc), request)
+            headers = {"x-should-retry": "false"} if status >= 500 else None
+            return problem(status, title, str(exc), request, headers=headers)
     return problem(500, "Internal error", "unexpected error", request)
+
+
+def allowed_methods(request: Request) -> str:
+    """Every method some route answers at this path (HEAD wherever GET is): one ``Allow``
+    for the path, whichever method was refused."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        if route.matches(request.scope)[0] != Match.NONE:  # PARTIAL: the path, not the method
+            methods |= set(getattr(route, "methods", None) or ())
+    if "GET" in methods:
+        methods.add("HEAD")
+    return ", ".join(sorted(methods))
 
 
 async def http_handler(request: Request, exc: Exception) -> Response:
     if not isinstance(exc, StarletteHTTPException):
         raise TypeError(f"expected HTTPException, got {type(exc).__name__}")
-    return problem(
-        exc.status_code, str(exc.detail), str(exc.detail), request, headers=getattr(exc, "headers", None)
-    )
+    headers = dict(getattr(exc, "headers", None) or {})
+    detail = str(exc.detail)
+    if exc.status_code == 405:
+        headers["Allow"] = allowed_methods(request)
+        detail = f"{request.url.path} answers {headers['Allow']}, got {request.method}"
+        return problem(405, "Method not allowed", detail, request, headers=headers)
+    return problem(exc.status_code, detail, detail, request, headers=headers or None)

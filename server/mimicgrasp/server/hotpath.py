@@ -1,158 +1,168 @@
-"""The cache-hit fast path, as plain ASGI in front of FastAPI.
+"""The front of the app, as plain ASGI in front of FastAPI: what every request passes before
+routing, and the cache-hit fast path.
 
-A grasp response is a pure function of the request bytes that choose it (method, path,
-query, Accept, body) and of the policies loaded at startup, which never change while the
-process runs. So once ``/grasp`` has answered 200 to some exact request, the same bytes can
-be answered from memory without routing, JSON parsing or validation: this layer keeps a
-bounded LRU from a digest of those bytes to the response the app gave (the body object is
-the one the app's own cache holds, not a copy). Everything else, and every first request,
-goes to the app unchanged, which stays the one place that decides what a request means.
+For every request: a repeated single-valued header (``headers.SINGLE``) is a 400, and HEAD
+is answered as GET without the body. For ``POST /grasp``, the body's framing: its coding
+and media type (415) and its size (413, read with the bound, never past it).
 
-The API key (when set) is checked here too, in constant time, before anything is served.
-"""
+Then a hit: a ``/grasp`` request is read the way the routes read it (the same header
+functions, the same models, the same canonical key, the same API-key check) and if the one
+response cache (``cache.py``) holds its key, answered from it without routing. Anything
+else, a miss or anything the routes would refuse, goes to the app unchanged, which stays
+the one place that answers errors."""
 
 from __future__ import annotations
 
-import hashlib
-import hmac
-import threading
-from collections import OrderedDict
-from collections.abc import Callable
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
+import orjson
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-_KEPT_HEADERS = (b"content-type", b"etag", b"vary", b"cache-control")
+from mimicgrasp.wire import GraspRequest
+
+from .cache import cache_key
+from .errors import ServiceError, problem
+from .forms import parse_query
+from .headers import check_body_coding, choose, etag_matches, key_ok, repeated, value
+
+if TYPE_CHECKING:
+    from .app import State
 
 
-@dataclass(frozen=True)
-class Hit:
-    headers: list[tuple[bytes, bytes]]
-    etag: bytes
-    body: bytes
+def grasp_headers(key: str, mime: str | None) -> list[tuple[bytes, bytes]]:
+    """The headers of a grasp answer (a 304 has no Content-Type): from its key, so that a hit
+    and the route that filled it answer the same."""
+    out = [
+        (b"etag", etag_of(key).encode()),
+        (b"vary", b"Accept"),
+        (b"cache-control", b"public, max-age=3600"),
+    ]
+    return out if mime is None else [(b"content-type", mime.encode()), *out]
 
 
-class HotCache:
-    def __init__(
-        self,
-        app: ASGIApp,
-        entries: int,
-        max_body_bytes: int,
-        api_key: str | None,
-        on_hit: Callable[[], None],
-    ) -> None:
-        self.app = app
-        self.entries = entries
-        self.max_body = max_body_bytes
-        self.api_key = api_key.encode() if api_key is not None else None
-        self.on_hit = on_hit
-        self._hits: OrderedDict[bytes, Hit] = OrderedDict()
-        self._lock = threading.Lock()
+def etag_of(key: str) -> str:
+    return f'"{key[:32]}"'
+
+
+class _ClientGone(Exception):
+    """The client left before its body arrived."""
+
+
+class Front:
+    def __init__(self, app: ASGIApp, state: State) -> None:
+        self.app, self.state = app, state
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if self.entries == 0 or scope["type"] != "http" or scope["path"] != "/grasp":
+        if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        method = scope["method"]
-        if method not in ("GET", "POST"):
-            await self.app(scope, receive, send)
-            return
-        headers = dict(scope["headers"])
-        body = b""
-        more = method == "POST"
-        received: list[Message] = []
-        while more:
-            message = await receive()
-            received.append(message)
-            if message["type"] != "http.request":
-                break
-            body += message.get("body", b"")
-            more = message.get("more_body", False)
-            if len(body) > self.max_body:  # the app answers 413; nothing to index
-                await self.app(scope, _replay(received, receive), send)
+        headers = scope["headers"]
+        try:
+            name = repeated(headers)
+            if name is not None:
+                raise ServiceError(400, "Repeated header", f"{name.decode()} may appear once, got several")
+            if scope["method"] == "HEAD":  # routed as GET; uvicorn and _headers_only drop the body
+                scope, send = {**scope, "method": "GET"}, _headers_only(send)
+            if scope["path"] != "/grasp" or scope["method"] not in ("GET", "POST"):
+                await self.app(scope, receive, send)
                 return
-        if more or not self._authorised(headers):
-            await self.app(scope, _replay(received, receive), send)
+            body = b""
+            if scope["method"] == "POST":
+                check_body_coding(value(headers, b"content-type"), value(headers, b"content-encoding"))
+                body = await self._body(headers, receive)
+        except ServiceError as exc:
+            response = problem(exc.status, exc.title, exc.detail, instance=scope["path"], headers=exc.headers)
+            await response(scope, receive, send)
             return
-        key = self._key(method, scope, headers, body)
-        with self._lock:
-            hit = self._hits.get(key)
-            if hit is not None:
-                self._hits.move_to_end(key)
-        if hit is not None:
-            self.on_hit()
-            await self._answer(hit, headers.get(b"if-none-match"), send)
+        except _ClientGone:
+            return  # nobody to answer; ObserveMiddleware counts it (499)
+        if await self._hit(scope, body, send):
             return
-        await self.app(scope, _replay(received, receive), self._recording(key, send))
+        await self.app(scope, _replay(body, receive), send)
 
-    def _authorised(self, headers: dict[bytes, bytes]) -> bool:
-        if self.api_key is None:
-            return True
-        return hmac.compare_digest(headers.get(b"x-api-key", b""), self.api_key)
-
-    @staticmethod
-    def _key(method: str, scope: Scope, headers: dict[bytes, bytes], body: bytes) -> bytes:
-        h = hashlib.blake2b(digest_size=20)
-        for part in (
-            method.encode(),
-            scope.get("query_string", b""),
-            headers.get(b"accept", b""),
-            headers.get(b"content-type", b""),
-            body,
-        ):
-            h.update(len(part).to_bytes(8, "little"))
-            h.update(part)
-        return h.digest()
-
-    @staticmethod
-    async def _answer(hit: Hit, if_none_match: bytes | None, send: Send) -> None:
-        if if_none_match in (hit.etag, b"*"):
-            keep = [(k, v) for k, v in hit.headers if k != b"content-type"]
-            await send({"type": "http.response.start", "status": 304, "headers": keep})
-            await send({"type": "http.response.body", "body": b""})
-            return
-        head = [*hit.headers, (b"content-length", str(len(hit.body)).encode())]
-        await send({"type": "http.response.start", "status": 200, "headers": head})
-        await send({"type": "http.response.body", "body": hit.body})
-
-    def _recording(self, key: bytes, send: Send) -> Send:
-        """Pass the app's answer through; keep it if it is a complete 200."""
-        # Headers are copied as the app sent them: outer layers (CORS, request ids) edit the
-        # message in place, and add their own to every answer, hits included.
-        kept: list[tuple[bytes, bytes]] | None = None
+    async def _body(self, headers: list[tuple[bytes, bytes]], receive: Receive) -> bytes:
+        limit = self.state.settings.max_body_bytes
+        declared = value(headers, b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            raise ServiceError(413, "Body too large", f"request body must be at most {limit} bytes, got {declared}")
         chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                raise _ClientGone
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > limit:
+                raise ServiceError(413, "Body too large", f"request body must be at most {limit} bytes")
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                return b"".join(chunks)
 
-        async def wrapped(message: Message) -> None:
-            nonlocal kept
-            if message["type"] == "http.response.start" and message["status"] == 200:
-                kept = [(k.lower(), v) for k, v in message.get("headers", []) if k.lower() in _KEPT_HEADERS]
-            elif message["type"] == "http.response.body" and kept is not None:
-                chunks.append(message.get("body", b""))
-                if not message.get("more_body", False):
-                    self._store(key, kept, chunks)
-            await send(message)
+    async def _hit(self, scope: Scope, body: bytes, send: Send) -> bool:
+        state = self.state
+        headers = scope["headers"]
+        if state.registry is None or state.cache.max_bytes == 0:
+            return False
+        if not key_ok(state.settings.api_key, value(headers, b"x-api-key")):
+            return False
+        try:
+            if scope["method"] == "POST":
+                req = GraspRequest.model_validate(orjson.loads(body))
+                _, fmt = _format_only(scope["query_string"])
+            else:
+                req, fmt = parse_query(scope["query_string"])
+            mime = choose(fmt, value(headers, b"accept"))
+        except Exception:  # anything the app refuses, the app answers
+            return False
+        loaded = state.registry.policies.get(req.policy)
+        if loaded is None:
+            return False
+        key = cache_key(req, loaded.policy.info.sha256, mime)
+        hit = state.cache.get(key)
+        if hit is None:
+            return False
+        state.metrics.cache_hits.inc()
+        if etag_matches(value(headers, b"if-none-match"), etag_of(key)):
+            await send({"type": "http.response.start", "status": 304, "headers": grasp_headers(key, None)})
+            await send({"type": "http.response.body", "body": b""})
+            return True
+        head = [*grasp_headers(key, mime), (b"content-length", str(len(hit)).encode())]
+        await send({"type": "http.response.start", "status": 200, "headers": head})
+        await send({"type": "http.response.body", "body": hit})
+        return True
 
-        return wrapped
 
-    def _store(self, key: bytes, headers: list[tuple[bytes, bytes]], chunks: list[bytes]) -> None:
-        etag = next((v for k, v in headers if k == b"etag"), None)
-        if etag is None:
-            return  # not a grasp answer (only those carry an ETag)
-        body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
-        with self._lock:
-            self._hits[key] = Hit(headers, etag, body)
-            self._hits.move_to_end(key)
-            while len(self._hits) > self.entries:
-                self._hits.popitem(last=False)
+def _format_only(query_string: bytes) -> tuple[None, str | None]:
+    """POST reads only ``format=`` from its query (once: repeated is the route's 422)."""
+    from urllib.parse import parse_qsl
+
+    found = [v for k, v in parse_qsl(query_string.decode("latin-1"), keep_blank_values=True) if k == "format"]
+    if len(found) > 1:
+        raise ValueError("format given more than once")
+    return None, (found[0] if found else None)
 
 
-def _replay(received: list[Message], receive: Receive) -> Receive:
-    """A receive that first gives back what was already read."""
-    pending = list(received)
+
+
+def _headers_only(send: Send) -> Send:
+    async def wrapped(message: Message) -> None:
+        if message["type"] == "http.response.body":
+            message = {**message, "body": b""}
+        await send(message)
+
+    return wrapped
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """The body already read, then whatever the connection says next (a disconnect)."""
+    sent = False
 
     async def replayed() -> Message:
-        if pending:
-            return pending.pop(0)
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
         return await receive()
 
     return replayed

@@ -1,13 +1,11 @@
 """The service layer: policies, one grasp = one closed-loop rollout of the shared core,
-responses serialised once and cached by content."""
+responses serialised once (cached by ``cache.py``)."""
 
 from __future__ import annotations
 
-import hashlib
 import logging
+import os
 import re
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +17,7 @@ from mimicgrasp.core.errors import PolicyOutputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from mimicgrasp.core.objects import ObjectSpec
-from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError
+from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError, digest_path, read_regular
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import RolloutResult, rollout
 from mimicgrasp.core.scene import build_scene
@@ -31,35 +29,60 @@ log = logging.getLogger("mimicgrasp.server")
 _NAME = re.compile(POLICY_NAME_PATTERN)
 
 
+# The largest model card read; a card is markdown of a few KiB.
+MAX_CARD_BYTES = 1 << 20
+
+
 @dataclass
 class LoadedPolicy:
     policy: OnnxPolicy
     card: str | None
 
 
+def read_card(path: Path) -> str | None:
+    """A policy's model card, or None where it has none. PolicyLoadError if it cannot be
+    read as UTF-8 text: not a regular file (a directory, a FIFO: never opened blocking),
+    unreadable, too large or not UTF-8."""
+    if not os.path.lexists(path):
+        return None
+    data = read_regular(path, MAX_CARD_BYTES)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise PolicyLoadError(f"model card {path.name!r} is not UTF-8: {exc}") from exc
+
+
 class PolicyRegistry:
-    """Every ``<name>.onnx`` in one folder, validated against the core at startup. A file
-    that fails is refused with a log line; the others still serve."""
+    """Every ``<name>.onnx`` in one folder, validated against the core at startup: its
+    metadata, its recorded digest (``<name>.onnx.sha256``) and its card (``<name>.md``). A
+    policy that fails any of them is refused with a log line; the others still serve."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
         self.policies: dict[str, LoadedPolicy] = {}
         self.refused: dict[str, str] = {}
         for path in sorted(folder.glob("*.onnx")):
-            name = path.stem
-            if not _NAME.match(name):
-                self.refused[name] = f"name does not match {POLICY_NAME_PATTERN}"
-                log.error("policy %s refused: %s", path.name, self.refused[name])
-                continue
             try:
-                pol = OnnxPolicy(path)
+                self.policies[path.stem] = self._load(path)
             except PolicyLoadError as exc:
-                self.refused[name] = str(exc)
+                self.refused[path.stem] = str(exc)
                 log.error("policy %s refused: %s", path.name, exc)
-                continue
-            card = path.with_suffix(".md")
-            self.policies[name] = LoadedPolicy(pol, card.read_text() if card.exists() else None)
-            log.info("policy %s loaded (sha256 %s)", name, pol.info.sha256[:12])
+
+    @staticmethod
+    def _load(path: Path) -> LoadedPolicy:
+        if not _NAME.match(path.stem):
+            raise PolicyLoadError(f"name does not match {POLICY_NAME_PATTERN}")
+        card = read_card(path.with_suffix(".md"))
+        pol = OnnxPolicy(path)
+        if pol.info.digest_recorded:
+            log.info("policy %s loaded (sha256 %s, as recorded)", path.stem, pol.info.sha256[:12])
+        else:
+            log.warning(
+                "policy %s loaded without a recorded digest (%s): corruption cannot be detected",
+                path.stem,
+                digest_path(path).name,
+            )
+        return LoadedPolicy(pol, card)
 
     def get(self, name: str) -> OnnxPolicy:
         # Names are looked up in the loaded table only, never joined into a path.
@@ -71,36 +94,6 @@ class PolicyRegistry:
                 f"policy {name!r} is not loaded; expected one of {sorted(self.policies)}",
             )
         return found.policy
-
-
-class ResponseCache:
-    """A bounded LRU of serialised responses, keyed by request and policy digest."""
-
-    def __init__(self, entries: int) -> None:
-        self.entries = entries
-        self._data: OrderedDict[str, bytes] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: str) -> bytes | None:
-        with self._lock:
-            if key in self._data:
-                self._data.move_to_end(key)
-                return self._data[key]
-            return None
-
-    def put(self, key: str, value: bytes) -> None:
-        if self.entries == 0:
-            return
-        with self._lock:
-            self._data[key] = value
-            self._data.move_to_end(key)
-            while len(self._data) > self.entries:
-                self._data.popitem(last=False)
-
-
-def cache_key(req: GraspRequest, policy: OnnxPolicy, fmt: str) -> str:
-    canon = req.model_dump_json()
-    return hashlib.sha256(f"{fmt}|{policy.info.sha256}|{canon}".encode()).hexdigest()
 
 
 def simulate(req: GraspRequest, policy: OnnxPolicy, deadline: float | None = None) -> RolloutResult:

@@ -18,22 +18,21 @@ class Settings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
-    workers: int = Field(
-        1,
-        ge=1,
-        le=64,
-        description="worker processes (more than 1: one SO_REUSEPORT socket each, server/supervisor.py)",
+    policies: Path = Field(
+        REPO_POLICIES,
+        description="folder of <name>.onnx policies (+ <name>.onnx.sha256 digests, <name>.md cards)",
     )
-    policies: Path = Field(REPO_POLICIES, description="folder of <name>.onnx policies (+ <name>.md cards)")
     max_concurrency: int = Field(
-        default_factory=lambda data: max(1, available_cores() // data["workers"]),
+        default_factory=lambda: available_cores(),
         ge=1,
-        description="rollouts at once in each worker (default: the cores shared among the workers)",
+        description="rollouts at once (default: the cores this process may use)",
     )
     max_queue: int = Field(16, ge=0, description="requests waiting beyond the running ones; past it, 503")
     request_timeout_s: float = Field(30.0, gt=0, description="per-request time limit")
     max_body_bytes: int = Field(16_384, ge=256, description="largest request body accepted")
-    cache_entries: int = Field(256, ge=0, description="responses kept in the LRU cache")
+    cache_bytes: int = Field(
+        64 << 20, ge=0, description="bytes of responses kept in the cache (0: no cache)"
+    )
     api_key: str | None = Field(None, description="if set, requests need X-API-Key (constant-time compare)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     access_log: bool = Field(
@@ -45,4 +44,21 @@ class Settings(BaseSettings):
         ge=0,
         le=10,
         description="after SIGTERM, answer /readyz 503 this long before closing the listener",
+    )
+    # The connection limits of server/protocol.py (docs/RELIABILITY.md "Connections").
+    head_timeout_s: float = Field(
+        10.0, gt=0, description="request line and headers must arrive within this (else 408, closed)"
+    )
+    body_timeout_s: float = Field(10.0, gt=0, description="the body must arrive within this (else 408)")
+    keep_alive_s: int = Field(
+        5, ge=1, description="an idle keep-alive connection is closed after this (the proxy's must be shorter)"
+    )
+    max_connections: int = Field(
+        512,
+        ge=8,
+        description="open connections at most (also kept below the descriptor limit); past it the "
+        "oldest idle one is closed, or the new one refused",
+    )
+    max_head_bytes: int = Field(
+        16_384, ge=1024, description="largest request line + headers (414 for the URL, 431 for headers)"
     )

@@ -16,7 +16,7 @@ import onnx
 import torch
 
 from mimicgrasp.core.observation import OBS_SIZE, layout_document
-from mimicgrasp.core.policy import INPUT_NAME, OUTPUT_NAME, PREFIX, OnnxPolicy, core_contract
+from mimicgrasp.core.policy import INPUT_NAME, OUTPUT_NAME, PREFIX, OnnxPolicy, core_contract, record_digest
 
 from .config import TrainConfig, run_settings
 from .model import ActorCritic, DeterministicPolicy
@@ -52,7 +52,8 @@ def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
 
 
 def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[str, str]) -> Path:
-    """Write ``path``; the graph maps raw observations [B, 199] to velocities [B, 20]."""
+    """Write ``path`` and its digest ``<path>.sha256`` (checked at load); the graph maps raw
+    observations [B, 199] to velocities [B, 20]."""
     policy = _exported(model)
     dummy = torch.zeros(2, OBS_SIZE)
     with legacy_export():
@@ -73,6 +74,7 @@ def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[st
         entry.key, entry.value = PREFIX + key, value
     onnx.checker.check_model(proto, full_check=True)
     onnx.save(proto, str(path))
+    record_digest(path)
     return path
 
 

@@ -1,0 +1,121 @@
+"""The one response cache: serialised grasps, keyed canonically, bounded in bytes; and the
+single flight that lets identical cold requests share one rollout.
+
+The key is a digest of the format, the policy file's sha256 and the canonical request
+(``canonical``). The canonical request is also what is simulated, so an answer is a pure
+function of its key (docs/API.md "Caching")."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import threading
+from collections import OrderedDict
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import orjson
+
+from mimicgrasp.wire import GraspRequest
+
+# Floats are rounded to this many decimals in the canonical request: 1 nm for positions,
+# 1e-9 rad, 1e-9 of lambda; 0.7500000000000001 is 0.75 and -0.0 is 0.0.
+DECIMALS = 9
+
+
+def _canon(value: Any) -> Any:
+    if isinstance(value, float):
+        return round(value, DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
+    if isinstance(value, dict):
+        return {k: _canon(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_canon(v) for v in value]
+    return value
+
+
+def canonical_dict(req: GraspRequest) -> dict[str, Any]:
+    """The validated request, every default filled in, floats rounded (JSON types)."""
+    out: dict[str, Any] = _canon(req.model_dump(mode="json"))
+    return out
+
+
+def canonical(req: GraspRequest) -> GraspRequest:
+    """The request that is simulated and keyed: ``req`` with its floats canonical."""
+    data = canonical_dict(req)
+    data["object"]["position"] = tuple(data["object"]["position"])  # (strict: a tuple)
+    return GraspRequest.model_validate(data)
+
+
+def cache_key(req: GraspRequest, policy_sha256: str, mime: str) -> str:
+    canon = orjson.dumps(canonical_dict(req), option=orjson.OPT_SORT_KEYS)
+    return hashlib.sha256(b"%s|%s|%s" % (mime.encode(), policy_sha256.encode(), canon)).hexdigest()
+
+
+# What an entry costs beyond its body (key, dict slot, bytes header), for the byte bound.
+ENTRY_OVERHEAD = 200
+
+
+class ResponseCache:
+    """An LRU of response bodies bounded in bytes (bodies plus ``ENTRY_OVERHEAD`` each); a
+    body larger than the whole bound is not kept. Thread-safe."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self._data: OrderedDict[str, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def get(self, key: str) -> bytes | None:
+        with self._lock:
+            body = self._data.get(key)
+            if body is not None:
+                self._data.move_to_end(key)
+            return body
+
+    def put(self, key: str, body: bytes) -> None:
+        cost = len(body) + ENTRY_OVERHEAD
+        if cost > self.max_bytes:
+            return
+        with self._lock:
+            old = self._data.pop(key, None)
+            if old is not None:
+                self.bytes -= len(old) + ENTRY_OVERHEAD
+            self._data[key] = body
+            self.bytes += cost
+            while self.bytes > self.max_bytes:
+                _, evicted = self._data.popitem(last=False)
+                self.bytes -= len(evicted) + ENTRY_OVERHEAD
+
+
+class SingleFlight:
+    """One computation per key in flight: the first caller starts it, later callers with
+    the same key await the same result (or the same exception). The computation runs as
+    its own task, so a caller that goes away does not cancel it for the others."""
+
+    def __init__(self) -> None:
+        self._running: dict[str, asyncio.Future[bytes]] = {}
+
+    def __len__(self) -> int:
+        return len(self._running)
+
+    def joining(self, key: str) -> asyncio.Future[bytes] | None:
+        return self._running.get(key)
+
+    async def run(self, key: str, compute: Callable[[], Awaitable[bytes]]) -> bytes:
+        task = self._running.get(key)
+        if task is None:
+            task = asyncio.ensure_future(compute())
+            self._running[key] = task
+            task.add_done_callback(self._done(key))
+        return await asyncio.shield(task)
+
+    def _done(self, key: str) -> Callable[[asyncio.Future[bytes]], None]:
+        def done(task: asyncio.Future[bytes]) -> None:
+            self._running.pop(key, None)
+            if not task.cancelled():
+                task.exception()  # retrieved: every waiter may have gone
+
+        return done

@@ -1,0 +1,234 @@
+"""The routes, thin: read the request (dependencies on ``app.state``), call the service,
+return bytes. Every status each operation can answer is declared here, so the OpenAPI
+document is FastAPI's own (schemathesis checks the server against it)."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+import anyio
+import orjson
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, PlainTextResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import BaseModel
+
+from mimicgrasp.core.errors import RolloutTimeout
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
+
+from .cache import cache_key, canonical
+from .errors import GLB, PROBLEM, ServiceError
+from .forms import GraspQuery, repeated_parameters, to_request
+from .headers import choose, etag_matches, key_ok, value
+from .hotpath import etag_of, grasp_headers
+from .service import PolicyRegistry, grasp_glb, grasp_json, simulate
+from .state import STATIC, Gate, State
+
+
+def get_state(request: Request) -> State:
+    state: State = request.app.state.mimicgrasp
+    return state
+
+
+StateDep = Annotated[State, Depends(get_state)]
+
+
+async def require_key(request: Request, state: StateDep) -> None:
+    # async: FastAPI would run a plain function in its thread pool, a thread hop per request.
+    if not key_ok(state.settings.api_key, value(request.scope["headers"], b"x-api-key")):
+        raise ServiceError(401, "Unauthorized", "missing or wrong X-API-Key header")
+
+
+async def single_query(request: Request) -> None:
+    """Each query parameter once: FastAPI would silently take the last of several."""
+    errors = repeated_parameters(request.scope["query_string"])
+    if errors:
+        raise RequestValidationError(errors)
+
+
+def registry(state: StateDep) -> PolicyRegistry:
+    if state.registry is None:  # only before the lifespan has loaded the policies
+        raise ServiceError(503, "Not ready", "policies are still loading", {"Retry-After": "1"})
+    return state.registry
+
+
+RegistryDep = Annotated[PolicyRegistry, Depends(registry)]
+FormatQuery = Annotated[
+    str | None, Query(description="Response format; overrides Accept.", json_schema_extra={"enum": ["json", "glb"]})
+]
+
+_WHY = {
+    304: "Not modified: If-None-Match matched the ETag.",
+    400: "A repeated single-valued header, or a malformed Accept.",
+    401: "Missing or wrong X-API-Key (only when the server has a key).",
+    404: "Unknown policy.",
+    406: "Accept or format= asks for something other than JSON or GLB.",
+    413: "Request body too large.",
+    415: "The body is not JSON in UTF-8, or has a Content-Encoding.",
+    422: "The request names a bad value; the detail says which and what was expected.",
+    500: "The simulation diverged or the policy misbehaved; x-should-retry: false (a retry fails alike).",
+    503: "Overloaded, draining or timed out; retry after Retry-After seconds.",
+}
+_PROBLEM_SCHEMA = Problem.model_json_schema()
+
+
+def _responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    out: dict[int | str, dict[str, Any]] = {}
+    for code in codes:
+        if code == 304:
+            out[code] = {"description": _WHY[code]}
+        else:
+            out[code] = {"description": _WHY[code], "content": {PROBLEM: {"schema": _PROBLEM_SCHEMA}}}
+    return out
+
+
+GRASP_RESPONSES = {
+    200: {"content": {GLB: {"schema": {"type": "string", "format": "binary"}}}},
+    **_responses(304, 400, 401, 404, 406, 422, 500, 503),
+}
+
+router = APIRouter()
+grasp_router = APIRouter(tags=["grasp"], dependencies=[Depends(require_key), Depends(single_query)])
+
+
+@grasp_router.post(
+    "/grasp", response_model=GraspResponse, responses={**GRASP_RESPONSES, **_responses(413, 415)}
+)
+async def post_grasp(
+    req: GraspRequest, request: Request, state: StateDep, policies: RegistryDep, format: FormatQuery = None
+) -> Response:
+    """Run the policy closed-loop in MuJoCo; answer the joint-angle sequence and metrics."""
+    mime = choose(format, value(request.scope["headers"], b"accept"))
+    return await grasp(request, state, policies.get(req.policy), req, mime)
+
+
+@grasp_router.get("/grasp", response_model=GraspResponse, responses=GRASP_RESPONSES)
+async def get_grasp(
+    query: Annotated[GraspQuery, Query()],  # type: ignore[valid-type]
+    request: Request,
+    state: StateDep,
+    policies: RegistryDep,
+) -> Response:
+    """The same as POST, for loaders that fetch by URL (the scalar fields of the body)."""
+    mime = choose(query.format, value(request.scope["headers"], b"accept"))  # type: ignore[attr-defined]
+    req = to_request(query)
+    return await grasp(request, state, policies.get(req.policy), req, mime)
+
+
+async def grasp(request: Request, state: State, policy: OnnxPolicy, req: GraspRequest, mime: str) -> Response:
+    """One grasp: from the cache, from the rollout already running for the same key, or
+    from a new rollout (admitted by the gate: past it, 503)."""
+    req = canonical(req)
+    key = cache_key(req, policy.info.sha256, mime)
+    headers = {k.decode(): v.decode() for k, v in grasp_headers(key, None)}
+    if etag_matches(value(request.scope["headers"], b"if-none-match"), etag_of(key)):
+        return Response(status_code=304, headers=headers)
+    cached = state.cache.get(key)
+    if cached is not None:
+        state.metrics.cache_hits.inc()
+        return Response(cached, media_type=mime, headers=headers)
+    if state.flight.joining(key) is not None:
+        state.metrics.coalesced.inc()
+    elif state.draining or not state.gate.try_enter():
+        state.metrics.rejections.inc()
+        raise ServiceError(
+            503, "Overloaded", "too many grasps in flight; retry later", {"Retry-After": str(state.settings.retry_after_s)}
+        )
+
+    async def compute() -> bytes:  # (only the first of identical requests runs it)
+        try:
+            body = await _rollout(state, req, policy, mime)
+        finally:
+            state.gate.leave()
+        state.metrics.rollouts.inc()
+        state.cache.put(key, body)
+        return body
+
+    return Response(await state.flight.run(key, compute), media_type=mime, headers=headers)
+
+
+async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: str) -> bytes:
+    limit = state.settings.request_timeout_s
+    # The deadline stops a running rollout (the thread checks it); fail_after stops the wait
+    # for a rollout slot. Either way the answer is 503 and the slot is free again.
+    deadline = time.monotonic() + limit
+    try:
+        with anyio.fail_after(limit):
+            return await anyio.to_thread.run_sync(
+                _compute, state.gate, req, policy, mime, deadline, limiter=state.gate.limiter
+            )
+    except (TimeoutError, RolloutTimeout) as exc:
+        raise ServiceError(
+            503,
+            "Timed out",
+            f"the grasp took longer than {limit} s",
+            {"Retry-After": str(state.settings.retry_after_s)},
+        ) from exc
+
+
+def _compute(gate: Gate, req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> bytes:
+    gate.running += 1  # under the limiter: never above max_concurrency
+    gate.peak_running = max(gate.peak_running, gate.running)
+    try:
+        res = simulate(req, policy, deadline)
+        return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
+    finally:
+        gate.running -= 1
+
+
+@router.get("/", include_in_schema=False)
+async def viewer() -> FileResponse:
+    return FileResponse(STATIC / "index.html", media_type="text/html")
+
+
+@router.get("/healthz", tags=["ops"])
+async def healthz() -> dict[str, str]:
+    return {"status": "ok"}
+
+
+class Readiness(BaseModel):
+    status: str
+    policies: list[str]
+
+
+@router.get(
+    "/readyz",
+    tags=["ops"],
+    response_model=Readiness,
+    responses={503: {"model": Readiness, "description": "Not ready: loading, no policy, or draining after SIGTERM."}},
+)
+async def readyz(state: StateDep) -> Response:
+    ready = state.registry is not None and bool(state.registry.policies) and not state.draining
+    body = {
+        "status": "ready" if ready else "not ready",
+        "policies": sorted(state.registry.policies) if state.registry else [],
+    }
+    return Response(orjson.dumps(body), status_code=200 if ready else 503, media_type="application/json")
+
+
+@router.get(
+    "/policies", tags=["grasp"], response_model=PolicyList, dependencies=[Depends(require_key)], responses=_responses(401)
+)
+async def policies(policies: RegistryDep) -> PolicyList:
+    return PolicyList(
+        policies=[
+            PolicyInfo(
+                name=n,
+                version=p.policy.info.version,
+                sha256=p.policy.info.sha256,
+                metadata={k: v for k, v in p.policy.info.metadata.items() if k != "obs_layout"},
+                card=p.card,
+            )
+            for n, p in sorted(policies.policies.items())
+        ]
+    )
+
+
+@router.get("/metrics", tags=["ops"], response_class=PlainTextResponse)
+async def metrics(state: StateDep) -> Response:
+    state.metrics.in_flight.set(state.gate.running)
+    state.metrics.peak.set(state.gate.peak_running)
+    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
