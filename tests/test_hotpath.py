@@ -1,4 +1,5 @@
-"""The cache-hit fast path answers exactly what the app answered, and nothing it should not."""
+"""The cache-hit fast path answers exactly what the app answered, and nothing it should not;
+the one cache is keyed canonically and bounded in bytes."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ def _rollouts(c: TestClient) -> float:
 
 @pytest.fixture(scope="module")
 def app_client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
-    app = create_app(Settings(policies=policy_dir, cache_entries=4, cors_origins=["https://game.example"]))
+    app = create_app(Settings(policies=policy_dir, cache_bytes=8 << 20, cors_origins=["https://game.example"]))
     with TestClient(app) as c:
         yield c
 
@@ -76,17 +77,55 @@ def test_cors_headers_on_hits(app_client: TestClient) -> None:
         assert r.headers["access-control-allow-origin"] == "https://game.example"
 
 
-def test_the_index_is_bounded(app_client: TestClient) -> None:
-    for seed in range(6):  # more distinct requests than the 4 entries
-        app_client.post(
-            "/grasp",
-            content=orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": seed}),
-            headers=JSON,
-        )
-    hot = app_client.app.middleware_stack  # type: ignore[attr-defined]
-    while not hasattr(hot, "_hits"):
-        hot = hot.app
-    assert len(hot._hits) == 4
+def test_the_cache_is_bounded_in_bytes(policy_dir: Path) -> None:  # noqa: F811
+    """Room for two JSON answers: a third evicts the least recently used, and the bytes held
+    never pass the bound."""
+    with TestClient(create_app(Settings(policies=policy_dir, cache_bytes=1 << 20))) as c:
+        one = c.post("/grasp", content=BODY, headers=JSON)
+        size = len(one.content) + 200  # cache.ENTRY_OVERHEAD
+    bound = 2 * size + size // 2
+    app = create_app(Settings(policies=policy_dir, cache_bytes=bound))
+    with TestClient(app) as c:
+        cache = app.state.mimicgrasp.cache
+        for seed in range(4):
+            body = orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": seed})
+            assert c.post("/grasp", content=body, headers=JSON).status_code == 200
+            assert cache.bytes <= bound
+        assert len(cache) == 2
+        rollouts = _rollouts(c)
+        last = orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": 3})
+        c.post("/grasp", content=last, headers=JSON)
+        first = orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": 0})
+        c.post("/grasp", content=first, headers=JSON)
+        assert _rollouts(c) == rollouts + 1  # seed 3 a hit, seed 0 evicted long ago
+
+
+@pytest.mark.parametrize(
+    ("a", "b"),
+    [
+        ({"scale": 0.75}, {"scale": 0.7500000000000001}),
+        ({"scale": 0.75, "yaw": 0.0}, {"scale": 0.75, "yaw": -0.0}),
+        ({"scale": 0.75, "position": [0.0, 0.01]}, {"scale": 0.75, "position": [-0.0, 0.010000000000000002]}),
+        ({"scale": 0.75}, {"scale": 0.75, "position": [0, 0], "yaw": 0}),
+    ],
+)
+def test_equal_requests_share_one_entry(app_client: TestClient, a: dict[str, object], b: dict[str, object]) -> None:
+    """-0.0 and 0.0, floats a rounding apart, defaults spelt out or not: one key, one rollout,
+    the same bytes (the canonical request is also what is simulated)."""
+    first = app_client.post("/grasp", json={"object": {"shape": "sphere", **a}, "seed": 21})
+    rollouts = _rollouts(app_client)
+    second = app_client.post("/grasp", json={"object": {"shape": "sphere", **b}, "seed": 21})
+    assert first.status_code == second.status_code == 200
+    assert second.content == first.content and second.headers["etag"] == first.headers["etag"]
+    assert _rollouts(app_client) == rollouts
+    assert first.json()["request"]["object"]["yaw"] == 0.0
+
+
+def test_get_and_post_share_one_entry(app_client: TestClient) -> None:
+    post = app_client.post("/grasp", json={"object": {"shape": "cylinder", "scale": 0.9}, "seed": 5})
+    rollouts = _rollouts(app_client)
+    get = app_client.get("/grasp", params={"shape": "cylinder", "scale": "0.90", "seed": "5"})
+    assert get.content == post.content and _rollouts(app_client) == rollouts
 
 
 def test_the_api_key_guards_hits(policy_dir: Path) -> None:  # noqa: F811

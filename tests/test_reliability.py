@@ -5,8 +5,6 @@ docs/RELIABILITY.md says what each test proves and how the longer runs are start
 from __future__ import annotations
 
 import asyncio
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -29,7 +27,7 @@ from mimicgrasp.trainer.train import build_model
 
 from .conftest import metric_value, starve_arena
 from .test_server import policy_dir  # noqa: F401  (fixture: default.onnx + broken.onnx)
-from .test_server_uvicorn import listening_workers, running_server, start_server, worker_pids
+from .test_server_uvicorn import running_server, start_server
 
 GRASP = {"object": {"shape": "sphere", "scale": 0.7}}
 
@@ -66,7 +64,7 @@ def test_schemathesis_all_checks_find_nothing(policy_dir: Path) -> None:  # noqa
 def test_overload_at_four_times_capacity(policy_dir: Path) -> None:  # noqa: F811
     """Capacity 2 (1 running + 1 queued), 8 at once: 503 + Retry-After for the rest, fast;
     in flight never above 1; every answer complete."""
-    env = {"MIMICGRASP_MAX_CONCURRENCY": "1", "MIMICGRASP_MAX_QUEUE": "1", "MIMICGRASP_CACHE_ENTRIES": "0"}
+    env = {"MIMICGRASP_MAX_CONCURRENCY": "1", "MIMICGRASP_MAX_QUEUE": "1", "MIMICGRASP_CACHE_BYTES": "0"}
     with running_server(policy_dir, env=env) as base:
         reqs = [_post({**GRASP, "seed": 100 + k}) for k in range(8)]
         res = asyncio.run(loadgen.run(base, reqs, concurrency=8, timeout=60))
@@ -119,7 +117,7 @@ def _soak_requests(rng: np.random.Generator, n: int, distinct_from: int) -> list
 def test_soak_5000_requests_memory_flat(policy_dir: Path) -> None:  # noqa: F811
     """5,000 mixed requests after a warm-up that fills every bounded cache: no response lost
     or wrong, resident memory grows by less than 10%."""
-    env = {"MIMICGRASP_CACHE_ENTRIES": "16", "MIMICGRASP_MAX_QUEUE": "64"}
+    env = {"MIMICGRASP_CACHE_BYTES": str(16 * 300_000), "MIMICGRASP_MAX_QUEUE": "64"}
     proc, base = start_server(policy_dir, env=env)
     try:
         warm = [_post({**GRASP, "seed": 1000 + k}) for k in range(24)]  # > 16 entries: eviction
@@ -142,41 +140,6 @@ def test_soak_5000_requests_memory_flat(policy_dir: Path) -> None:  # noqa: F811
     growth = (after - before) / before
     print(f"soak: 5000 requests in {elapsed:.1f} s, RSS {before} -> {after} KiB ({growth:+.1%})")
     assert growth < 0.10, (before, after)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
-def test_a_dead_worker_is_replaced_and_the_others_keep_serving(policy_dir: Path) -> None:  # noqa: F811
-    proc, base = start_server(policy_dir, "--workers", "2")
-    try:
-        # Both serving first: the test is that the other one keeps serving.
-        workers = listening_workers(proc, int(base.rsplit(":", 1)[1]), 2)
-        deadline = time.monotonic() + 30
-        os.kill(workers[0], signal.SIGKILL)
-        # Once it has exited, its listening socket is closed (a connection still waiting in
-        # a dying worker's accept queue is reset: docs/DEPLOY.md).
-        while _alive(workers[0]) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        # Right away, while the supervisor notices and restarts it: every request answered.
-        reqs = [_post({**GRASP, "seed": 7}) for _ in range(40)] + [loadgen.Request("GET", "/healthz")] * 40
-        res = asyncio.run(loadgen.run(base, reqs, 4, timeout=60, keep_alive=False))
-        assert not res.errors and res.statuses() == {200: 80}, (res.statuses(), res.errors[:3])
-        while time.monotonic() < deadline + 30:
-            now = worker_pids(proc.pid)
-            if len(now) == 2 and workers[0] not in now:
-                break
-            time.sleep(0.2)
-        assert len(now) == 2 and workers[0] not in now, now
-        assert httpx.get(f"{base}/readyz", timeout=5).status_code == 200
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=40)
 
 
 # -- a misbehaving policy or simulation --------------------------------------------------

@@ -25,10 +25,10 @@ def _free_port() -> int:
 
 
 def start_server(
-    policies: Path, *extra: str, env: dict[str, str] | None = None
+    policies: Path, *extra: str, env: dict[str, str] | None = None, max_files: int | None = None
 ) -> tuple[subprocess.Popen[str], str]:
     """Start ``mimicgrasp-server`` on a free loopback port and wait until it is ready
-    (``env``: extra MIMICGRASP_* settings)."""
+    (``env``: extra MIMICGRASP_* settings; ``max_files``: its RLIMIT_NOFILE)."""
     port = _free_port()
     cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(
@@ -37,6 +37,7 @@ def start_server(
         stderr=subprocess.STDOUT,
         text=True,
         env={**os.environ, **(env or {})},
+        preexec_fn=None if max_files is None else lambda: _limit_files(max_files),  # noqa: PLW1509
     )
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 30
@@ -50,11 +51,19 @@ def start_server(
     raise AssertionError("server did not become ready")
 
 
+def _limit_files(n: int) -> None:
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_NOFILE, (n, n))
+
+
 @contextlib.contextmanager
-def running_server(policies: Path, *extra: str, env: dict[str, str] | None = None) -> Iterator[str]:
+def running_server(
+    policies: Path, *extra: str, env: dict[str, str] | None = None, max_files: int | None = None
+) -> Iterator[str]:
     """A ready server until the block ends (then SIGTERM); the exit status and output land
     in ``_LAST_OUTPUT``."""
-    proc, base = start_server(policies, *extra, env=env)
+    proc, base = start_server(policies, *extra, env=env, max_files=max_files)
     try:
         yield base
     finally:
@@ -117,135 +126,12 @@ def test_sigterm_turns_readiness_off_first_and_finishes_in_flight(policy_dir: Pa
             proc.kill()
 
 
-def _socket_inodes(port: int, tcp_state: str) -> set[str]:
-    """Inodes of the IPv4 sockets on local ``port`` in ``tcp_state`` (/proc/net/tcp: "01"
-    ESTABLISHED, "0A" LISTEN)."""
-    inodes: set[str] = set()
-    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
-        cols = line.split()
-        if int(cols[1].split(":")[1], 16) == port and cols[3] == tcp_state:
-            inodes.add(cols[9])
-    return inodes
-
-
-def _established_per_process(pids: list[int], port: int) -> dict[int, int]:
-    """Per process, its sockets that are ESTABLISHED on local ``port`` (from /proc)."""
-    inodes = _socket_inodes(port, "01")
-    counts = {}
-    for pid in pids:
-        links = []
-        for fd in Path(f"/proc/{pid}/fd").iterdir():
-            with contextlib.suppress(OSError):
-                links.append(os.readlink(fd))
-        counts[pid] = sum(link.startswith("socket:[") and link[8:-1] in inodes for link in links)
-    return counts
-
-
-def worker_pids(pid: int) -> list[int]:
-    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True)
-    kids = [int(x) for x in out.stdout.split()]
-    return [k for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
-
-
-def test_workers_each_listen_and_share_new_connections(policy_dir: Path) -> None:  # noqa: F811
-    """--workers 2: a socket each (SO_REUSEPORT), so 16 keep-alive connections opened at
-    once land on both workers, not all on whichever accepted first."""
-    import signal as sig
-
-    proc, base = start_server(policy_dir, "--workers", "2")
-    port = int(base.rsplit(":", 1)[1])
-    conns: list[socket.socket] = []
-    try:
-        workers = listening_workers(proc, port, 2)
-        for _ in range(16):
-            conns.append(socket.create_connection(("127.0.0.1", port), timeout=10))
-        for c in conns:
-            c.sendall(b"GET /healthz HTTP/1.1\r\nHost: t\r\n\r\n")
-        for c in conns:
-            assert c.recv(4096).startswith(b"HTTP/1.1 200")
-        counts = _established_per_process(workers, port)
-        assert sum(counts.values()) == 16 and min(counts.values()) >= 1, counts
-        for c in conns:
-            c.close()
-        t0 = time.monotonic()
-        proc.send_signal(sig.SIGTERM)
-        out, _ = proc.communicate(timeout=40)
-        # The supervisor forwards SIGTERM: each worker drains and shuts down, then it exits 0.
-        assert proc.returncode == 0, out
-        assert out.count("SIGTERM: not ready") == 2 and out.count("Application shutdown complete") == 2, out
-        assert "all workers stopped" in out and time.monotonic() - t0 < 25
-    finally:
-        for c in conns:
-            c.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=10)
-
-
-def listening_workers(proc: subprocess.Popen[str], port: int, n: int) -> list[int]:
-    """Wait until ``n`` workers of the supervisor ``proc`` listen on ``port``; their pids."""
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        workers = [p for p in worker_pids(proc.pid) if _listening(p, port)]
-        if len(workers) == n:
-            return workers
-        time.sleep(0.1)
-    raise AssertionError(f"{n} workers are not listening on {port}: {worker_pids(proc.pid)}")
-
-
-def _listening(pid: int, port: int) -> bool:
-    inodes = _socket_inodes(port, "0A")
-    with contextlib.suppress(OSError):
-        return any(os.readlink(fd)[8:-1] in inodes for fd in Path(f"/proc/{pid}/fd").iterdir())
-    return False
-
-
-def _dies_at_startup(host: str, port: int, options: dict[str, object], ready: object) -> None:
-    raise SystemExit(1)  # as uvicorn does when the app factory fails
-
-
-def _serves_then_dies(host: str, port: int, options: dict[str, object], ready: object) -> None:
-    ready.set()  # type: ignore[attr-defined]
-    time.sleep(0.3)
-    raise SystemExit(1)
-
-
-def test_a_worker_that_fails_to_start_stops_the_supervisor() -> None:
-    """A worker that exits before serving stops everything (exit 3) instead of restarting
-    forever; one that dies after serving is replaced."""
-    import signal as sig
-    import threading
-    from multiprocessing.process import BaseProcess
-    from multiprocessing.synchronize import Event as EventType
-
-    from mimicgrasp.server.supervisor import Supervisor
-
-    sup = Supervisor("127.0.0.1", 0, 2, 5.0, {}, target=_dies_at_startup)
-    t0 = time.monotonic()
-    assert sup.run() == 3
-    assert time.monotonic() - t0 < 20
-
-    sup = Supervisor("127.0.0.1", 0, 1, 5.0, {}, target=_serves_then_dies)
-    started: list[int] = []
-    original = sup._start
-
-    def counting_start() -> tuple[BaseProcess, EventType]:
-        started.append(1)
-        if len(started) == 3:  # the second replacement: enough, stop the supervisor
-            threading.Timer(0.1, os.kill, (os.getpid(), sig.SIGTERM)).start()
-        return original()
-
-    sup._start = counting_start  # type: ignore[method-assign]  # (counts the starts)
-    assert sup.run() == 0
-    assert len(started) == 3
-
-
 def test_a_port_in_use_is_a_clear_error() -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port), "--workers", "2"]
+        cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port)]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0
     assert f"cannot bind 127.0.0.1:{port}" in proc.stderr, proc.stderr

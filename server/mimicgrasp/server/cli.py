@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import socket
 from collections.abc import Callable
 from pathlib import Path
 
@@ -65,12 +66,21 @@ def main(argv: list[str] | None = None) -> None:
         access_log=args.access_log,
     )
     server = uvicorn.Server(config)
-    try:
-        server.run()
-    except OSError as exc:  # the bind
-        raise SystemExit(f"mimicgrasp-server: cannot bind {args.host}:{args.port}: {exc}") from exc
+    server.run(sockets=[_bound(args.host, args.port)])
     if not server.started:
-        raise SystemExit(3)
+        raise SystemExit(3)  # the app did not start (uvicorn has logged why)
+
+
+def _bound(host: str, port: int) -> socket.socket:
+    """The listening socket, bound here so that a port in use is a one-line error."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise SystemExit(f"mimicgrasp-server: cannot bind {host}:{port}: {exc.strerror}") from exc
+    return sock
 
 
 def _app_factory(settings: Settings) -> Callable[[], FastAPI]:

@@ -80,10 +80,12 @@ async def domain_handler(request: Request, exc: Exception) -> Response:
 def allowed_methods(request: Request) -> str:
     """Every method some route answers at this path (HEAD wherever GET is): one ``Allow``
     for the path, whichever method was refused."""
-    methods: set[str] = set()
-    for route in request.app.router.routes:
-        if route.matches(request.scope)[0] != Match.NONE:  # PARTIAL: the path, not the method
-            methods |= set(getattr(route, "methods", None) or ())
+    routes = request.app.router.routes
+    methods = {
+        m
+        for m in ("GET", "POST", "PUT", "PATCH", "DELETE")
+        if any(r.matches({**request.scope, "method": m})[0] == Match.FULL for r in routes)
+    }
     if "GET" in methods:
         methods.add("HEAD")
     return ", ".join(sorted(methods))
