@@ -5,7 +5,6 @@ services:
     build:
       context: .
     environment:
-      MIMICGRASP_WORKERS: "1"
       MIMICGRASP_MAX_QUEUE: "16"
     restart: unless-stopped
     healthcheck:

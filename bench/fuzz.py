@@ -22,7 +22,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     st = Path(sys.executable).parent / "schemathesis"
-    with server(args.policies, 1) as base:
+    with server(args.policies) as base:
         cmd = [str(st), "run", f"{base}/openapi.json", "--checks", "all", "--no-color"]
         opts = ["--max-examples", str(args.max_examples), "--seed", str(args.seed)]
         return subprocess.run([*cmd, *opts], check=False).returncode  # fixed argv  # nosec B603

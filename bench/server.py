@@ -5,18 +5,20 @@
   policy, no observation, no HTTP;
 - p50 latency of a default JSON /grasp on one worker (no cache), alternating with the floor,
   the server and this process on one core;
-- cache hits: repeated identical requests per second on one worker (bench/loadgen.py: httpx
-  alone would spend more CPU than the server);
-- distinct requests: throughput of 2 workers over 1, each worker running one rollout at a time
-  (one worker with several rollout threads already uses more than one core, since mj_step
-  releases the GIL; that figure is printed too), and what 2 processes of bare physics give
-  over 1 on this machine, the ceiling of those ratios.
+- cache hits: repeated identical requests per second and their p50 on one process
+  (bench/loadgen.py: httpx alone would spend more CPU than the server);
+- distinct requests per second with the default rollout threads (one process per container:
+  docs/DEPLOY.md), and what 2 processes of bare physics give over 1 on this machine.
 
 With ``--against OTHER``, instead: the p50 of a JSON /grasp through two policy folders, two
 servers pinned to one core with their requests alternated (and each one's physics floor), so
 that a change of the default policy is measured side by side rather than minutes apart.
 
-Run: .venv/bin/python bench/server.py [--policies policies] [--against OTHER_FOLDER]
+With ``--baseline TREE`` (a checkout of another revision, e.g. ``git archive REV | tar -x``),
+instead: the cache-hit p50 and the uncached p50 of this tree's server and of TREE's, side by
+side, round by round, so that a change of the server is measured against the code before it.
+
+Run: .venv/bin/python bench/server.py [--policies policies] [--against OTHER_FOLDER] [--baseline TREE]
 """
 
 from __future__ import annotations
@@ -52,8 +54,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import loadgen  # a sibling script, not a package
 
 BODY = {"object": {"shape": "sphere", "scale": 0.75}}
-# Distinct requests in flight: enough that both workers always hold work when the kernel
-# hands connections to whichever worker accepts first (with 4, one sat idle a third of the time).
+# Distinct requests in flight at once.
 CONNECTIONS = 8
 
 
@@ -136,24 +137,33 @@ def _port() -> int:
 @contextlib.contextmanager
 def server(
     policies: Path,
-    workers: int,
     concurrency: int | None = None,
-    cache_entries: int = 4096,
+    cache: bool = True,
     core: int | None = None,
+    tree: Path | None = None,
 ) -> Iterator[str]:
-    """A server process until the block ends; ``core``: pinned to that CPU."""
+    """A server process until the block ends; ``core``: pinned to that CPU; ``tree``: the
+    server of another source tree (its server/, core/ and client/ first on the path)."""
     port = _port()
-    env_vars = {**os.environ, "MIMICGRASP_MAX_QUEUE": "64", "MIMICGRASP_CACHE_ENTRIES": str(cache_entries)}
+    env_vars = {
+        **os.environ,
+        "MIMICGRASP_MAX_QUEUE": "64",
+        "MIMICGRASP_CACHE_BYTES": str(256 << 20 if cache else 0),
+        "MIMICGRASP_CACHE_ENTRIES": "4096" if cache else "0",  # (the name before the byte bound)
+    }
+    if tree is not None:
+        env_vars["PYTHONPATH"] = os.pathsep.join(str(tree / part) for part in ("server", "core", "client"))
     if concurrency is not None:
         env_vars["MIMICGRASP_MAX_CONCURRENCY"] = str(concurrency)
-    cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port), "--workers", str(workers)]
+    cmd = [sys.executable, "-m", "mimicgrasp.server.cli", "--port", str(port)]
     if core is not None:
         cmd = ["taskset", "--cpu-list", str(core), *cmd]
     proc = subprocess.Popen(  # sys.executable and our own module, no shell  # nosec B603 B607
-        [*cmd, "--policies", str(policies)],
+        [*cmd, "--policies", str(policies.resolve())],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env=env_vars,
+        cwd=tree or None,
     )
     base = f"http://127.0.0.1:{port}"
     try:
@@ -219,41 +229,70 @@ def throughput(
     return res.rate
 
 
-def measure(policies: Path, requests: int, hits: int, rounds: int = 4) -> dict[str, float]:
-    """Every service figure, side by side in one run. Ratios are sampled alternately (floor
-    and request; one worker and two, round by round) because these shared cores drift by
-    tens of percent within a minute. Distinct requests open a connection each (a rollout
-    takes ~100 ms, a loopback connect ~0.1 ms) so that the kernel spreads them over the
-    workers as a load balancer would."""
+def hits(base: str, n: int, connections: int = 16) -> tuple[float, float]:
+    """(requests per second, p50 seconds) of ``n`` repeats of one cached request."""
+    reqs = [loadgen.post_json("/grasp", orjson.dumps(BODY))] * n
+    res = asyncio.run(loadgen.run(base, reqs, connections))
+    if res.errors or res.statuses() != {200: n}:
+        raise RuntimeError(f"load run failed: {res.statuses()} {res.errors[:3]}")
+    return res.rate, statistics.median(r.seconds for r in res.responses)
+
+
+def measure(policies: Path, requests: int, n_hits: int) -> dict[str, float]:
+    """Every service figure, side by side in one run."""
     floor = PhysicsFloor(policies)
     out: dict[str, float] = {}
-    with server(policies, 1) as base:
+    with server(policies) as base:
         throughput(base, [BODY], 1)  # fill the cache
-        out["hits"] = throughput(base, [BODY] * hits, 16)
+        out["hits"], out["hit_p50"] = hits(base, n_hits)
         bodies = [{**BODY, "seed": 1000 + k} for k in range(requests)]
         out["one_default"] = throughput(base, bodies, CONNECTIONS, False)
     core = min(os.sched_getaffinity(0))
-    with server(policies, 1, concurrency=1, cache_entries=0, core=core) as pinned:
+    with server(policies, concurrency=1, cache=False, core=core) as pinned:
         out["p50"], out["floor"] = latency(pinned, floor, requests, core)
-    with (
-        server(policies, 1, concurrency=1, cache_entries=0) as one,
-        server(policies, 2, concurrency=1, cache_entries=0) as two,
-        server(policies, 1, concurrency=1, cache_entries=0) as one_b,
-    ):
-        throughput(two, [{**BODY, "seed": 9000 + k} for k in range(4)], 4, False)  # warm both workers
-        throughput(one_b, [{**BODY, "seed": 9000 + k} for k in range(2)], 2, False)
-        rates: dict[str, list[float]] = {"one": [], "two": [], "pair": []}
-        per_round = max(32, requests // rounds)
-        for r in range(rounds):
-            for name in rates:
-                bodies = [{**BODY, "seed": 2000 + 100 * r + k} for k in range(per_round)]
-                # "pair": two single-worker processes behind a least-connections balancer.
-                target = {"one": one, "two": two, "pair": [one, one_b]}[name]
-                rates[name].append(throughput(target, bodies, CONNECTIONS, False))
-        for name, values in rates.items():
-            out[name] = statistics.mean(values)
     out["physics_scaling"] = physics_scaling(policies)
     return out
+
+
+def baseline(policies: Path, tree: Path, requests: int, n_hits: int, rounds: int = 5) -> list[str]:
+    """Cache-hit p50 and uncached p50 of this tree's server and ``tree``'s, round by round
+    (hits: both servers unpinned, one after the other each round; uncached: both pinned to
+    one core with this process, requests alternated)."""
+    core = min(os.sched_getaffinity(0))
+    p50: dict[str, list[float]] = {"this": [], "base": []}
+    rate: dict[str, list[float]] = {"this": [], "base": []}
+    one: dict[str, list[float]] = {"this": [], "base": []}
+    with server(policies, tree=tree) as b_hot, server(policies) as t_hot:
+        for base in (b_hot, t_hot):
+            throughput(base, [BODY], 1)  # fill the cache
+            hits(base, n_hits // 4)  # warm up
+        for _ in range(rounds):
+            for name, base in (("base", b_hot), ("this", t_hot)):
+                r, p = hits(base, n_hits)
+                rate[name].append(r)
+                p50[name].append(p)
+                one[name].append(hits(base, n_hits // 4, connections=1)[1])
+    with (
+        server(policies, concurrency=1, cache=False, core=core, tree=tree) as b_cold,
+        server(policies, concurrency=1, cache=False, core=core) as t_cold,
+    ):
+        floor = PhysicsFloor(policies)
+        (cold_b, _), (cold_t, _) = _alternate([(b_cold, floor), (t_cold, floor)], requests, core)
+    hit_b, hit_t = statistics.median(p50["base"]), statistics.median(p50["this"])
+    rate_b, rate_t = statistics.median(rate["base"]), statistics.median(rate["this"])
+    one_b, one_t = statistics.median(one["base"]), statistics.median(one["this"])
+    return [
+        f"baseline: {tree}; this: the working tree ({rounds} rounds of {n_hits} hits at 16 connections"
+        f" and {n_hits // 4} at 1, each)",
+        f"cache hit p50, 1 connection: baseline {one_b * 1e3:.3f} ms, this {one_t * 1e3:.3f} ms"
+        f" = {one_t / one_b:.3f}x",
+        f"cache hit p50, 16 connections: baseline {hit_b * 1e3:.3f} ms, this {hit_t * 1e3:.3f} ms"
+        f" = {hit_t / hit_b:.3f}x",
+        f"cache hits/s: baseline {rate_b:.0f}, this {rate_t:.0f} = {rate_t / rate_b:.3f}x",
+        f"uncached p50 (one core, alternated, {requests} each): baseline {cold_b * 1e3:.1f} ms, "
+        f"this {cold_t * 1e3:.1f} ms = {cold_t / cold_b:.3f}x",
+        f"this tree: uncached p50 / cache-hit p50 (1 connection) = {cold_t / one_t:.0f}x",
+    ]
 
 
 def against(policies: Path, other: Path, n: int) -> list[str]:
@@ -261,8 +300,8 @@ def against(policies: Path, other: Path, n: int) -> list[str]:
     two servers and this process on one core, requests and floors alternated."""
     core = min(os.sched_getaffinity(0))
     with (
-        server(other, 1, concurrency=1, cache_entries=0, core=core) as base_other,
-        server(policies, 1, concurrency=1, cache_entries=0, core=core) as base_policies,
+        server(other, concurrency=1, cache=False, core=core) as base_other,
+        server(policies, concurrency=1, cache=False, core=core) as base_policies,
     ):
         pairs = [(base_other, PhysicsFloor(other)), (base_policies, PhysicsFloor(policies))]
         (p50_other, floor_other), (p50, floor) = _alternate(pairs, n, core)
@@ -279,17 +318,12 @@ def report(f: dict[str, float]) -> list[str]:
         f"physics floor (one episode, no policy/observation/HTTP, stepped "
         f"{'in C as the served rollout' if env.kernel_available() else 'by mujoco.mj_step'}),"
         f" p50: {f['floor'] * 1e3:.1f} ms",
-        f"p50 latency of JSON /grasp, 1 worker (server and floor on one core): {f['p50'] * 1e3:.1f} ms"
-        f" = {f['p50'] / f['floor']:.2f}x the physics floor",
-        f"cache hits, 1 worker, 16 connections: {f['hits']:.0f} req/s",
-        f"distinct requests, one rollout at a time per worker: 1 worker {f['one']:.2f} req/s, "
-        f"2 workers (a SO_REUSEPORT socket each) {f['two']:.2f} req/s = {f['two'] / f['one']:.2f}x",
-        f"distinct requests, 2 single-worker processes behind a least-connections balancer: "
-        f"{f['pair']:.2f} req/s = {f['pair'] / f['one']:.2f}x of 1 worker",
-        f"bare physics, 2 processes over 1 (this machine's ceiling for the two above): "
+        f"p50 latency of JSON /grasp, one rollout thread (server and floor on one core): "
+        f"{f['p50'] * 1e3:.1f} ms = {f['p50'] / f['floor']:.2f}x the physics floor",
+        f"cache hits, 16 connections: {f['hits']:.0f} req/s, p50 {f['hit_p50'] * 1e3:.2f} ms",
+        f"distinct requests with the default {os.cpu_count()} rollout threads: {f['one_default']:.2f} req/s",
+        f"bare physics, 2 processes over 1 (this machine's ceiling for 2 replicas over 1): "
         f"{f['physics_scaling']:.2f}x",
-        f"distinct requests, 1 worker with the default {os.cpu_count()} rollout threads:"
-        f" {f['one_default']:.2f} req/s",
     ]
 
 
@@ -299,8 +333,13 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=40)
     ap.add_argument("--hits", type=int, default=5000)
     ap.add_argument("--against", type=Path, help="another policies folder: compare the two defaults' p50")
+    ap.add_argument("--baseline", type=Path, help="another source tree: compare its server's p50s")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
+    if args.baseline:
+        for line in baseline(args.policies, args.baseline, args.requests, args.hits):
+            print(line)
+        return
     if args.against:
         for line in against(args.policies, args.against, args.requests):
             print(line)

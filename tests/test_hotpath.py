@@ -30,7 +30,9 @@ def _rollouts(c: TestClient) -> float:
 
 @pytest.fixture(scope="module")
 def app_client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
-    app = create_app(Settings(policies=policy_dir, cache_bytes=8 << 20, cors_origins=["https://game.example"]))
+    app = create_app(
+        Settings(policies=policy_dir, cache_bytes=8 << 20, cors_origins=["https://game.example"])
+    )
     with TestClient(app) as c:
         yield c
 
@@ -109,7 +111,9 @@ def test_the_cache_is_bounded_in_bytes(policy_dir: Path) -> None:  # noqa: F811
         ({"scale": 0.75}, {"scale": 0.75, "position": [0, 0], "yaw": 0}),
     ],
 )
-def test_equal_requests_share_one_entry(app_client: TestClient, a: dict[str, object], b: dict[str, object]) -> None:
+def test_equal_requests_share_one_entry(
+    app_client: TestClient, a: dict[str, object], b: dict[str, object]
+) -> None:
     """-0.0 and 0.0, floats a rounding apart, defaults spelt out or not: one key, one rollout,
     the same bytes (the canonical request is also what is simulated)."""
     first = app_client.post("/grasp", json={"object": {"shape": "sphere", **a}, "seed": 21})

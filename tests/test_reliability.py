@@ -5,6 +5,9 @@ docs/RELIABILITY.md says what each test proves and how the longer runs are start
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import logging
+import os
 import subprocess
 import sys
 import time
@@ -200,3 +203,193 @@ def test_a_mujoco_fatal_error_is_a_500_problem_and_the_worker_serves_on(
     assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
     assert r.json()["title"] == "Simulation error" and "mj_stackAlloc" in r.json()["detail"]
     assert nan_client.post("/grasp", json={**GRASP, "seed": 98}).status_code == 200
+
+
+def test_a_diverged_rollout_says_do_not_retry(
+    nan_client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A 500 from the domain table is a pure function of the request: x-should-retry: false
+    (the SDK does not retry it); a 503 keeps Retry-After and no such header."""
+    from mimicgrasp.core import env
+    from mimicgrasp.core.errors import SimulationDiverged
+
+    def diverged(*args: object, **kw: object) -> env.StepResult:
+        raise SimulationDiverged("qvel past the bound at control step 3")
+
+    monkeypatch.setattr(env, "step", diverged)
+    r = nan_client.post("/grasp", json={**GRASP, "seed": 97})
+    assert r.status_code == 500 and r.headers["x-should-retry"] == "false"
+    assert r.json()["title"] == "Simulation diverged"
+    nan = nan_client.post("/grasp", json={**GRASP, "policy": "nan", "seed": 97})
+    assert nan.status_code == 500 and nan.headers["x-should-retry"] == "false"
+
+
+# -- policies on disk ------------------------------------------------------------------------
+
+
+def test_unreadable_cards_refuse_their_policy_and_never_block(
+    policy_dir: Path,  # noqa: F811
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A card that is not UTF-8, a directory or a FIFO (nobody writes to it): that policy is
+    refused with a log line naming it, the others load, and loading never waits on a file."""
+    import threading
+
+    from mimicgrasp.server.service import PolicyRegistry
+
+    for name in ("good", "latin", "folder", "fifo"):
+        for suffix in (".onnx", ".onnx.sha256"):
+            (tmp_path / f"{name}{suffix}").write_bytes((policy_dir / f"default{suffix}").read_bytes())
+    (tmp_path / "good.md").write_text("# good\n")
+    (tmp_path / "latin.md").write_bytes("# caf\xe9\n".encode("latin-1"))
+    (tmp_path / "folder.md").mkdir()
+    os.mkfifo(tmp_path / "fifo.md")
+    found: list[PolicyRegistry] = []
+    loader = threading.Thread(target=lambda: found.append(PolicyRegistry(tmp_path)), daemon=True)
+    with caplog.at_level(logging.INFO, logger="mimicgrasp.server"):
+        loader.start()
+        loader.join(timeout=30)
+    assert not loader.is_alive(), "loading blocked on a card"
+    registry = found[0]
+    assert sorted(registry.policies) == ["good"] and registry.policies["good"].card == "# good\n"
+    assert sorted(registry.refused) == ["fifo", "folder", "latin"]
+    assert "not UTF-8" in registry.refused["latin"] and "not a regular file" in registry.refused["fifo"]
+    for name in ("latin", "folder", "fifo"):
+        assert f"policy {name}.onnx refused" in caplog.text
+
+
+def test_corrupted_weights_are_refused_by_their_recorded_digest(
+    policy_dir: Path,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """4 KiB overwritten in the middle of a policy: the file may still parse, but its sha256
+    no longer matches the one the exporter recorded beside it, so it is refused (and
+    /readyz does not list it); an intact copy serves."""
+    src = policy_dir / "default.onnx"
+    recorded = (policy_dir / "default.onnx.sha256").read_text().split()[0]
+    assert recorded == hashlib.sha256(src.read_bytes()).hexdigest()  # written by export_onnx
+    data = bytearray(src.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 4096] = b"\x3f" * 4096  # (the test policy's weights are zeros)
+    assert bytes(data) != src.read_bytes()
+    for name, content in (("default", bytes(src.read_bytes())), ("bad", bytes(data))):
+        (tmp_path / f"{name}.onnx").write_bytes(content)
+        (tmp_path / f"{name}.onnx.sha256").write_text(f"{recorded}  {name}.onnx\n")
+    with TestClient(create_app(Settings(policies=tmp_path))) as c:
+        assert c.get("/readyz").json()["policies"] == ["default"]
+        registry = c.app.state.mimicgrasp.registry  # type: ignore[attr-defined]
+        assert "does not match the digest recorded at export" in registry.refused["bad"]
+        r = c.post("/grasp", json={**GRASP, "policy": "bad"})
+        assert r.status_code == 404 and "'bad' is not loaded" in r.json()["detail"]
+
+
+def test_the_shipped_policies_match_their_recorded_digests() -> None:
+    from mimicgrasp.core.policy import OnnxPolicy, recorded_digest
+
+    shipped = sorted((Path(__file__).resolve().parents[1] / "policies").glob("*.onnx"))
+    assert shipped
+    for path in shipped:
+        assert recorded_digest(path) == OnnxPolicy(path).info.sha256, path.name
+
+
+# -- negotiation, conditional requests, codings, query strictness ------------------------------
+
+
+@pytest.fixture(scope="module")
+def client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
+    with TestClient(create_app(Settings(policies=policy_dir, cache_bytes=8 << 20))) as c:
+        yield c
+
+
+@pytest.mark.parametrize(
+    ("accept", "want"),
+    [
+        ("application/json;q=0.5, model/gltf-binary;q=1", "model/gltf-binary"),
+        ("model/gltf-binary;q=0.9, application/json", "application/json"),
+        ("model/*, application/json;q=0.1", "model/gltf-binary"),
+        ("*/*;q=0.2, model/gltf-binary;q=0", "application/json"),
+        ("model/gltf-binary, */*", "model/gltf-binary"),
+        ("application/json;q=0", 406),
+        ("*/*;q=0", 406),
+        ("application/json;q=2", 400),
+        ("text/html, image/*", 406),
+    ],
+)
+def test_accept_is_negotiated_by_q_values(client: TestClient, accept: str, want: str | int) -> None:
+    r = client.post("/grasp", json={**GRASP, "seed": 31}, headers={"Accept": accept})
+    if isinstance(want, int):
+        assert r.status_code == want and r.headers["content-type"] == "application/problem+json", r.text
+        assert accept in r.json()["detail"] or "q must be" in r.json()["detail"]
+    else:
+        assert r.status_code == 200 and r.headers["content-type"] == want
+
+
+def test_if_none_match_compares_weakly_and_takes_lists(client: TestClient) -> None:
+    etag = client.post("/grasp", json={**GRASP, "seed": 32}).headers["etag"]
+    for inm in (etag, f"W/{etag}", f'"nope", W/{etag}', '"a","b", ' + etag, "*"):
+        r = client.post("/grasp", json={**GRASP, "seed": 32}, headers={"If-None-Match": inm})
+        assert r.status_code == 304 and r.headers["etag"] == etag, inm
+    assert (
+        client.post("/grasp", json={**GRASP, "seed": 32}, headers={"If-None-Match": '"nope"'}).status_code
+        == 200
+    )
+
+
+@pytest.mark.parametrize(
+    ("headers", "named"),
+    [
+        ({"Content-Type": "application/json", "Content-Encoding": "gzip"}, "gzip"),
+        ({"Content-Type": "application/json", "Content-Encoding": "br"}, "br"),
+        ({"Content-Type": "application/json; charset=latin-1"}, "latin-1"),
+        ({"Content-Type": "text/plain"}, "text/plain"),
+    ],
+)
+def test_codings_and_charsets_not_read_are_415(
+    client: TestClient, headers: dict[str, str], named: str
+) -> None:
+    r = client.post("/grasp", content=orjson.dumps(GRASP), headers=headers)
+    assert r.status_code == 415 and named in r.json()["detail"], r.text
+    ok = client.post(
+        "/grasp", content=orjson.dumps(GRASP), headers={"Content-Type": "application/json; charset=UTF-8"}
+    )
+    assert ok.status_code == 200
+
+
+@pytest.mark.parametrize(
+    ("query", "named"),
+    [
+        ("shape=cube&scale=0.5&colour=red", "colour"),
+        ("shape=cube&scale=0.5&scale=0.6", "scale"),
+        ("shape=cube&scale=0.5&seed=1&seed=2", "seed"),
+        ("shape=cube&scale=0.5&format=glb&format=json", "format"),
+        ("shape=cube&scale=9", "scale"),
+    ],
+)
+def test_get_is_as_strict_as_post(client: TestClient, query: str, named: str) -> None:
+    for _ in range(2):  # the second time too (nothing is cached for a refused request)
+        r = client.get(f"/grasp?{query}")
+        assert r.status_code == 422 and named in r.json()["detail"], r.text
+        assert any(e["field"] == named for e in r.json()["errors"]), r.json()
+    post = client.post("/grasp?format=json&format=glb", json=GRASP)
+    assert post.status_code == 422 and "format" in post.json()["detail"]
+
+
+def test_identical_cold_requests_share_one_rollout(policy_dir: Path) -> None:  # noqa: F811
+    """64 identical requests at once with room for 2: one rollout, 64 identical answers, no
+    503 (the others wait for the one in flight); a distinct request still gets its own."""
+    app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_bytes=8 << 20))
+
+    async def run() -> tuple[list[httpx.Response], str]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://t", timeout=60) as c:
+                same = [c.post("/grasp", json={**GRASP, "seed": 77}) for _ in range(64)]
+                out = await asyncio.gather(*same)
+                return list(out), (await c.get("/metrics")).text
+
+    answers, metrics = asyncio.run(run())
+    assert {r.status_code for r in answers} == {200}
+    assert len({r.content for r in answers}) == 1
+    assert metric_value(metrics, "mimicgrasp_rollouts_total") == 1.0
+    assert metric_value(metrics, "mimicgrasp_coalesced_total") == 63.0

@@ -231,9 +231,7 @@ def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
     the deadline instead of running on: the slot is free for the next request."""
     import time
 
-    app = create_app(
-        Settings(policies=policy_dir, request_timeout_s=0.02, cache_bytes=0, max_concurrency=1)
-    )
+    app = create_app(Settings(policies=policy_dir, request_timeout_s=0.02, cache_bytes=0, max_concurrency=1))
     with TestClient(app) as c:
         t0 = time.perf_counter()
         r = c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}})

@@ -109,8 +109,7 @@ def test_slow_silent_and_idle_connections_are_closed_and_logged(policy_dir: Path
             took = time.monotonic() - t0
         assert _status(raw) == 408 and _problem(raw)["status"] == 408 and took < 3, (raw[:200], took)
         with _connect(base) as partial:  # a body that stops halfway: 408 at the body deadline
-            head = b"POST /grasp HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n"
-            partial.sendall(head + BODY[:10])
+            partial.sendall(_post(b"x" * 100, "Content-Type: application/json")[:-90])
             raw, took = _read_all(partial)
         assert _status(raw) == 408 and "body" in str(_problem(raw)["detail"]) and took < 3, raw[:300]
         with _connect(base) as idle:  # a keep-alive connection, idle after its answer
@@ -138,7 +137,9 @@ def test_idle_connections_cannot_lock_out_new_clients(policy_dir: Path) -> None:
             r = httpx.get(f"{base}/healthz", timeout=5)
             took = time.monotonic() - t0
             assert r.status_code == 200 and took < 2, took
-            assert httpx.post(f"{base}/grasp", content=BODY, headers={"Content-Type": "application/json"}).is_success
+            assert httpx.post(
+                f"{base}/grasp", content=BODY, headers={"Content-Type": "application/json"}
+            ).is_success
     finally:
         for s in idle:
             s.close()
@@ -165,13 +166,23 @@ def test_a_client_leaving_mid_body_is_counted_without_a_traceback(policy_dir: Pa
 
 def test_head_answers_every_get_route_and_allow_is_one_list(policy_dir: Path) -> None:  # noqa: F811
     with running_server(policy_dir) as base, httpx.Client(base_url=base, timeout=30) as c:
-        for path in ("/healthz", "/readyz", "/policies", "/metrics", "/", "/docs", "/grasp?shape=cube&scale=0.5"):
+        for path in (
+            "/healthz",
+            "/readyz",
+            "/policies",
+            "/metrics",
+            "/",
+            "/docs",
+            "/grasp?shape=cube&scale=0.5",
+        ):
             get, head = c.get(path), c.head(path)
             assert head.status_code == get.status_code == 200, path
             assert head.content == b"" and head.headers["content-type"] == get.headers["content-type"], path
             if path != "/metrics":  # (its counters move between the two)
                 assert head.headers["content-length"] == get.headers["content-length"], path
-        allows = {m: c.request(m, "/grasp").headers.get("allow") for m in ("PUT", "PATCH", "DELETE", "OPTIONS")}
+        allows = {
+            m: c.request(m, "/grasp").headers.get("allow") for m in ("PUT", "PATCH", "DELETE", "OPTIONS")
+        }
         assert set(allows.values()) == {"GET, HEAD, POST"}, allows
         r = c.post("/healthz")
         assert r.status_code == 405 and r.headers["allow"] == "GET, HEAD", r.headers

@@ -37,7 +37,7 @@ def start_server(
         stderr=subprocess.STDOUT,
         text=True,
         env={**os.environ, **(env or {})},
-        preexec_fn=None if max_files is None else lambda: _limit_files(max_files),  # noqa: PLW1509
+        preexec_fn=None if max_files is None else lambda: _limit_files(max_files),
     )
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 30

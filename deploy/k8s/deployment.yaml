@@ -26,8 +26,6 @@ spec:
             - name: http
               containerPort: 8000
           env:
-            - name: MIMICGRASP_WORKERS
-              value: "1"
             - name: MIMICGRASP_MAX_QUEUE
               value: "16"
           resources:

@@ -162,9 +162,7 @@ class OnnxPolicy:
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = threads
             opts.inter_op_num_threads = 1
-            self._session = ort.InferenceSession(
-                data, sess_options=opts, providers=["CPUExecutionProvider"]
-            )
+            self._session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad files
             raise PolicyLoadError(f"cannot load policy {p.name!r}: {exc}") from exc
         meta = self._session.get_modelmeta().custom_metadata_map

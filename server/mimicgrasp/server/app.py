@@ -171,4 +171,3 @@ def _drain_on_sigterm(state: State) -> None:
         loop.call_soon_threadsafe(loop.call_later, state.settings.drain_s, previous, signum, frame)
 
     signal.signal(signal.SIGTERM, on_term)
-

@@ -15,6 +15,7 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 import orjson
+from pydantic import ValidationError
 
 from mimicgrasp.wire import GraspRequest
 
@@ -24,31 +25,52 @@ DECIMALS = 9
 
 
 def _canon(value: Any) -> Any:
-    if isinstance(value, float):
+    kind = type(value)  # (exact types: this runs on every cache hit)
+    if kind is float:
         return round(value, DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
-    if isinstance(value, dict):
+    if kind is dict:
         return {k: _canon(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
+    if kind is list or kind is tuple:
         return [_canon(v) for v in value]
     return value
 
 
-def canonical_dict(req: GraspRequest) -> dict[str, Any]:
-    """The validated request, every default filled in, floats rounded (JSON types)."""
-    out: dict[str, Any] = _canon(req.model_dump(mode="json"))
-    return out
-
-
 def canonical(req: GraspRequest) -> GraspRequest:
-    """The request that is simulated and keyed: ``req`` with its floats canonical."""
-    data = canonical_dict(req)
-    data["object"]["position"] = tuple(data["object"]["position"])  # (strict: a tuple)
-    return GraspRequest.model_validate(data)
+    """The request that is simulated and keyed: ``req`` with its floats rounded. A value
+    that rounding takes past its field's bound (``yaw`` near pi rounds past pi) becomes the
+    bound itself, so every value that rounds alike is simulated alike."""
+    data = _canon(req.model_dump(mode="json"))
+    for _ in range(2):
+        obj = {**data["object"], "position": tuple(data["object"]["position"])}  # (strict: a tuple)
+        try:
+            return GraspRequest.model_validate({**data, "object": obj})
+        except ValidationError as exc:
+            for error in exc.errors():
+                _clamp(data, error)
+    raise ValueError(f"no canonical form for {req!r}")  # (a valid request always has one)
+
+
+def _clamp(data: Any, error: Any) -> None:
+    *parents, last = error["loc"]
+    for part in parents:
+        data = data[part]
+    bound = next((error["ctx"][k] for k in ("le", "ge") if k in error.get("ctx", {})), None)
+    if bound is None:
+        raise ValueError(f"rounding broke {error['loc']}: {error['msg']}")
+    data[last] = float(bound)
 
 
 def cache_key(req: GraspRequest, policy_sha256: str, mime: str) -> str:
-    canon = orjson.dumps(canonical_dict(req), option=orjson.OPT_SORT_KEYS)
-    return hashlib.sha256(b"%s|%s|%s" % (mime.encode(), policy_sha256.encode(), canon)).hexdigest()
+    """The key of ``req``'s canonical form (``canonical``: the same key for ``req`` and for
+    ``canonical(req)``), its format and policy."""
+    canon = orjson.dumps(_canon(req.model_dump(mode="json")), option=orjson.OPT_SORT_KEYS)
+    digest = hashlib.sha256(b"%s|%s|%s" % (mime.encode(), policy_sha256.encode(), canon)).hexdigest()
+    return f"{digest}:{mime}"
+
+
+def mime_of(key: str) -> str:
+    """The media type a key was made for."""
+    return key.split(":", 1)[1]
 
 
 # What an entry costs beyond its body (key, dict slot, bytes header), for the byte bound.

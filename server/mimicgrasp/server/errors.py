@@ -40,7 +40,12 @@ STATUS_OF: tuple[tuple[type[Exception], int, str], ...] = (
 
 
 def problem(
-    status: int, title: str, detail: str, request: Request | None = None, instance: str | None = None, **extra: Any
+    status: int,
+    title: str,
+    detail: str,
+    request: Request | None = None,
+    instance: str | None = None,
+    **extra: Any,
 ) -> Response:
     body = {"type": "about:blank", "title": title, "status": status, "detail": detail}
     if request is not None or instance is not None:

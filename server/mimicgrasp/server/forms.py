@@ -32,7 +32,9 @@ def _scalar(ann: Any) -> Any | None:
     return None
 
 
-def _leaves(model: type[BaseModel], path: tuple[str, ...] = ()) -> dict[str, tuple[Any, FieldInfo, tuple[str, ...]]]:
+def _leaves(
+    model: type[BaseModel], path: tuple[str, ...] = ()
+) -> dict[str, tuple[Any, FieldInfo, tuple[str, ...]]]:
     out: dict[str, tuple[Any, FieldInfo, tuple[str, ...]]] = {}
     for name, field in model.model_fields.items():
         ann = field.annotation
@@ -60,7 +62,9 @@ GraspQuery: type[BaseModel] = create_model(  # type: ignore[call-overload]
     **{name: (ann, info) for name, (ann, info, _) in LEAVES.items()},
     format=(
         str | None,
-        Field(None, description="Response format; overrides Accept.", json_schema_extra={"enum": list(FORMATS)}),
+        Field(
+            None, description="Response format; overrides Accept.", json_schema_extra={"enum": list(FORMATS)}
+        ),
     ),
 )
 
@@ -85,7 +89,12 @@ def repeated_parameters(query_string: bytes) -> list[dict[str, Any]]:
     for k, v in parse_qsl(query_string.decode("latin-1"), keep_blank_values=True):
         seen.setdefault(k, []).append(v)
     return [
-        {"type": "repeated", "loc": ("query", k), "msg": "given more than once; expected one value", "input": v}
+        {
+            "type": "repeated",
+            "loc": ("query", k),
+            "msg": "given more than once; expected one value",
+            "input": v,
+        }
         for k, v in seen.items()
         if len(v) > 1
     ]

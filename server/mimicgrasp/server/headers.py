@@ -23,23 +23,24 @@ OFFERS = (JSON, GLB)
 Headers = Iterable[tuple[bytes, bytes]]
 
 
-def repeated(headers: Headers) -> bytes | None:
-    """The first single-valued field that appears more than once, if any."""
-    seen: set[bytes] = set()
-    for name, _ in headers:
-        if name in SINGLE:
-            if name in seen:
-                return name
-            seen.add(name)
-    return None
+def collect(headers: Headers) -> dict[bytes, str]:
+    """Every field's value in one pass: lines of a list field joined with ', ' (RFC 9110
+    5.3); ServiceError 400 if a single-valued field (``SINGLE``) appears twice."""
+    out: dict[bytes, str] = {}
+    for name, raw in headers:
+        text = raw.decode("latin-1")
+        if name not in out:
+            out[name] = text
+        elif name in SINGLE:
+            raise ServiceError(400, "Repeated header", f"{name.decode()} may appear once, got several")
+        else:
+            out[name] = f"{out[name]}, {text}"
+    return out
 
 
 def value(headers: Headers, name: bytes) -> str | None:
-    """The field's value: the lines joined with ', ' (RFC 9110 5.3), None if absent."""
-    found = [v for k, v in headers if k == name]
-    if not found:
-        return None
-    return (found[0] if len(found) == 1 else b", ".join(found)).decode("latin-1")
+    """One field's value, read as ``collect`` reads it; None if absent."""
+    return collect(headers).get(name)
 
 
 def _q(params: list[str], accept: str) -> float:
@@ -94,7 +95,10 @@ def negotiate(accept: str | None) -> str:
             best, chosen = score, offer
     if chosen is None:
         raise ServiceError(
-            406, "Not acceptable", f"this server answers {JSON} or {GLB}; Accept was {accept!r}", {"Vary": "Accept"}
+            406,
+            "Not acceptable",
+            f"this server answers {JSON} or {GLB}; Accept was {accept!r}",
+            {"Vary": "Accept"},
         )
     return chosen
 
@@ -124,7 +128,9 @@ def check_body_coding(content_type: str | None, content_encoding: str | None) ->
     kind, *params = (content_type or "").split(";")
     kind = kind.strip().lower()
     if kind != JSON:
-        raise ServiceError(415, "Unsupported media type", f"expected Content-Type {JSON}, got {kind or 'none'!r}")
+        raise ServiceError(
+            415, "Unsupported media type", f"expected Content-Type {JSON}, got {kind or 'none'!r}"
+        )
     for p in params:
         k, _, v = p.partition("=")
         if k.strip().lower() == "charset" and v.strip().strip('"').lower() not in ("utf-8", "utf8"):

@@ -160,7 +160,9 @@ class GuardedProtocol(HttpToolsProtocol):
             "headers" if phase == "head" else "body",
             limit,
         )
-        if started and (self.cycle is None or self.cycle.response_complete or not self.cycle.response_started):
+        if started and (
+            self.cycle is None or self.cycle.response_complete or not self.cycle.response_started
+        ):
             what = "request line and headers" if phase == "head" else "request body"
             self._answer(408, "Request timeout", f"the {what} did not arrive within {limit:g} s")
         else:

@@ -57,7 +57,8 @@ def registry(state: StateDep) -> PolicyRegistry:
 
 RegistryDep = Annotated[PolicyRegistry, Depends(registry)]
 FormatQuery = Annotated[
-    str | None, Query(description="Response format; overrides Accept.", json_schema_extra={"enum": ["json", "glb"]})
+    str | None,
+    Query(description="Response format; overrides Accept.", json_schema_extra={"enum": ["json", "glb"]}),
 ]
 
 _WHY = {
@@ -107,7 +108,7 @@ async def post_grasp(
 
 @grasp_router.get("/grasp", response_model=GraspResponse, responses=GRASP_RESPONSES)
 async def get_grasp(
-    query: Annotated[GraspQuery, Query()],  # type: ignore[valid-type]
+    query: Annotated[GraspQuery, Query()],
     request: Request,
     state: StateDep,
     policies: RegistryDep,
@@ -135,7 +136,10 @@ async def grasp(request: Request, state: State, policy: OnnxPolicy, req: GraspRe
     elif state.draining or not state.gate.try_enter():
         state.metrics.rejections.inc()
         raise ServiceError(
-            503, "Overloaded", "too many grasps in flight; retry later", {"Retry-After": str(state.settings.retry_after_s)}
+            503,
+            "Overloaded",
+            "too many grasps in flight; retry later",
+            {"Retry-After": str(state.settings.retry_after_s)},
         )
 
     async def compute() -> bytes:  # (only the first of identical requests runs it)
@@ -198,7 +202,9 @@ class Readiness(BaseModel):
     "/readyz",
     tags=["ops"],
     response_model=Readiness,
-    responses={503: {"model": Readiness, "description": "Not ready: loading, no policy, or draining after SIGTERM."}},
+    responses={
+        503: {"model": Readiness, "description": "Not ready: loading, no policy, or draining after SIGTERM."}
+    },
 )
 async def readyz(state: StateDep) -> Response:
     ready = state.registry is not None and bool(state.registry.policies) and not state.draining
@@ -210,7 +216,11 @@ async def readyz(state: StateDep) -> Response:
 
 
 @router.get(
-    "/policies", tags=["grasp"], response_model=PolicyList, dependencies=[Depends(require_key)], responses=_responses(401)
+    "/policies",
+    tags=["grasp"],
+    response_model=PolicyList,
+    dependencies=[Depends(require_key)],
+    responses=_responses(401),
 )
 async def policies(policies: RegistryDep) -> PolicyList:
     return PolicyList(

@@ -30,9 +30,7 @@ class Settings(BaseSettings):
     max_queue: int = Field(16, ge=0, description="requests waiting beyond the running ones; past it, 503")
     request_timeout_s: float = Field(30.0, gt=0, description="per-request time limit")
     max_body_bytes: int = Field(16_384, ge=256, description="largest request body accepted")
-    cache_bytes: int = Field(
-        64 << 20, ge=0, description="bytes of responses kept in the cache (0: no cache)"
-    )
+    cache_bytes: int = Field(64 << 20, ge=0, description="bytes of responses kept in the cache (0: no cache)")
     api_key: str | None = Field(None, description="if set, requests need X-API-Key (constant-time compare)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     access_log: bool = Field(
@@ -51,7 +49,9 @@ class Settings(BaseSettings):
     )
     body_timeout_s: float = Field(10.0, gt=0, description="the body must arrive within this (else 408)")
     keep_alive_s: int = Field(
-        5, ge=1, description="an idle keep-alive connection is closed after this (the proxy's must be shorter)"
+        5,
+        ge=1,
+        description="an idle keep-alive connection is closed after this (the proxy's must be shorter)",
     )
     max_connections: int = Field(
         512,
