@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import resource
 import time
@@ -91,13 +92,19 @@ class _Refused(Exception):
     """Raised inside a parser callback to stop parsing; ``send_400_response`` answers."""
 
 
+# How often the open connections are checked against their deadlines: a limit is kept to
+# within this (a timer per request phase cost a heap push and a cancel on every request).
+SWEEP_S = 0.25
+
+
 class GuardedProtocol(HttpToolsProtocol):
     limits: ClassVar[Limits]
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._opened = time.monotonic()
-        self._timer: asyncio.TimerHandle | None = None
+        self._deadline = math.inf  # when the request being read must be complete
+        self._phase = "head"
         self._head_bytes = 0
         self._refusal: tuple[int, str, str] | None = None
 
@@ -105,11 +112,12 @@ class GuardedProtocol(HttpToolsProtocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
+        _start_sweeping(self.loop, self.connections)
         if len(self.connections) > self.limits.max_connections and not self._evict_idle():
             refused("connections", "%d connections open: refused a new one", len(self.connections) - 1)
             self._answer(503, "Too many connections", "the server is at its connection limit; retry later")
             return
-        self._arm(self.limits.head_timeout_s, "head")
+        self._expect("head", self.limits.head_timeout_s)
 
     def _evict_idle(self) -> bool:
         """Close the oldest connection that has no request in the app; False if none has."""
@@ -132,25 +140,16 @@ class GuardedProtocol(HttpToolsProtocol):
         victim._close()
         return True
 
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._disarm()
-        super().connection_lost(exc)
+    # -- time limits ----------------------------------------------------------------------
 
-    # -- timeouts -------------------------------------------------------------------------
+    def _expect(self, phase: str, seconds: float) -> None:
+        self._phase, self._deadline = phase, time.monotonic() + seconds
 
-    def _arm(self, seconds: float, phase: str) -> None:
-        self._disarm()
-        self._timer = self.loop.call_later(seconds, self._expired, phase)
-
-    def _disarm(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
-
-    def _expired(self, phase: str) -> None:
-        self._timer = None
+    def _expired(self) -> None:
+        self._deadline = math.inf
         if self.transport.is_closing():
             return
+        phase = self._phase
         limit = self.limits.head_timeout_s if phase == "head" else self.limits.body_timeout_s
         started = phase == "body" or self._head_bytes > 0
         refused(
@@ -160,9 +159,8 @@ class GuardedProtocol(HttpToolsProtocol):
             "headers" if phase == "head" else "body",
             limit,
         )
-        if started and (
-            self.cycle is None or self.cycle.response_complete or not self.cycle.response_started
-        ):
+        cycle = self.cycle  # (the request being read, or the one before it)
+        if started and (cycle is None or cycle.response_complete or not cycle.response_started):
             what = "request line and headers" if phase == "head" else "request body"
             self._answer(408, "Request timeout", f"the {what} did not arrive within {limit:g} s")
         else:
@@ -176,7 +174,7 @@ class GuardedProtocol(HttpToolsProtocol):
         self._close()
 
     def _close(self) -> None:
-        self._disarm()
+        self._deadline = math.inf
         if not self.transport.is_closing():
             self.transport.close()
 
@@ -185,8 +183,8 @@ class GuardedProtocol(HttpToolsProtocol):
     def on_message_begin(self) -> None:
         super().on_message_begin()
         self._head_bytes = 0
-        if self._timer is None:  # a keep-alive request: its own head deadline
-            self._arm(self.limits.head_timeout_s, "head")
+        if self._deadline == math.inf:  # a keep-alive request: its own head deadline
+            self._expect("head", self.limits.head_timeout_s)
 
     def on_url(self, url: bytes) -> None:
         self._count(len(url), 414, "URI too long", "the request target")
@@ -204,11 +202,11 @@ class GuardedProtocol(HttpToolsProtocol):
             raise _Refused(title)
 
     def on_headers_complete(self) -> None:
-        self._arm(self.limits.body_timeout_s, "body")
+        self._expect("body", self.limits.body_timeout_s)
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
-        self._disarm()
+        self._deadline = math.inf
         super().on_message_complete()
 
     def send_400_response(self, msg: str) -> None:
@@ -216,6 +214,24 @@ class GuardedProtocol(HttpToolsProtocol):
         status, title, detail = self._refusal or (400, "Bad request", f"malformed HTTP request ({msg})")
         refused(f"http_{status}", "refused a request from %s: %s", self.client, detail)
         self._answer(status, title, detail)
+
+
+_sweeping: set[int] = set()
+
+
+def _start_sweeping(loop: asyncio.AbstractEventLoop, connections: set[Any]) -> None:
+    """Once per event loop: every SWEEP_S, expire the connections past their deadline."""
+    if id(loop) in _sweeping:
+        return
+    _sweeping.add(id(loop))
+
+    def sweep() -> None:
+        now = time.monotonic()
+        for p in [p for p in connections if isinstance(p, GuardedProtocol) and p._deadline <= now]:
+            p._expired()
+        loop.call_later(SWEEP_S, sweep)
+
+    loop.call_later(SWEEP_S, sweep)
 
 
 def protocol_class(limits: Limits) -> type[GuardedProtocol]:
