@@ -248,3 +248,20 @@ def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
         assert c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}}).status_code == 200
         whole = time.perf_counter() - t0
     assert elapsed < whole, (elapsed, whole)
+
+
+def test_docs_and_redoc_load_their_assets_from_the_package(client: TestClient) -> None:
+    """Offline: every script and stylesheet /docs and /redoc name is served by this server
+    (no CDN), and is the real bundle."""
+    import re
+
+    for page, wanted in (("/docs", {"swagger-ui-bundle.js", "swagger-ui.css"}), ("/redoc", {"redoc.standalone.js"})):
+        html = client.get(page).text
+        urls = re.findall(r'(?:src|href)="([^"]+)"', html) + re.findall(r"url: '([^']+)'", html)
+        assets = [u for u in urls if not u.startswith("data:")]
+        assert assets and all(u.startswith("/") and not u.startswith("//") for u in assets), assets
+        assert wanted <= {u.rsplit("/", 1)[-1] for u in assets}, assets
+        for url in assets:
+            r = client.get(url)
+            assert r.status_code == 200 and len(r.content) > 1000, url
+        assert "https://" not in html, html
