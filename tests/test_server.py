@@ -255,7 +255,10 @@ def test_docs_and_redoc_load_their_assets_from_the_package(client: TestClient) -
     (no CDN), and is the real bundle."""
     import re
 
-    for page, wanted in (("/docs", {"swagger-ui-bundle.js", "swagger-ui.css"}), ("/redoc", {"redoc.standalone.js"})):
+    for page, wanted in (
+        ("/docs", {"swagger-ui-bundle.js", "swagger-ui.css"}),
+        ("/redoc", {"redoc.standalone.js"}),
+    ):
         html = client.get(page).text
         urls = re.findall(r'(?:src|href)="([^"]+)"', html) + re.findall(r"url: '([^']+)'", html)
         assets = [u for u in urls if not u.startswith("data:")]
