@@ -268,3 +268,21 @@ def test_docs_and_redoc_load_their_assets_from_the_package(client: TestClient) -
             r = client.get(url)
             assert r.status_code == 200 and len(r.content) > 1000, url
         assert "https://" not in html, html
+
+
+def test_routes_read_the_state_through_dependencies(policy_dir: Path) -> None:
+    """The routes reach policies only through their dependencies: overriding one (as a
+    loading server would be) turns /grasp and /policies into 503 Not ready, /healthz stays."""
+    from mimicgrasp.server.errors import ServiceError
+    from mimicgrasp.server.routes import registry
+
+    def loading() -> None:
+        raise ServiceError(503, "Not ready", "policies are still loading", {"Retry-After": "1"})
+
+    app = create_app(Settings(policies=policy_dir, cache_bytes=0))
+    app.dependency_overrides[registry] = loading
+    with TestClient(app) as c:
+        for r in (c.post("/grasp", json={"object": {"shape": "cube", "scale": 0.5}}), c.get("/policies")):
+            assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
+            assert r.json()["title"] == "Not ready"
+        assert c.get("/healthz").status_code == 200

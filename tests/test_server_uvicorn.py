@@ -135,3 +135,27 @@ def test_a_port_in_use_is_a_clear_error() -> None:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0
     assert f"cannot bind 127.0.0.1:{port}" in proc.stderr, proc.stderr
+
+
+def test_docs_and_redoc_render_in_a_browser_without_a_network(policy_dir: Path) -> None:  # noqa: F811
+    """Headless Chromium (on a machine that reaches no CDN) renders Swagger UI's operations
+    and ReDoc's from the package's own bundles."""
+    import shutil
+
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        raise AssertionError("Debian's chromium is missing (apt-get install chromium)")
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=8000", "--dump-dom"]
+    with running_server(policy_dir) as base:
+        dom = {
+            page: subprocess.run(
+                [chromium, *flags, f"{base}{page}"], capture_output=True, text=True, timeout=120, check=False
+            ).stdout
+            for page in ("/docs", "/redoc")
+        }
+    assert 'data-path="/grasp"' in dom["/docs"] and 'data-path="/readyz"' in dom["/docs"], dom["/docs"][
+        -2000:
+    ]
+    assert "Learned, physics-checked hand grasps" in dom["/redoc"] and "/grasp" in dom["/redoc"], dom[
+        "/redoc"
+    ][-2000:]
