@@ -73,6 +73,21 @@ def mime_of(key: str) -> str:
     return key.split(":", 1)[1]
 
 
+def grasp_headers(key: str, mime: str | None) -> list[tuple[bytes, bytes]]:
+    """The headers of a grasp answer (a 304 has no Content-Type): from its key, so that a hit
+    and the route that filled it answer the same."""
+    out = [
+        (b"etag", etag_of(key).encode()),
+        (b"vary", b"Accept"),
+        (b"cache-control", b"public, max-age=3600"),
+    ]
+    return out if mime is None else [(b"content-type", mime.encode()), *out]
+
+
+def etag_of(key: str) -> str:
+    return f'"{key[:32]}"'
+
+
 # What an entry costs beyond its body (key, dict slot, bytes header), for the byte bound.
 ENTRY_OVERHEAD = 200
 

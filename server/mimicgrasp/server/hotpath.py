@@ -22,28 +22,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mimicgrasp.wire import GraspRequest
 
-from .cache import cache_key, mime_of
+from .cache import cache_key, etag_of, grasp_headers, mime_of
 from .errors import ServiceError, problem
 from .forms import parse_query
 from .headers import check_body_coding, choose, collect, etag_matches, key_ok
 
 if TYPE_CHECKING:
     from .state import State
-
-
-def grasp_headers(key: str, mime: str | None) -> list[tuple[bytes, bytes]]:
-    """The headers of a grasp answer (a 304 has no Content-Type): from its key, so that a hit
-    and the route that filled it answer the same."""
-    out = [
-        (b"etag", etag_of(key).encode()),
-        (b"vary", b"Accept"),
-        (b"cache-control", b"public, max-age=3600"),
-    ]
-    return out if mime is None else [(b"content-type", mime.encode()), *out]
-
-
-def etag_of(key: str) -> str:
-    return f'"{key[:32]}"'
 
 
 class _ClientGone(Exception):

@@ -19,11 +19,10 @@ from mimicgrasp.core.errors import RolloutTimeout
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
 
-from .cache import cache_key, canonical
+from .cache import cache_key, canonical, etag_of, grasp_headers
 from .errors import GLB, PROBLEM, ServiceError
 from .forms import GraspQuery, repeated_parameters, to_request
 from .headers import choose, etag_matches, key_ok, value
-from .hotpath import etag_of, grasp_headers
 from .service import PolicyRegistry, grasp_glb, grasp_json, simulate
 from .state import STATIC, Gate, State
 
