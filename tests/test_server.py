@@ -39,7 +39,7 @@ def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def client(policy_dir: Path) -> Iterator[TestClient]:
-    app = create_app(Settings(policies=policy_dir, max_concurrency=2, cache_entries=8))
+    app = create_app(Settings(policies=policy_dir, max_concurrency=2, cache_bytes=8 << 20))
     with TestClient(app) as c:
         yield c
 
@@ -198,7 +198,7 @@ def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) 
 
     import httpx
 
-    app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_entries=0))
+    app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_bytes=0))
 
     async def run() -> list[tuple[int, float, httpx.Response]]:
         async with app.router.lifespan_context(app):
@@ -231,9 +231,7 @@ def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
     the deadline instead of running on: the slot is free for the next request."""
     import time
 
-    app = create_app(
-        Settings(policies=policy_dir, request_timeout_s=0.02, cache_entries=0, max_concurrency=1)
-    )
+    app = create_app(Settings(policies=policy_dir, request_timeout_s=0.02, cache_bytes=0, max_concurrency=1))
     with TestClient(app) as c:
         t0 = time.perf_counter()
         r = c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}})
@@ -244,9 +242,47 @@ def test_the_time_limit_stops_the_rollout_itself(policy_dir: Path) -> None:
         assert "mimicgrasp_rollouts_in_flight 0.0" in metrics
         assert "mimicgrasp_rollouts_total 0.0" in metrics
     # A whole episode is 180 control steps; stopping at the deadline takes a few of them.
-    full = Settings(policies=policy_dir, cache_entries=0)
+    full = Settings(policies=policy_dir, cache_bytes=0)
     with TestClient(create_app(full)) as c:
         t0 = time.perf_counter()
         assert c.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.7}}).status_code == 200
         whole = time.perf_counter() - t0
     assert elapsed < whole, (elapsed, whole)
+
+
+def test_docs_and_redoc_load_their_assets_from_the_package(client: TestClient) -> None:
+    """Offline: every script and stylesheet /docs and /redoc name is served by this server
+    (no CDN), and is the real bundle."""
+    import re
+
+    for page, wanted in (
+        ("/docs", {"swagger-ui-bundle.js", "swagger-ui.css"}),
+        ("/redoc", {"redoc.standalone.js"}),
+    ):
+        html = client.get(page).text
+        urls = re.findall(r'(?:src|href)="([^"]+)"', html) + re.findall(r"url: '([^']+)'", html)
+        assets = [u for u in urls if not u.startswith("data:")]
+        assert assets and all(u.startswith("/") and not u.startswith("//") for u in assets), assets
+        assert wanted <= {u.rsplit("/", 1)[-1] for u in assets}, assets
+        for url in assets:
+            r = client.get(url)
+            assert r.status_code == 200 and len(r.content) > 1000, url
+        assert "https://" not in html, html
+
+
+def test_routes_read_the_state_through_dependencies(policy_dir: Path) -> None:
+    """The routes reach policies only through their dependencies: overriding one (as a
+    loading server would be) turns /grasp and /policies into 503 Not ready, /healthz stays."""
+    from mimicgrasp.server.errors import ServiceError
+    from mimicgrasp.server.routes import registry
+
+    def loading() -> None:
+        raise ServiceError(503, "Not ready", "policies are still loading", {"Retry-After": "1"})
+
+    app = create_app(Settings(policies=policy_dir, cache_bytes=0))
+    app.dependency_overrides[registry] = loading
+    with TestClient(app) as c:
+        for r in (c.post("/grasp", json={"object": {"shape": "cube", "scale": 0.5}}), c.get("/policies")):
+            assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
+            assert r.json()["title"] == "Not ready"
+        assert c.get("/healthz").status_code == 200
