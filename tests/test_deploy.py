@@ -45,7 +45,7 @@ def test_dockerfile_final_stage() -> None:
     assert user and int(user.group(1)) > 0 and int(user.group(2)) > 0  # numeric, not root
     assert re.search(r'^CMD \[".+"\]$', final, re.M)  # exec form
     assert "HEALTHCHECK" in final and "/readyz" in final
-    assert "MIMICGRASP_WORKERS" in final
+    assert "MIMICGRASP_WORKERS" not in final  # one process per container: no workers setting
     text = (ROOT / "Dockerfile").read_text()
     assert "[trainer" not in text and "torch" not in "".join(re.findall(r"^RUN .*$", text, re.M))
     assert "pip install" not in final  # installs happen in the build stage only

@@ -14,7 +14,6 @@ from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
 
 from .conftest import metric_value
-from .test_server import policy_dir  # noqa: F401  (fixture)
 
 BODY = orjson.dumps({"object": {"shape": "sphere", "scale": 0.6}, "seed": 11})
 JSON = {"Content-Type": "application/json"}
@@ -29,7 +28,7 @@ def _rollouts(c: TestClient) -> float:
 
 
 @pytest.fixture(scope="module")
-def app_client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
+def app_client(policy_dir: Path) -> Iterator[TestClient]:
     app = create_app(
         Settings(policies=policy_dir, cache_bytes=8 << 20, cors_origins=["https://game.example"])
     )
@@ -79,7 +78,7 @@ def test_cors_headers_on_hits(app_client: TestClient) -> None:
         assert r.headers["access-control-allow-origin"] == "https://game.example"
 
 
-def test_the_cache_is_bounded_in_bytes(policy_dir: Path) -> None:  # noqa: F811
+def test_the_cache_is_bounded_in_bytes(policy_dir: Path) -> None:
     """Room for two JSON answers: a third evicts the least recently used, and the bytes held
     never pass the bound."""
     with TestClient(create_app(Settings(policies=policy_dir, cache_bytes=1 << 20))) as c:
@@ -132,7 +131,7 @@ def test_get_and_post_share_one_entry(app_client: TestClient) -> None:
     assert get.content == post.content and _rollouts(app_client) == rollouts
 
 
-def test_the_api_key_guards_hits(policy_dir: Path) -> None:  # noqa: F811
+def test_the_api_key_guards_hits(policy_dir: Path) -> None:
     with TestClient(create_app(Settings(policies=policy_dir, api_key="s3cret"))) as c:
         key = {**JSON, "X-API-Key": "s3cret"}
         assert c.post("/grasp", content=BODY, headers=key).status_code == 200

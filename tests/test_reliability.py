@@ -29,7 +29,6 @@ from mimicgrasp.trainer.export import export_onnx
 from mimicgrasp.trainer.train import build_model
 
 from .conftest import metric_value, starve_arena
-from .test_server import policy_dir  # noqa: F401  (fixture: default.onnx + broken.onnx)
 from .test_server_uvicorn import running_server, start_server
 
 GRASP = {"object": {"shape": "sphere", "scale": 0.7}}
@@ -50,7 +49,7 @@ def _rss_kib(pid: int) -> int:
 # -- bad input ---------------------------------------------------------------------------
 
 
-def test_schemathesis_all_checks_find_nothing(policy_dir: Path) -> None:  # noqa: F811
+def test_schemathesis_all_checks_find_nothing(policy_dir: Path) -> None:
     """The server against its own OpenAPI document, every check (bounded; `make fuzz` runs
     a longer one)."""
     with running_server(policy_dir) as base:
@@ -64,7 +63,7 @@ def test_schemathesis_all_checks_find_nothing(policy_dir: Path) -> None:  # noqa
 # -- load and faults ---------------------------------------------------------------------
 
 
-def test_overload_at_four_times_capacity(policy_dir: Path) -> None:  # noqa: F811
+def test_overload_at_four_times_capacity(policy_dir: Path) -> None:
     """Capacity 2 (1 running + 1 queued), 8 at once: 503 + Retry-After for the rest, fast;
     in flight never above 1; every answer complete."""
     env = {"MIMICGRASP_MAX_CONCURRENCY": "1", "MIMICGRASP_MAX_QUEUE": "1", "MIMICGRASP_CACHE_BYTES": "0"}
@@ -117,7 +116,7 @@ def _soak_requests(rng: np.random.Generator, n: int, distinct_from: int) -> list
     return kinds
 
 
-def test_soak_5000_requests_memory_flat(policy_dir: Path) -> None:  # noqa: F811
+def test_soak_5000_requests_memory_flat(policy_dir: Path) -> None:
     """5,000 mixed requests after a warm-up that fills every bounded cache: no response lost
     or wrong, resident memory grows by less than 10%."""
     env = {"MIMICGRASP_CACHE_BYTES": str(16 * 300_000), "MIMICGRASP_MAX_QUEUE": "64"}
@@ -149,7 +148,7 @@ def test_soak_5000_requests_memory_flat(policy_dir: Path) -> None:  # noqa: F811
 
 
 @pytest.fixture(scope="module")
-def nan_policy_dir(policy_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:  # noqa: F811
+def nan_policy_dir(policy_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The test policy, plus one whose weights are NaN (it loads: the file is well formed)."""
     folder = tmp_path_factory.mktemp("nan-policies")
     (folder / "default.onnx").write_bytes((policy_dir / "default.onnx").read_bytes())
@@ -228,7 +227,7 @@ def test_a_diverged_rollout_says_do_not_retry(
 
 
 def test_unreadable_cards_refuse_their_policy_and_never_block(
-    policy_dir: Path,  # noqa: F811
+    policy_dir: Path,
     tmp_path: Path,
     caplog: pytest.LogCaptureFixture,
 ) -> None:
@@ -260,7 +259,7 @@ def test_unreadable_cards_refuse_their_policy_and_never_block(
 
 
 def test_corrupted_weights_are_refused_by_their_recorded_digest(
-    policy_dir: Path,  # noqa: F811
+    policy_dir: Path,
     tmp_path: Path,
 ) -> None:
     """4 KiB overwritten in the middle of a policy: the file may still parse, but its sha256
@@ -297,7 +296,7 @@ def test_the_shipped_policies_match_their_recorded_digests() -> None:
 
 
 @pytest.fixture(scope="module")
-def client(policy_dir: Path) -> Iterator[TestClient]:  # noqa: F811
+def client(policy_dir: Path) -> Iterator[TestClient]:
     with TestClient(create_app(Settings(policies=policy_dir, cache_bytes=8 << 20))) as c:
         yield c
 
@@ -375,7 +374,7 @@ def test_get_is_as_strict_as_post(client: TestClient, query: str, named: str) ->
     assert post.status_code == 422 and "format" in post.json()["detail"]
 
 
-def test_identical_cold_requests_share_one_rollout(policy_dir: Path) -> None:  # noqa: F811
+def test_identical_cold_requests_share_one_rollout(policy_dir: Path) -> None:
     """64 identical requests at once with room for 2: one rollout, 64 identical answers, no
     503 (the others wait for the one in flight); a distinct request still gets its own."""
     app = create_app(Settings(policies=policy_dir, max_concurrency=1, max_queue=1, cache_bytes=8 << 20))
@@ -393,3 +392,26 @@ def test_identical_cold_requests_share_one_rollout(policy_dir: Path) -> None:  #
     assert len({r.content for r in answers}) == 1
     assert metric_value(metrics, "mimicgrasp_rollouts_total") == 1.0
     assert metric_value(metrics, "mimicgrasp_coalesced_total") == 63.0
+
+
+def test_the_sdk_raises_a_diverged_rollout_at_once(nan_policy_dir: Path) -> None:
+    """End to end: the real app's 500 for a policy answering NaN carries x-should-retry:
+    false, and the SDK raises it after one request, sleeping never (a retry diverges alike)."""
+    from mimicgrasp.client import GraspClient, ServerError
+
+    app = create_app(Settings(policies=nan_policy_dir))
+    paths: list[str] = []
+
+    async def counting(scope: dict[str, object], receive: object, send: object) -> None:
+        if scope["type"] == "http":
+            paths.append(str(scope["path"]))
+        await app(scope, receive, send)  # type: ignore[arg-type]
+
+    with TestClient(counting) as tc, GraspClient("http://testserver", transport=tc._transport) as sdk:
+        started = time.monotonic()
+        with pytest.raises(ServerError) as err:
+            sdk.grasp("sphere", 0.7, policy="nan")
+        assert err.value.status == 500 and "non-finite" in str(err.value.problem["detail"])
+        assert paths == ["/grasp"] and time.monotonic() - started < 5.0
+        served = sdk.grasp("sphere", 0.7)  # the same client: the other policy serves
+        assert paths == ["/grasp", "/grasp"] and len(served.frames.dof) == len(served.frames.time) > 100

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from fastapi.testclient import TestClient
 
 from mimicgrasp import wire
@@ -16,25 +15,8 @@ from mimicgrasp.core import objects
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
-from mimicgrasp.trainer.config import PRESETS
-from mimicgrasp.trainer.export import export_onnx
-from mimicgrasp.trainer.train import build_model
 
 from .conftest import metric_value
-
-
-@pytest.fixture(scope="module")
-def policy_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real exported policy: zero corrections, i.e. the reference replayed closed-loop."""
-    folder = tmp_path_factory.mktemp("policies")
-    model = build_model(PRESETS["smoke"][1])
-    with torch.no_grad():
-        for p in model.actor.parameters():
-            p.zero_()
-    export_onnx(model, folder / "default.onnx", {"name": "default", "version": "test"})
-    (folder / "default.md").write_text("# card\n")
-    (folder / "broken.onnx").write_bytes(b"junk")
-    return folder
 
 
 @pytest.fixture(scope="module")

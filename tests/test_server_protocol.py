@@ -12,7 +12,6 @@ from pathlib import Path
 import httpx
 import orjson
 
-from .test_server import policy_dir  # noqa: F401  (fixture)
 from .test_server_uvicorn import _LAST_OUTPUT, running_server
 
 BODY = orjson.dumps({"object": {"shape": "sphere", "scale": 0.65}, "seed": 4})
@@ -61,7 +60,7 @@ def _post(body: bytes, *headers: str) -> bytes:
 # -- headers --------------------------------------------------------------------------------
 
 
-def test_repeated_headers_cannot_poison_the_cache(policy_dir: Path) -> None:  # noqa: F811
+def test_repeated_headers_cannot_poison_the_cache(policy_dir: Path) -> None:
     """Two Accept lines are one list (RFC 9110 5.3), read the same way for the key and the
     answer: the GLB they ask for never lands under the key a default client uses. A second
     Content-Type or X-API-Key is refused, so no layer can read one and answer the other."""
@@ -85,7 +84,7 @@ def test_repeated_headers_cannot_poison_the_cache(policy_dir: Path) -> None:  # 
 # -- time limits and connection bounds ------------------------------------------------------
 
 
-def test_slow_silent_and_idle_connections_are_closed_and_logged(policy_dir: Path) -> None:  # noqa: F811
+def test_slow_silent_and_idle_connections_are_closed_and_logged(policy_dir: Path) -> None:
     with running_server(policy_dir, env=FAST) as base:
         with _connect(base) as silent:  # connects, says nothing: closed, nothing owed
             raw, took = _read_all(silent)
@@ -123,7 +122,7 @@ def test_slow_silent_and_idle_connections_are_closed_and_logged(policy_dir: Path
     assert 'mimicgrasp_protocol_refusals_total{reason="head_timeout"}' in metrics
 
 
-def test_idle_connections_cannot_lock_out_new_clients(policy_dir: Path) -> None:  # noqa: F811
+def test_idle_connections_cannot_lock_out_new_clients(policy_dir: Path) -> None:
     """140 silent connections under a 128-descriptor limit (and a head timeout longer than
     the test): the connection bound closes the oldest idle ones, a new client is served."""
     env = {"MIMICGRASP_HEAD_TIMEOUT_S": "120"}
@@ -147,7 +146,7 @@ def test_idle_connections_cannot_lock_out_new_clients(policy_dir: Path) -> None:
     assert "closed the oldest idle one" in out and "at most" in out, out[-3000:]
 
 
-def test_a_client_leaving_mid_body_is_counted_without_a_traceback(policy_dir: Path) -> None:  # noqa: F811
+def test_a_client_leaving_mid_body_is_counted_without_a_traceback(policy_dir: Path) -> None:
     with running_server(policy_dir) as base:
         for _ in range(3):
             with _connect(base) as s:
@@ -164,7 +163,7 @@ def test_a_client_leaving_mid_body_is_counted_without_a_traceback(policy_dir: Pa
 # -- methods, redirects, protocol errors ----------------------------------------------------
 
 
-def test_head_answers_every_get_route_and_allow_is_one_list(policy_dir: Path) -> None:  # noqa: F811
+def test_head_answers_every_get_route_and_allow_is_one_list(policy_dir: Path) -> None:
     with running_server(policy_dir) as base, httpx.Client(base_url=base, timeout=30) as c:
         for path in (
             "/healthz",
@@ -189,7 +188,7 @@ def test_head_answers_every_get_route_and_allow_is_one_list(policy_dir: Path) ->
         assert r.headers["content-type"] == "application/problem+json"
 
 
-def test_no_redirect_is_built_from_the_host_header(policy_dir: Path) -> None:  # noqa: F811
+def test_no_redirect_is_built_from_the_host_header(policy_dir: Path) -> None:
     with running_server(policy_dir) as base:
         for path in ("/grasp/", "/healthz/", "/grasp/?shape=cube&scale=0.5"):
             r = httpx.get(f"{base}{path}", headers={"Host": "evil.example"})
@@ -206,7 +205,7 @@ BAD = [
 ]
 
 
-def test_protocol_errors_are_problem_json(policy_dir: Path) -> None:  # noqa: F811
+def test_protocol_errors_are_problem_json(policy_dir: Path) -> None:
     """A URL or headers over the limit, bad framing, not HTTP: a problem+json answer (the
     connection then closes), counted in /metrics."""
     with running_server(policy_dir) as base:

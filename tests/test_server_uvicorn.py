@@ -13,8 +13,6 @@ from pathlib import Path
 
 import httpx
 
-from .test_server import policy_dir  # noqa: F401  (the exported test policy)
-
 _LAST_OUTPUT: list[object] = []
 
 
@@ -72,7 +70,7 @@ def running_server(
         _LAST_OUTPUT[:] = [proc.returncode, out]
 
 
-def test_uvicorn_serves_a_grasp(policy_dir: Path) -> None:  # noqa: F811
+def test_uvicorn_serves_a_grasp(policy_dir: Path) -> None:
     with running_server(policy_dir) as base:
         r = httpx.post(f"{base}/grasp", json={"object": {"shape": "cylinder", "scale": 0.8}}, timeout=30)
         assert r.status_code == 200
@@ -85,7 +83,7 @@ def test_uvicorn_serves_a_grasp(policy_dir: Path) -> None:  # noqa: F811
     assert "policy broken.onnx refused" in str(out)
 
 
-def test_sigterm_turns_readiness_off_first_and_finishes_in_flight(policy_dir: Path) -> None:  # noqa: F811
+def test_sigterm_turns_readiness_off_first_and_finishes_in_flight(policy_dir: Path) -> None:
     import concurrent.futures
     import signal as sig
 
@@ -137,7 +135,7 @@ def test_a_port_in_use_is_a_clear_error() -> None:
     assert f"cannot bind 127.0.0.1:{port}" in proc.stderr, proc.stderr
 
 
-def test_docs_and_redoc_render_in_a_browser_without_a_network(policy_dir: Path) -> None:  # noqa: F811
+def test_docs_and_redoc_render_in_a_browser_without_a_network(policy_dir: Path) -> None:
     """Headless Chromium (on a machine that reaches no CDN) renders Swagger UI's operations
     and ReDoc's from the package's own bundles."""
     import shutil
