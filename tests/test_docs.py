@@ -139,11 +139,6 @@ _RUN_NAME = re.compile(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core/mimicgrasp/core/reward.py names runs chain-4b and small-b in comments (another "
-    "helper's file): they must say what those runs tried; then this mark goes",
-)
 def test_no_run_names_in_code() -> None:
     files = [p for p in _tracked("*.py", "*.mjs", "Makefile", "*.toml") if p.name != "test_docs.py"]
     named = [

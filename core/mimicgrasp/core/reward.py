@@ -70,14 +70,15 @@ SETTINGS: dict[str, RewardSetting] = {
     # ours-hold plus the penetration term: hold the object without sinking into it.
     "ours-grip": RewardSetting("ours-grip", 1.0, 1.0, "ramp", w_hold=0.1, w_pen=0.2),
     # ours-grip with half the adaptive weight, for a last stage: the fingers close on the
-    # object less far past the reference (run chain-4b, README "Numbers").
+    # object less far past the reference (the large-object preset; docs/TRAINING.md).
     "ours-track": RewardSetting("ours-track", 1.0, 0.5, "ramp", w_hold=0.1, w_pen=0.2),
     # Imitation with the hold and penetration terms and no adaptive term, for the pinched
     # objects (wrist.py): the paper's adaptive terms ask all five fingertips to touch and
     # their centroid to meet the object's, a power grasp, where a pinch uses two. The hold
     # term weighs five times ours-grip's: closing thumb and index the centimetre past the
     # reference that a pinch takes costs about 0.1 a step of imitation (r_e), as much as
-    # dropping the object cost at 0.1 (run small-b, which did).
+    # dropping the object cost at a hold weight of 0.1, and a run trained so let go of it
+    # (docs/TRAINING.md).
     "pinch": RewardSetting("pinch", 1.0, 0.0, w_hold=0.5, w_pen=0.2),
 }
 PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours")
