@@ -28,6 +28,9 @@ def _glb(c: TestClient, body: dict[str, object]) -> bytes:
     return r.content
 
 
+SKELETONS = ("native", "mixamo", "webxr", "vrm")
+SIDES = ("right", "left")
+ROOTS = ("world", "wrist")
 CASES = [
     ("sphere", 0.3, 1.0),
     ("sphere", 0.75, 0.7),
@@ -44,11 +47,11 @@ def test_validator_reports_no_errors_or_warnings(client: TestClient, tmp_path: P
         pytest.fail("the glTF validator is missing: run `make test` (it installs web/ with npm ci)")
     paths = []
     for i, (shape, scale, fs) in enumerate(CASES):
-        skeleton = "mixamo" if i % 2 else "native"
         body = {
             "object": {"shape": shape, "scale": scale},
-            "hand": {"finger_scale": fs},
-            "skeleton": skeleton,
+            "hand": {"finger_scale": fs, "side": SIDES[i % 2]},
+            "skeleton": SKELETONS[i % len(SKELETONS)],
+            "root": ROOTS[(i // 2) % 2],
             "fps": 24,
         }
         path = tmp_path / f"{i}.glb"
@@ -89,10 +92,10 @@ def test_structure_and_rotations_match_json(client: TestClient) -> None:  # noqa
         assert np.allclose(np.linalg.norm(values, axis=1), 1.0, atol=1e-6)
         assert np.all(np.sum(values[1:] * values[:-1], axis=1) >= 0)  # hemisphere-continuous
         k = bone_names("native").index(node["name"]) - 1
-        if node["rotation"] == [0.0, 0.0, 0.0, 1.0]:  # no rest rotation: the track is the JSON's
+        if k % 3:  # middle and distal segments: no zero-angle rotation, the track is the JSON's
             assert np.allclose(values, q_json[:, k], atol=1e-5)
             checked += 1
-    assert checked >= 14  # every joint but the thumb's root
+    assert checked == 10
     assert doc["extras"]["metrics"] == js["metrics"]
     assert doc["extras"]["joint_order"] == bone_names("native")[1:]
 

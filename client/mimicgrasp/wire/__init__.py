@@ -87,6 +87,9 @@ class HandRequest(BaseModel):
             Field(min_length=5, max_length=5),
         ]
     ) = Field(1.0, description=f"Each in [{FINGER_SCALE_MIN}, {FINGER_SCALE_MAX}].")
+    side: Literal["right", "left"] = Field(
+        "right", description="Which hand; a left hand's grasp is the mirror image (world x -> -x)."
+    )
 
     @field_validator("finger_scale", mode="before")
     @classmethod
@@ -125,8 +128,15 @@ class GraspRequest(BaseModel):
         FPS_DEFAULT, ge=FPS_MIN, le=FPS_MAX, description="Output frame rate, frames per second."
     )
     include_reference: bool = Field(False, description="Also return the reference sequence (JSON).")
-    skeleton: Literal["native", "mixamo"] = Field(
-        "native", description="GLB bone names: ours, or Mixamo's (mixamorigRightHandIndex1...)."
+    skeleton: Literal["native", "mixamo", "webxr", "vrm"] = Field(
+        "native",
+        description="GLB bone names: ours, Mixamo's (mixamorigRightHandIndex1...), WebXR's hand "
+        "joints (index-finger-phalanx-proximal...) or VRM 1.0's (rightIndexProximal...).",
+    )
+    root: Literal["world", "wrist"] = Field(
+        "world",
+        description="Clip root: the wrist moves through the world, or stays still and the object "
+        "(and the table) move relative to the hand.",
     )
 
 

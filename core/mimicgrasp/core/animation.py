@@ -3,12 +3,19 @@ per-joint rotations every consumer needs (the JSON response and the GLB writer s
 
 Quaternions here are (x, y, z, w), glTF's order; MuJoCo's (w, x, y, z) is converted once,
 in ``_wxyz_to_xyzw``. Frames: world Z up (the simulation's), metres.
+
+``side="left"``: the trajectory is already the mirrored one (mirror.py); the hand's own
+rotations (joint and wrist) are the right hand's reflected through x = 0, ``mirror_quat``.
+``root="wrist"``: the wrist stays at the origin (wrist_pos 0) and the object and the table move
+relative to it; the wrist's orientation is fixed (wrist.PALM_DOWN_QUAT), so that is a
+translation by minus the wrist's path (docs/API.md "Hand-local clips").
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -21,7 +28,8 @@ from .wrist import PALM_DOWN_QUAT
 class Animation:
     """time: float [n] s from 0. dof: [n, 20] rad. euler: [n, 15, 3] rad (X, Y, Z).
     joint_quat: [n, 15, 4] (x, y, z, w). wrist_pos, object_pos: [n, 3] m.
-    wrist_quat, object_quat: [n, 4] (x, y, z, w)."""
+    wrist_quat, object_quat: [n, 4] (x, y, z, w). table_pos: [n, 3] m, the table top's
+    centre (0 unless the root is the wrist)."""
 
     time: np.ndarray
     dof: np.ndarray
@@ -31,6 +39,13 @@ class Animation:
     wrist_quat: np.ndarray
     object_pos: np.ndarray
     object_quat: np.ndarray
+    table_pos: np.ndarray
+
+
+def mirror_quat(q: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) [..., 4] of R -> that of S R S, S = diag(-1, 1, 1): the rotation seen in
+    a mirror through x = 0 (a rotation about X stays, about Y or Z reverses)."""
+    return q * np.array([1.0, -1.0, -1.0, 1.0])
 
 
 def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
@@ -82,7 +97,12 @@ def resample_times(duration: float, fps: int) -> np.ndarray:
     return np.arange(n) / fps
 
 
-def from_trajectory(traj: Trajectory, fps: int) -> Animation:
+def from_trajectory(
+    traj: Trajectory,
+    fps: int,
+    side: Literal["right", "left"] = "right",
+    root: Literal["world", "wrist"] = "world",
+) -> Animation:
     """Resample a control-rate trajectory to ``fps`` (linear; slerp for rotations)."""
     src = traj.time
     t = resample_times(float(src[-1]), fps)
@@ -97,13 +117,21 @@ def from_trajectory(traj: Trajectory, fps: int) -> Animation:
     euler = euler_from_dof(dof)
     oq = continuous(_wxyz_to_xyzw(traj.object_quat))
     wrist_q = np.tile(_wxyz_to_xyzw(np.array(PALM_DOWN_QUAT)), (len(t), 1))
+    joint_q = continuous(joint_quats(euler))
+    if side == "left":
+        wrist_q, joint_q = mirror_quat(wrist_q), mirror_quat(joint_q)
+    wrist_pos, object_pos = lin(traj.palm_pos), lin(traj.object_pos)
+    table_pos = np.zeros_like(wrist_pos)
+    if root == "wrist":
+        object_pos, table_pos, wrist_pos = object_pos - wrist_pos, -wrist_pos, np.zeros_like(wrist_pos)
     return Animation(
         time=t,
         dof=dof,
         euler=euler,
-        joint_quat=continuous(joint_quats(euler)),
-        wrist_pos=lin(traj.palm_pos),
+        joint_quat=joint_q,
+        wrist_pos=wrist_pos,
         wrist_quat=wrist_q,
-        object_pos=lin(traj.object_pos),
+        object_pos=object_pos,
         object_quat=continuous(_slerp(oq[idx], oq[idx + 1], u)),
+        table_pos=table_pos,
     )

@@ -1,10 +1,13 @@
-"""The animated GLB writer (glTF 2.0 binary): a skinned hand, the object, the table and one
-animation ``grasp``.
+"""The animated GLB writer (glTF 2.0 binary): the skinned drawn hand (handmesh.py), the
+object, the table and one animation ``grasp``.
 
 Frames: everything is written in the simulation's Z-up world under one root node,
 ``mimicgrasp_root``, whose rotation (-90 degrees about X) turns it into glTF's +Y up: the one
-conversion, in one place. Quaternions are glTF's (x, y, z, w) (see animation.py).
-Skinning is rigid: each vertex follows the segment it belongs to, bind pose = joints at 0.
+conversion, in one place. Quaternions are glTF's (x, y, z, w) (see animation.py). The rest
+pose is every node's own transform and the inverse bind matrices are its inverse (rig.py). A
+left hand is the right one reflected through the world's x = 0 plane (docs/API.md "Left
+hands"): each hand transform X becomes S X S with S = diag(-1, 1, 1), the hand's vertices
+S v and its triangles' winding reverses.
 """
 
 from __future__ import annotations
@@ -15,27 +18,23 @@ import struct
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import mujoco
 import numpy as np
 
-from .animation import Animation
-from .joints import FINGERS, JOINTS
+from .animation import Animation, mirror_quat
+from .handmesh import hand_mesh
+from .joints import FINGERS
+from .rig import Side, Skeleton, bones, driven_names
 from .scene import Scene
 
-Skeleton = Literal["native", "mixamo"]
+Root = Literal["world", "wrist"]
 ROOT_ROTATION = [-math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)]  # Z up -> Y up
-_MIXAMO_FINGER = {"thumb": "Thumb", "index": "Index", "middle": "Middle", "ring": "Ring", "little": "Pinky"}
+TABLE_HALF_M = (0.30, 0.30, 0.01)  # the drawn table: a slab whose top is z = 0
+_S = np.diag([-1.0, 1.0, 1.0, 1.0])
 
 
-def bone_names(skeleton: Skeleton) -> list[str]:
-    """Wrist first, then the 15 joints in table order. Mixamo's names lose their ':' since
-    three.js strips it from node names (as its FBX loader does: ``mixamorigRightHand``)."""
-    if skeleton == "native":
-        return ["wrist", *(j.name for j in JOINTS)]
-    return [
-        "mixamorigRightHand",
-        *(f"mixamorigRightHand{_MIXAMO_FINGER[j.finger]}{j.segment + 1}" for j in JOINTS),
-    ]
+def bone_names(skeleton: Skeleton, side: Side = "right") -> list[str]:
+    """The driven bones: wrist first, then the 15 joints in table order."""
+    return driven_names(skeleton, side)
 
 
 @dataclass
@@ -73,8 +72,8 @@ FLOAT, USHORT, UINT, UBYTE = 5126, 5123, 5125, 5121
 ARRAY, ELEMENTS = 34962, 34963
 
 
-def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (numpy only; trimesh's own want scipy)."""
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (numpy only)."""
     tri = verts[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     out = np.zeros_like(verts)
@@ -83,58 +82,13 @@ def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
-def _mesh_geometry(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Bind-pose vertices [v, 3] (world, Z up, wrist at the origin), normals, bone index per
-    vertex [v], triangle indices [t, 3]."""
-    import trimesh
+def _matrix_to_trs(m: np.ndarray) -> tuple[list[float], list[float]]:
+    """A rigid 4 x 4 -> glTF translation and rotation (x, y, z, w)."""
+    import mujoco
 
-    m = scene.model
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    bodies = [scene.palm_body, *scene.joint_body.tolist()]
-    origin = d.xpos[scene.palm_body].copy()
-    verts, norms, bones, faces = [], [], [], []
-    count = 0
-    for g in scene.hand_geoms.tolist():
-        size = m.geom_size[g]
-        gtype = m.geom_type[g]
-        if gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
-            mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[10, 10])
-        elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
-            mesh = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
-        else:
-            mesh = trimesh.creation.box(extents=2 * size[:3])
-        rot = d.geom_xmat[g].reshape(3, 3)
-        verts.append(np.asarray(mesh.vertices) @ rot.T + d.geom_xpos[g] - origin)
-        norms.append(_vertex_normals(np.asarray(mesh.vertices), np.asarray(mesh.faces)) @ rot.T)
-        bones.append(np.full(len(mesh.vertices), bodies.index(int(m.geom_bodyid[g]))))
-        faces.append(np.asarray(mesh.faces) + count)
-        count += len(mesh.vertices)
-    return np.vstack(verts), np.vstack(norms), np.concatenate(bones), np.vstack(faces)
-
-
-def _bind_transforms(scene: Scene) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """Per bone (wrist + 15): local translation, local rotation (x, y, z, w) and the inverse
-    bind matrix, all at the bind pose with the wrist at the origin of the Z-up world."""
-    m = scene.model
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    bodies = [scene.palm_body, *scene.joint_body.tolist()]
-    origin = d.xpos[scene.palm_body].copy()
-    trans, rots, ibms = [], [], []
-    for k, b in enumerate(bodies):
-        if k == 0:
-            trans.append(np.zeros(3))
-            wxyz = d.xquat[b]
-        else:
-            trans.append(m.body_pos[b].copy())
-            wxyz = m.body_quat[b]
-        rots.append(np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]]))
-        world = np.eye(4)
-        world[:3, :3] = d.xmat[b].reshape(3, 3)
-        world[:3, 3] = d.xpos[b] - origin
-        ibms.append(np.linalg.inv(world))
-    return trans, rots, ibms
+    wxyz = np.zeros(4)
+    mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(m[:3, :3]).reshape(-1))
+    return [float(v) for v in m[:3, 3]], [float(wxyz[1]), float(wxyz[2]), float(wxyz[3]), float(wxyz[0])]
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -153,6 +107,7 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _primitive(buf: _Buffer, verts: np.ndarray, norms: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
+    index_type = (np.uint16, USHORT) if len(verts) < 65535 else (np.uint32, UINT)
     return {
         "attributes": {
             "POSITION": buf.add(verts.astype(np.float32), "VEC3", FLOAT, ARRAY, minmax=True),
@@ -163,76 +118,168 @@ def _primitive(buf: _Buffer, verts: np.ndarray, norms: np.ndarray, faces: np.nda
                 ARRAY,
             ),
         },
-        "indices": buf.add(faces.reshape(-1).astype(np.uint32), "SCALAR", UINT, ELEMENTS),
+        "indices": buf.add(faces.reshape(-1).astype(index_type[0]), "SCALAR", index_type[1], ELEMENTS),
     }
 
 
 def _object_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    import trimesh
+    from . import objmesh
 
     size = scene.model.geom_size[scene.object_geom]
-    shape = scene.obj.shape
-    if shape == "sphere":
-        mesh = trimesh.creation.icosphere(subdivisions=3, radius=size[0])
-    elif shape == "cube":
-        mesh = trimesh.creation.box(extents=2 * size[:3])
-    else:
-        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=32)
-    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    return verts, _vertex_normals(verts, faces), faces
+    if scene.obj.shape == "sphere":
+        return objmesh.sphere(float(size[0]))
+    if scene.obj.shape == "cube":
+        return objmesh.box(size[:3])
+    return objmesh.cylinder(float(size[0]), float(size[1]))
+
+
+def _palm_world(side: Side) -> np.ndarray:
+    """The wrist bone's transform in the Z-up world at the bind pose (palm down, at 0)."""
+    from .wrist import PALM_DOWN_QUAT
+
+    w, x, y, z = PALM_DOWN_QUAT
+    out = np.eye(4)
+    out[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    return _S @ out @ _S if side == "left" else out
+
+
+def _hand_nodes(
+    scene: Scene, skeleton: Skeleton, side: Side, first: int
+) -> tuple[list[dict[str, Any]], list[np.ndarray], dict[int, int]]:
+    """The skeleton's nodes (numbered from ``first``), the inverse bind matrices, and the
+    node of each driven bone."""
+    mesh = hand_mesh(scene.hand)
+    rig = bones(mesh, scene.hand, skeleton, side)
+
+    def mirror(m: np.ndarray) -> np.ndarray:
+        return _S @ m @ _S if side == "left" else m
+
+    palm = _palm_world(side)
+    nodes: list[dict[str, Any]] = []
+    ibms: list[np.ndarray] = []
+    driven: dict[int, int] = {}
+    for i, b in enumerate(rig):
+        local = palm if b.parent < 0 else mirror(b.local)
+        t, r = _matrix_to_trs(local)
+        nodes.append({"name": b.name, "translation": t, "rotation": r})
+        ibms.append(np.linalg.inv(palm @ mirror(b.bind)))
+        if b.driven is not None:
+            driven[b.driven] = first + i
+    for i, b in enumerate(rig):
+        if b.parent >= 0:
+            nodes[b.parent].setdefault("children", []).append(first + i)
+    return nodes, ibms, driven
+
+
+def _hand_primitive(buf: _Buffer, scene: Scene, side: Side, skin_index: dict[int, int]) -> dict[str, Any]:
+    mesh = hand_mesh(scene.hand)
+    palm = _palm_world("right")
+    verts = mesh.vertices @ palm[:3, :3].T
+    norms = mesh.normals @ palm[:3, :3].T
+    faces = mesh.faces
+    if side == "left":
+        verts, norms, faces = verts * [-1.0, 1.0, 1.0], norms * [-1.0, 1.0, 1.0], faces[:, ::-1]
+    prim = _primitive(buf, verts, norms, faces)
+    lookup = np.array([skin_index[k] for k in range(len(skin_index))], dtype=np.uint8)
+    joints = lookup[mesh.bones]
+    joints[mesh.weights == 0] = 0  # unused slots point at joint 0 with weight 0
+    prim["attributes"]["JOINTS_0"] = buf.add(joints, "VEC4", UBYTE, ARRAY)
+    prim["attributes"]["WEIGHTS_0"] = buf.add(mesh.weights, "VEC4", FLOAT, ARRAY)
+    prim["material"] = 0
+    return prim
+
+
+def _material(
+    name: str, rgb: tuple[float, float, float], roughness: float, double: bool = False
+) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "name": name,
+        "pbrMetallicRoughness": {
+            "baseColorFactor": [*rgb, 1.0],
+            "metallicFactor": 0.0,
+            "roughnessFactor": roughness,
+        },
+    }
+    if double:
+        out["doubleSided"] = True
+    return out
 
 
 def write_glb(
-    scene: Scene, anim: Animation, skeleton: Skeleton = "native", extras: dict[str, Any] | None = None
+    scene: Scene,
+    anim: Animation,
+    skeleton: Skeleton = "native",
+    extras: dict[str, Any] | None = None,
+    side: Side = "right",
+    root: Root = "world",
 ) -> bytes:
-    """The GLB bytes of one grasp."""
-    buf = _Buffer()
-    names = bone_names(skeleton)
-    trans, rots, ibms = _bind_transforms(scene)
-    verts, norms, bone, faces = _mesh_geometry(scene)
-    hand_prim = _primitive(buf, verts, norms, faces)
-    joints = np.zeros((len(bone), 4), dtype=np.uint8)
-    joints[:, 0] = bone
-    weights = np.zeros((len(bone), 4), dtype=np.float32)
-    weights[:, 0] = 1.0
-    hand_prim["attributes"]["JOINTS_0"] = buf.add(joints, "VEC4", UBYTE, ARRAY)
-    hand_prim["attributes"]["WEIGHTS_0"] = buf.add(weights, "VEC4", FLOAT, ARRAY)
-    hand_prim["material"] = 0
-    ov, on, of = _object_mesh(scene)
-    obj_prim = {**_primitive(buf, ov, on, of), "material": 1}
-    table = np.array([[-0.3, -0.3, 0.0], [0.3, -0.3, 0.0], [0.3, 0.3, 0.0], [-0.3, 0.3, 0.0]])
-    table_prim = {
-        **_primitive(buf, table, np.tile([0.0, 0.0, 1.0], (4, 1)), np.array([[0, 1, 2], [0, 2, 3]])),
-        "material": 2,
-    }
+    """The GLB bytes of one grasp. ``anim`` is already the side's and the root's
+    (animation.from_trajectory); ``root="wrist"`` writes no wrist track."""
+    from . import objmesh
 
+    buf = _Buffer()
     # Nodes: 0 root, 1 hand mesh (skinned, at the scene root as glTF asks), 2.. bones, then object, table.
     bone0 = 2
+    hand_nodes, ibms, driven = _hand_nodes(scene, skeleton, side, bone0)
+    skin_joints = [bone0 + i for i in range(len(hand_nodes))]
+    skin_index = {k: skin_joints.index(n) for k, n in driven.items()}
+    hand_prim = _hand_primitive(buf, scene, side, skin_index)
+    obj_prim = {**_primitive(buf, *_object_mesh(scene)), "material": 1}
+    table_v, table_n, table_f = objmesh.box(np.array(TABLE_HALF_M))
+    table_prim = {**_primitive(buf, table_v - [0.0, 0.0, TABLE_HALF_M[2]], table_n, table_f), "material": 2}
     nodes: list[dict[str, Any]] = [
         {"name": "mimicgrasp_root", "rotation": ROOT_ROTATION, "children": [bone0]},
         {"name": "hand", "mesh": 0, "skin": 0},
+        *hand_nodes,
     ]
-    children: dict[int, list[int]] = {i: [] for i in range(len(names))}
-    parent_of = {0: -1}
-    for k, j in enumerate(JOINTS, start=1):
-        parent_of[k] = 0 if j.segment == 0 else k - 1
-        children[parent_of[k]].append(k)
-    for k, name in enumerate(names):
-        node: dict[str, Any] = {
-            "name": name,
-            "translation": [float(v) for v in trans[k]],
-            "rotation": [float(v) for v in rots[k]],
-        }
-        if children[k]:
-            node["children"] = [bone0 + c for c in children[k]]
-        nodes.append(node)
     obj_node = len(nodes)
     nodes.append({"name": "object", "mesh": 1})
     nodes.append({"name": "table", "mesh": 2})
     nodes[0]["children"] += [obj_node, obj_node + 1]
 
-    times = anim.time.astype(np.float32)
-    t_acc = buf.add(times, "SCALAR", FLOAT, minmax=True)
+    samplers, channels = _tracks(buf, scene, anim, side, root, driven, obj_node)
+    skin_ibm = buf.add(np.array([m.T.reshape(-1) for m in ibms], dtype=np.float32), "MAT4", FLOAT)
+    names = bone_names(skeleton, side)
+    doc: dict[str, Any] = {
+        "asset": {"version": "2.0", "generator": "MimicGrasp"},
+        "scene": 0,
+        "scenes": [{"name": "grasp", "nodes": [0, 1]}],
+        "nodes": nodes,
+        "meshes": [
+            {"name": "hand", "primitives": [hand_prim]},
+            {"name": "object", "primitives": [obj_prim]},
+            {"name": "table", "primitives": [table_prim]},
+        ],
+        "skins": [
+            {"name": "hand", "joints": skin_joints, "skeleton": bone0, "inverseBindMatrices": skin_ibm}
+        ],
+        "materials": [
+            _material("skin", (0.80, 0.60, 0.50), 0.55),
+            _material("object", (0.25, 0.55, 0.85), 0.4),
+            _material("table", (0.55, 0.45, 0.35), 0.8),
+        ],
+        "animations": [{"name": "grasp", "samplers": samplers, "channels": channels}],
+        "extras": {
+            "joint_order": names[1:],
+            "fingers": list(FINGERS),
+            "side": side,
+            "root": root,
+            "units": "metres, radians, seconds",
+            "up": "+Y (root node rotates the simulation's Z-up world)",
+            **(extras or {}),
+        },
+    }
+    return _pack(doc, buf)
+
+
+def _tracks(
+    buf: _Buffer, scene: Scene, anim: Animation, side: Side, root: Root, driven: dict[int, int], obj_node: int
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    t_acc = buf.add(anim.time.astype(np.float32), "SCALAR", FLOAT, minmax=True)
     samplers: list[dict[str, Any]] = []
     channels: list[dict[str, Any]] = []
 
@@ -247,56 +294,26 @@ def write_glb(
         )
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": path}})
 
-    track(bone0, "translation", anim.wrist_pos)
-    track(bone0, "rotation", anim.wrist_quat)
-    for k in range(1, len(names)):
-        local = _qmul(np.broadcast_to(rots[k], anim.joint_quat[:, k - 1].shape), anim.joint_quat[:, k - 1])
-        track(bone0 + k, "rotation", local / np.linalg.norm(local, axis=-1, keepdims=True))
+    if root == "world":
+        track(driven[0], "translation", anim.wrist_pos)
+        track(driven[0], "rotation", anim.wrist_quat)
+    m = scene.model
+    for k in range(1, len(driven)):
+        # The joint's rotation composes with its body's zero-angle frame (not the bind pose's).
+        wxyz = m.body_quat[scene.joint_body[k - 1]]
+        zero = np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]])
+        if side == "left":
+            zero = mirror_quat(zero)
+        local = _qmul(np.broadcast_to(zero, anim.joint_quat[:, k - 1].shape), anim.joint_quat[:, k - 1])
+        track(driven[k], "rotation", local / np.linalg.norm(local, axis=-1, keepdims=True))
     track(obj_node, "translation", anim.object_pos)
     track(obj_node, "rotation", anim.object_quat)
+    if root == "wrist":
+        track(obj_node + 1, "translation", anim.table_pos)
+    return samplers, channels
 
-    skin_ibm = buf.add(np.array([m.T.reshape(-1) for m in ibms], dtype=np.float32), "MAT4", FLOAT)
-    doc: dict[str, Any] = {
-        "asset": {"version": "2.0", "generator": "MimicGrasp"},
-        "scene": 0,
-        "scenes": [{"name": "grasp", "nodes": [0, 1]}],
-        "nodes": nodes,
-        "meshes": [
-            {"name": "hand", "primitives": [hand_prim]},
-            {"name": "object", "primitives": [obj_prim]},
-            {"name": "table", "primitives": [table_prim]},
-        ],
-        "skins": [
-            {
-                "name": "hand",
-                "joints": [bone0 + k for k in range(len(names))],
-                "skeleton": bone0,
-                "inverseBindMatrices": skin_ibm,
-            }
-        ],
-        "materials": [
-            {
-                "name": "skin",
-                "pbrMetallicRoughness": {"baseColorFactor": [0.85, 0.68, 0.58, 1.0], "metallicFactor": 0.0},
-            },
-            {
-                "name": "object",
-                "pbrMetallicRoughness": {"baseColorFactor": [0.25, 0.55, 0.85, 1.0], "metallicFactor": 0.0},
-            },
-            {
-                "name": "table",
-                "pbrMetallicRoughness": {"baseColorFactor": [0.55, 0.45, 0.35, 1.0], "metallicFactor": 0.0},
-            },
-        ],
-        "animations": [{"name": "grasp", "samplers": samplers, "channels": channels}],
-        "extras": {
-            "joint_order": names[1:],
-            "fingers": list(FINGERS),
-            "units": "metres, radians, seconds",
-            "up": "+Y (root node rotates the simulation's Z-up world)",
-            **(extras or {}),
-        },
-    }
+
+def _pack(doc: dict[str, Any], buf: _Buffer) -> bytes:
     while len(buf.data) % 4:
         buf.data.append(0)
     doc["buffers"] = [{"byteLength": len(buf.data)}]

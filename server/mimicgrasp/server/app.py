@@ -368,18 +368,21 @@ def _routes(app: FastAPI, state: State) -> None:
         policy: Annotated[str, Query(pattern=wire.POLICY_NAME_PATTERN)] = "default",
         seed: Annotated[int, Query(ge=0, le=wire.SEED_MAX)] = 0,
         fps: Annotated[int, Query(ge=wire.FPS_MIN, le=wire.FPS_MAX)] = wire.FPS_DEFAULT,
-        skeleton: Annotated[Literal["native", "mixamo"], Query()] = "native",
+        skeleton: Annotated[Literal["native", "mixamo", "webxr", "vrm"], Query()] = "native",
+        side: Annotated[Literal["right", "left"], Query()] = "right",
+        root: Annotated[Literal["world", "wrist"], Query()] = "world",
         format: Annotated[str | None, FORMAT_QUERY] = None,
     ) -> Response:
         """The same as POST, for loaders that fetch by URL."""
         mime = _negotiate(request, format)
         data = {
             "object": {"shape": shape, "scale": scale},
-            "hand": {"finger_scale": finger_scale},
+            "hand": {"finger_scale": finger_scale, "side": side},
             "policy": policy,
             "seed": seed,
             "fps": fps,
             "skeleton": skeleton,
+            "root": root,
         }
         try:
             req = GraspRequest.model_validate(data)

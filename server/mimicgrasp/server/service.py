@@ -18,10 +18,11 @@ from mimicgrasp.core import animation, gltf
 from mimicgrasp.core.errors import PolicyOutputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
+from mimicgrasp.core.mirror import rollout_side
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError
 from mimicgrasp.core.reference import load_default_reference
-from mimicgrasp.core.rollout import RolloutResult, rollout
+from mimicgrasp.core.rollout import RolloutResult
 from mimicgrasp.core.scene import build_scene
 from mimicgrasp.wire import POLICY_NAME_PATTERN, Conventions, GraspRequest
 
@@ -108,7 +109,7 @@ def simulate(req: GraspRequest, policy: OnnxPolicy, deadline: float | None = Non
     obj = ObjectSpec(req.object.shape, req.object.scale, offset=(x, y), yaw=req.object.yaw)
     try:
         hand = HandSpec.from_scale(req.hand.finger_scale)
-        return rollout(policy, obj, hand, seed=req.seed, reward=False, deadline=deadline)
+        return rollout_side(policy, obj, hand, req.hand.side, seed=req.seed, reward=False, deadline=deadline)
     except PolicyOutputError as exc:
         raise PolicyOutputError(f"policy {policy.info.name!r}: {exc}") from exc
 
@@ -138,17 +139,18 @@ def policy_body(policy: OnnxPolicy) -> dict[str, str]:
 
 
 def grasp_glb(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
-    anim = animation.from_trajectory(res.trajectory, req.fps)
+    anim = animation.from_trajectory(res.trajectory, req.fps, req.hand.side, req.root)
     extras = {
         "policy": policy_body(policy),
         "request": req.model_dump(mode="json"),
         "metrics": metrics_body(res),
     }
-    return gltf.write_glb(build_scene(res.hand, res.obj), anim, req.skeleton, extras)
+    scene = build_scene(res.hand, res.obj)
+    return gltf.write_glb(scene, anim, req.skeleton, extras, side=req.hand.side, root=req.root)
 
 
 def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
-    anim = animation.from_trajectory(res.trajectory, req.fps)
+    anim = animation.from_trajectory(res.trajectory, req.fps, req.hand.side, req.root)
     body: dict[str, object] = {
         "policy": policy_body(policy),
         "seed": req.seed,
