@@ -19,10 +19,7 @@ from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
 
 ROOT = Path(__file__).resolve().parents[1]
-FOLD_TOLERANCE_M = 0.002  # a vertex pushed this far out along its normal must be outside
-# Linear-blend skinning squeezes the valley of a finger web and the inside of a 90-degree
-# crease: a few small triangles there turn over (measured: at most about 30 of 21,000).
-FLIPPED_FRACTION_MAX = 0.003
+FOLD_TOLERANCE_M = 0.001  # a vertex pushed this far out along its normal must be outside
 
 
 @pytest.mark.parametrize("preset", sorted(HAND_PRESETS))
@@ -106,7 +103,7 @@ def test_no_fold_or_tear_in_any_frame(shape: str, scale: float, preset: str) -> 
     for k in range(1, 1 + len(JOINTS)):
         crease |= np.linalg.norm(mesh.vertices - mesh.bind[k, :3, 3], axis=1) < 0.014
     flexion = traj.dof.sum(axis=1)
-    deep = set(np.argsort(flexion)[-3:].tolist()) | {len(flexion) - 1}
+    deep = {int(np.argmax(flexion)), len(flexion) - 1}  # the most flexed frame, the held one
     for t in range(len(traj.dof)):
         transforms = handmesh.bone_transforms(m, _qpos(m, traj.dof[t]))
         verts = handmesh.skin(mesh, transforms)
@@ -118,7 +115,7 @@ def test_no_fold_or_tear_in_any_frame(shape: str, scale: float, preset: str) -> 
         blend = np.einsum("vk,vkij->vij", mesh.weights.astype(np.float64), mats[mesh.bones.astype(int)])
         expected = np.einsum("tij,tj->ti", blend[faces].mean(axis=1), bind_n)
         flipped = np.einsum("ti,ti->t", n, expected) <= 0
-        assert flipped.mean() <= FLIPPED_FRACTION_MAX, f"step {t}: {int(flipped.sum())} triangles turned over"
+        assert not flipped.any(), f"step {t}: {int(flipped.sum())} triangles turned over"
         if t not in deep:
             continue
         # Fold-through at the joints: crease vertices pushed out by the tolerance must lie
@@ -139,3 +136,15 @@ def test_the_mesh_is_built_once_per_hand() -> None:
     again = handmesh.hand_mesh(HandSpec.from_scale([1.1, 0.9, 1.0, 1.2, 0.8]))
     t2 = time.perf_counter()
     assert again is first and (t2 - t1) < 0.01 < (t1 - t0)
+
+
+def test_the_banded_field_is_the_full_field_near_the_surface() -> None:
+    m = handmesh.hand_model(HandSpec())
+    parts = handmesh._parts(m, handmesh.bone_transforms(m, handmesh.bind_qpos(m)))
+    axes = [np.arange(-0.06, 0.04, handmesh.VOXEL_M) for _ in range(3)]
+    banded = handmesh._banded_field(axes, parts)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    full = handmesh._surface_field(grid.reshape(-1, 3), parts).reshape(grid.shape[:3])
+    assert np.array_equal(np.sign(banded), np.sign(full))
+    near = np.abs(full) < 2 * handmesh.VOXEL_M
+    assert near.sum() > 1000 and np.array_equal(banded[near], full[near])

@@ -35,6 +35,7 @@ FINGER_BLEND_M = 0.003  # smooth-min radius along a finger (joints)
 PALM_BLEND_M = 0.009  # smooth-min radius of a finger into the palm, and inside the palm
 WEIGHT_FALLOFF_M = 0.006
 BEHIND_PENALTY = 1.0
+WEIGHT_DIFFUSION = 20  # passes over the surface (each edge is about VOXEL_M long)
 MAX_INFLUENCES = 4  # glTF's JOINTS_0 / WEIGHTS_0
 MESH_CACHE_SIZE = 64
 
@@ -228,6 +229,27 @@ def _surface_field(p: np.ndarray, parts: _Parts) -> np.ndarray:
     return np.min([_smin(palm, f, PALM_BLEND_M) for f in fingers], axis=0)
 
 
+def _banded_field(axes: list[np.ndarray], parts: _Parts, coarse: int = 4) -> np.ndarray:
+    """The surface field on the grid ``axes``, evaluated exactly only near the surface: first
+    on every ``coarse``-th point; the field changes no faster than the distance (each piece
+    is a distance, min and smooth-min keep the bound), so a fine point within a coarse
+    block whose coarse value exceeds the block's diagonal has that value's sign, and marching
+    cubes only reads values across a sign change."""
+    shape = tuple(len(a) for a in axes)
+    sub = [a[::coarse] for a in axes]
+    grid_c = np.stack(np.meshgrid(*sub, indexing="ij"), axis=-1)
+    field_c = _surface_field(grid_c.reshape(-1, 3), parts).reshape(grid_c.shape[:3])
+    field = field_c
+    for axis in range(3):
+        field = np.repeat(field, coarse, axis=axis)
+    field = field[: shape[0], : shape[1], : shape[2]].copy()
+    near = np.abs(field) < (coarse - 1) * VOXEL_M * np.sqrt(3) + VOXEL_M
+    idx = np.nonzero(near)
+    points = np.column_stack([axes[i][idx[i]] for i in range(3)])
+    field[idx] = _surface_field(points, parts)
+    return field
+
+
 def _march(parts: _Parts) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of the surface field on a VOXEL_M grid over its bounds, then Taubin
     smoothing: vertices [v, 3] m, faces [t, 3] wound outward."""
@@ -239,8 +261,7 @@ def _march(parts: _Parts) -> tuple[np.ndarray, np.ndarray]:
     ends = np.vstack([ends, *((b[0] - b[1] - b[2], b[0] + b[1] + b[2]) for b in parts.palm_boxes)])
     lo, hi = ends.min(axis=0) - 3 * VOXEL_M, ends.max(axis=0) + 3 * VOXEL_M
     axes = [np.arange(lo[i], hi[i] + VOXEL_M, VOXEL_M) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    field = _surface_field(grid.reshape(-1, 3), parts).reshape(grid.shape[:3])
+    field = _banded_field(axes, parts)
     verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(VOXEL_M,) * 3)  # type: ignore[no-untyped-call]
     mesh = trimesh.Trimesh(verts + lo, faces[:, ::-1], process=True)
     # Where the field is exactly 0 at grid points, marching cubes leaves zero-area slivers.
@@ -267,9 +288,12 @@ def _distance_to_bones(p: np.ndarray, parts: _Parts) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
-def _weights(p: np.ndarray, parts: _Parts) -> tuple[np.ndarray, np.ndarray]:
+def _weights(p: np.ndarray, faces: np.ndarray, parts: _Parts) -> tuple[np.ndarray, np.ndarray]:
     """Bones uint8 [v, 4] and weights float32 [v, 4]: a vertex of a finger blends its own
-    finger's bones and the palm; one of the palm the palm and the five proximal bones."""
+    finger's bones and the palm; one of the palm the palm and the five proximal bones. The
+    weights then diffuse over the surface (WEIGHT_DIFFUSION passes of averaging with the
+    neighbours), so that no edge spans a jump in weight (the valleys where two fingers meet
+    the palm, the inside of a crease), which would turn triangles over."""
     palm, fingers = _fields(p, parts)
     part = np.argmin(np.vstack([palm[None], fingers]), axis=0)  # 0 palm, 1 + finger index
     allowed = np.zeros((len(p), N_BONES), dtype=bool)
@@ -278,9 +302,16 @@ def _weights(p: np.ndarray, parts: _Parts) -> tuple[np.ndarray, np.ndarray]:
         fi = 1 + FINGERS.index(j.finger)
         allowed[:, k] = (part == fi) | ((part == 0) & (j.segment == 0))
     dist = np.where(allowed, _distance_to_bones(p, parts), np.inf)
-    score = np.exp(-(dist - dist.min(axis=1, keepdims=True)) / WEIGHT_FALLOFF_M)
-    top = np.argsort(-score, axis=1)[:, :MAX_INFLUENCES]
-    w = np.take_along_axis(score, top, axis=1)
+    dense = np.exp(-(dist - dist.min(axis=1, keepdims=True)) / WEIGHT_FALLOFF_M)
+    dense /= dense.sum(axis=1, keepdims=True)
+    edges = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    degree = np.bincount(edges[:, 0], minlength=len(p)).astype(np.float64)[:, None]
+    for _ in range(WEIGHT_DIFFUSION):
+        around = np.zeros_like(dense)
+        np.add.at(around, edges[:, 0], dense[edges[:, 1]])
+        dense = 0.5 * dense + 0.5 * around / degree
+    top = np.argsort(-dense, axis=1)[:, :MAX_INFLUENCES]
+    w = np.take_along_axis(dense, top, axis=1)
     w = np.where(w < 0.01, 0.0, w)
     w /= w.sum(axis=1, keepdims=True)
     return top.astype(np.uint8), w.astype(np.float32)
@@ -303,7 +334,7 @@ def hand_mesh(hand: HandSpec) -> HandMesh:
     bind = bone_transforms(m, qpos)
     parts = _parts(m, bind)
     verts, faces = _march(parts)
-    bones, weights = _weights(verts, parts)
+    bones, weights = _weights(verts, faces, parts)
     pos, quat = _rest_locals(bind)
     from .gltf import vertex_normals
 
