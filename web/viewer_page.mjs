@@ -1,0 +1,100 @@
+// The viewer as a product page, driven in headless Chromium over the DevTools protocol
+// (playwright-core): the scene on load, playback, camera presets, ghost, side and skeleton,
+// downloads. Prints one JSON line of what it saw; screenshots go to the folder given.
+import { chromium } from "playwright-core";
+
+const [url, folder] = process.argv.slice(2);
+const browser = await chromium.launch({
+  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
+  args: ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--use-gl=swiftshader",
+         "--enable-unsafe-swiftshader", "--no-first-run", "--disable-component-update", "--disable-sync"],
+});
+const page = await browser.newPage({ viewport: { width: 900, height: 600 } });
+const errors = [];
+page.on("console", (m) => { if (m.type() === "error") errors.push(m.text()); });
+page.on("pageerror", (e) => errors.push(String(e)));
+const out = { errors };
+const time = async () => Number((await page.textContent("#time")).split("/")[0]);
+// Clip seconds per wall second over 1.5 s, measured inside the page (a click from here takes
+// several of a software renderer's frames).
+const rate = () => page.evaluate(() => new Promise((resolve) => {
+  const read = () => document.getElementById("time").textContent.split("/").map((v) => Number(v.replace("s", "")));
+  const [a, duration] = read(); const t0 = performance.now();
+  // The clip loops: what it advanced is modulo its duration (2x for 1.5 s stays below it).
+  setTimeout(() => resolve(((read()[0] - a + duration) % duration) / ((performance.now() - t0) / 1000)), 1500);
+}));
+const colours = () => page.evaluate(() => {
+  const c = document.getElementById("view");
+  const tmp = document.createElement("canvas");
+  tmp.width = 200; tmp.height = 120;
+  const ctx = tmp.getContext("2d");
+  ctx.drawImage(c, 0, 0, tmp.width, tmp.height);
+  const px = ctx.getImageData(0, 0, tmp.width, tmp.height).data;
+  const set = new Set();
+  for (let i = 0; i < px.length; i += 4) set.add((px[i] >> 3) << 10 | (px[i + 1] >> 3) << 5 | (px[i + 2] >> 3));
+  return set.size;
+});
+const shot = async (name) => {
+  await page.waitForTimeout(400);
+  const buf = await page.locator("#view").screenshot({ path: `${folder}/${name}.png` });
+  return buf.toString("base64");
+};
+const scrub = (v) => page.$eval("#scrub", (el, value) => {
+  el.value = String(value);
+  el.dispatchEvent(new Event("input", { bubbles: true }));
+}, v);
+
+await page.goto(url, { waitUntil: "load" });
+await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 }); // no click: the scene on load
+out.onLoad = { status: await page.textContent("#status"), colours: await colours(),
+  metrics: await page.$$eval("#metrics tr", (rows) => rows.map((r) => [r.querySelector("th small").textContent, r.querySelector("td").textContent])) };
+out.downloads = await page.evaluate(async () => {
+  const glb = new Uint8Array(await (await fetch(document.getElementById("dl-glb").href)).arrayBuffer());
+  const json = await (await fetch(document.getElementById("dl-json").href)).json();
+  return { glb: String.fromCharCode(...glb.slice(0, 4)), glbName: document.getElementById("dl-glb").download,
+    jsonFrames: json.frames.time.length, reference: json.reference.dof.length };
+});
+await page.click("#play"); // pause
+out.pause = { paused: await page.getAttribute("body", "data-paused"), rate: await rate() };
+await scrub(500); await page.waitForTimeout(600);
+out.scrub = { half: await time(), duration: Number((await page.textContent("#time")).split("/")[1].replace("s", "")) };
+out.speed = {};
+for (const speed of ["2", "0.25"]) {
+  await page.selectOption("#speed", speed); await scrub(0); await page.click("#play");
+  out.speed[speed] = await rate();
+  await page.click("#play");
+}
+await page.selectOption("#speed", "1");
+await page.uncheck("#loop"); await scrub(970); await page.waitForTimeout(200);
+await page.click("#play"); await page.waitForTimeout(1500);
+out.noLoop = await time();
+await page.click("#play"); // paused at the end: scrub to the grasp and look
+await scrub(650);
+const views = {};
+for (const name of ["front", "thumb", "top"]) {
+  await page.click(`#view-${name}`);
+  views[name] = await shot(`view-${name}`);
+}
+out.views = { distinct: new Set(Object.values(views)).size, view: await page.getAttribute("body", "data-view") };
+await page.click("#view-thumb");
+const withGhost = await shot("ghost-on");
+await page.uncheck("#ghost");
+const without = await shot("ghost-off");
+out.ghostChanges = withGhost !== without;
+await page.check("#ghost");
+await page.selectOption("#side", "left"); await page.selectOption("#skeleton", "webxr");
+await page.selectOption("#shape", "cube"); await page.fill("#scale", "0.9");
+await page.click("#go");
+await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 });
+await scrub(650);
+out.left = await page.evaluate(async () => {
+  const glb = new Uint8Array(await (await fetch(document.getElementById("dl-glb").href)).arrayBuffer());
+  const len = new DataView(glb.buffer).getUint32(12, true);
+  const doc = JSON.parse(new TextDecoder().decode(glb.slice(20, 20 + len)));
+  return { side: doc.extras.side, wrist: doc.nodes.some((n) => n.name === "index-finger-phalanx-proximal") };
+});
+await shot("left-cube");
+out.left.colours = await colours();
+out.left.status = await page.textContent("#status");
+console.log(JSON.stringify(out));
+await browser.close();
