@@ -10,6 +10,9 @@ STAMP := $(VENV)/.installed
 SERVE_VENV := .venv-serve
 SERVE_STAMP := $(SERVE_VENV)/.installed
 WEB_STAMP := web/node_modules/.installed
+# Blender as the bpy module, for tests/test_blender.py: its own venv, as bpy pins numpy < 2.
+BLENDER_VENV := .venv-blender
+BLENDER_STAMP := $(BLENDER_VENV)/.installed
 # The viewer's bundle, built from web/src (tests/test_viewer.py checks the committed copy).
 BUNDLE ?= server/mimicgrasp/server/static/viewer.js
 # Debian packages the tests drive for real: the browser (tests/test_viewer.py), the proxy
@@ -32,6 +35,11 @@ $(SERVE_STAMP): pyproject.toml $(wildcard setup.py)
 $(WEB_STAMP): web/package.json web/package-lock.json
 	cd web && npm ci --no-audit --no-fund --loglevel=error
 	touch $(WEB_STAMP)
+
+$(BLENDER_STAMP):
+	$(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install --quiet bpy==5.0.1
+	touch $(BLENDER_STAMP)
 
 # Installs what is missing with apt-get when run as root; otherwise says what to install.
 system-deps:
@@ -80,7 +88,7 @@ bundle: $(WEB_STAMP)
 	cd web && node_modules/.bin/esbuild src/viewer.js --bundle --minify --format=esm --target=es2020 \
 	  --legal-comments=none --log-level=warning --outfile=$(abspath $(BUNDLE))
 
-test: system-deps lint $(WEB_STAMP)
+test: system-deps lint $(WEB_STAMP) $(BLENDER_STAMP)
 	$(PY) -m pytest -n 2
 
 test-slow: $(STAMP)
@@ -91,4 +99,4 @@ serve: $(SERVE_STAMP)
 	$(SERVE_VENV)/bin/mimicgrasp-server --host $(HOST) --port $(PORT) --policies policies
 
 clean:
-	rm -rf $(VENV) $(SERVE_VENV) web/node_modules .mypy_cache .ruff_cache .pytest_cache
+	rm -rf $(VENV) $(SERVE_VENV) $(BLENDER_VENV) web/node_modules .mypy_cache .ruff_cache .pytest_cache

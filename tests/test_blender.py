@@ -20,7 +20,7 @@ from mimicgrasp.core.gltf import bone_names
 from . import glbutil
 from .test_glb import _glb
 from .test_rig import WEBXR
-from .test_server import client, policy_dir  # noqa: F401  (fixtures)
+from .test_server import client  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "blender" / "import_glb.py"

@@ -13,7 +13,7 @@ from mimicgrasp.core.rig import driven_names
 
 from . import glbutil
 from .test_glb import _glb
-from .test_server import client, policy_dir  # noqa: F401  (fixtures)
+from .test_server import client  # noqa: F401  (fixture)
 
 WEBXR = [
     "wrist",

@@ -11,15 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from .test_server import policy_dir  # noqa: F401
 from .test_server_uvicorn import running_server
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_viewer_page_interactions(policy_dir: Path, tmp_path: Path) -> None:  # noqa: F811
+def test_viewer_page_interactions(policy_dir: Path, tmp_path: Path) -> None:
     if shutil.which("chromium") is None:
-        pytest.fail("Debian's chromium is missing: .ci/run installs it (apt-get install chromium)")
+        pytest.fail("Debian's chromium is missing: make test installs it (make system-deps)")
     with running_server(policy_dir) as base:
         out = subprocess.run(
             ["node", str(ROOT / "web" / "viewer_page.mjs"), f"{base}/", str(tmp_path)],

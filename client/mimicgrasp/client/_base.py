@@ -94,18 +94,22 @@ class BaseClient:
         seed: int = 0,
         fps: int = 30,
         skeleton: str = "native",
+        side: str = "right",
+        root: str = "world",
         include_reference: bool = False,
     ) -> GraspRequest:
         """Every field of the request (docs/API.md "POST /grasp"), validated locally: a cheap
         mistake fails here, with the server's own message. ``position`` is the object's
-        centre (x, y) on the table in metres, ``yaw`` its rotation about up in radians."""
+        centre (x, y) on the table in metres, ``yaw`` its rotation about up in radians;
+        ``side`` the hand ("right" or "left"), ``root`` "world" or "wrist" (a hand-local clip)."""
         data = {
             "object": {"shape": shape, "scale": scale, "position": _plain(position), "yaw": yaw},
-            "hand": {"finger_scale": _plain(finger_scale)},
+            "hand": {"finger_scale": _plain(finger_scale), "side": side},
             "policy": policy,
             "seed": seed,
             "fps": fps,
             "skeleton": skeleton,
+            "root": root,
             "include_reference": include_reference,
         }
         try:

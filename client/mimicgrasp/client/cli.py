@@ -43,6 +43,8 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
         "policy": a.policy,
         "fps": a.fps,
         "skeleton": a.skeleton,
+        "side": a.side,
+        "root": a.root,
     }
     out = Path(a.output)
     if out.suffix.lower() == ".glb":
@@ -69,6 +71,8 @@ BATCH_COLUMNS = (
     "policy",
     "fps",
     "skeleton",
+    "side",
+    "root",
     "x",
     "y",
     "yaw",
@@ -82,6 +86,7 @@ _COLUMN_OF_FIELD = {
     "object.position": "x",
     "object.yaw": "yaw",
     "hand.finger_scale": "finger_scale",
+    "hand.side": "side",
 }
 
 
@@ -118,6 +123,8 @@ def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> GraspRequest
             policy=(cells.get("policy") or "").strip() or "default",
             fps=get("fps", int, 30),
             skeleton=(cells.get("skeleton") or "").strip() or "native",
+            side=(cells.get("side") or "").strip() or "right",
+            root=(cells.get("root") or "").strip() or "world",
         )
     except MimicGraspClientError as exc:
         problem = getattr(exc, "problem", {})
@@ -225,7 +232,14 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--policy", default="default")
     g.add_argument("--fps", type=int, default=30)
-    g.add_argument("--skeleton", default="native", help="GLB bone names: native or mixamo")
+    g.add_argument(
+        "--skeleton",
+        default="native",
+        choices=("native", "mixamo", "webxr", "vrm"),
+        help="GLB bone names",
+    )
+    g.add_argument("--side", default="right", choices=("right", "left"), help="which hand")
+    g.add_argument("--root", default="world", choices=("world", "wrist"), help="wrist: a hand-local clip")
     g.add_argument("-o", "--output", required=True, help="output file, .glb or .json")
     b = sub.add_parser(
         "batch",
