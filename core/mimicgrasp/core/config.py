@@ -18,13 +18,16 @@ MAX_QVEL = 500.0
 @dataclass(frozen=True)
 class SolverConfig:
     """MuJoCo options. Elliptic friction cones with a high impratio keep grasped objects
-    from creeping out of the hand (MuJoCo documentation, "Contact")."""
+    from creeping out of the hand (MuJoCo documentation, "Contact"). Sparse constraint
+    Jacobians: the same physics (to rounding) at 0.8x the cost of dense ones, which MuJoCo
+    picks for a model this small (docs/DESIGN.md "Physics cost")."""
 
     integrator: int = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     cone: int = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     impratio: float = 10.0
     iterations: int = 50
     ls_iterations: int = 20
+    jacobian: int = int(mujoco.mjtJacobian.mjJAC_SPARSE)
 
 
 SOLVER = SolverConfig()

@@ -3,7 +3,10 @@ runs a policy through the environment here and gets the trajectory and all metri
 
 from __future__ import annotations
 
+import threading
 import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -164,6 +167,60 @@ def rollout(
         rec.add_step(state, res)
     traj = rec.trajectory()
     return RolloutResult(obj, hand, ref, seed, traj, episode_metrics(traj, obj, ref))
+
+
+@dataclass(frozen=True)
+class RolloutJob:
+    """One episode of ``rollout_many``: rollout's arguments but the policy."""
+
+    obj: ObjectSpec
+    hand: HandSpec | None = None
+    seed: int = 0
+    reference: Reference | None = None
+    setting: str = "ours"
+    record_obs: bool = False
+    reward: bool = True
+
+
+def rollout_many(
+    policy: Callable[[], Policy],
+    jobs: Sequence[RolloutJob],
+    threads: int,
+    *,
+    deadline: float | None = None,
+) -> list[RolloutResult]:
+    """``rollout`` of every job, in ``threads`` threads of this process; results in job order,
+    each the same, bit for bit, as a rollout run alone (every episode has its own MjData; the
+    compiled scenes are read only). The physics and the policy's inference release the GIL
+    (env.Kernel.advance, onnxruntime), so threads use the cores a batch of grasps needs
+    without a process each. ``policy`` makes each thread's policy, called once per thread:
+    ``lambda: onnx_policy`` shares one OnnxPolicy (its ``act`` is safe in several threads); a
+    policy that keeps state across an episode's steps (the baselines) needs one per thread.
+    The first failure (divergence, a bad policy output, ``deadline`` passed) is raised."""
+    if threads < 1:
+        raise InvalidInputError(f"threads must be at least 1, got {threads}")
+    local = threading.local()
+
+    def run(job: RolloutJob) -> RolloutResult:
+        pol = getattr(local, "policy", None)
+        if pol is None:
+            pol = local.policy = policy()
+        return rollout(
+            pol,
+            job.obj,
+            job.hand,
+            reference=job.reference,
+            seed=job.seed,
+            setting=job.setting,
+            record_obs=job.record_obs,
+            reward=job.reward,
+            deadline=deadline,
+        )
+
+    if threads == 1 or len(jobs) <= 1:
+        return [run(j) for j in jobs]
+    with ThreadPoolExecutor(min(threads, len(jobs)), thread_name_prefix="rollout") as pool:
+        return list(pool.map(run, jobs))
 
 
 def episode_metrics(traj: Trajectory, obj: ObjectSpec, ref: Reference) -> GraspMetrics:

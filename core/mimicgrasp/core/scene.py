@@ -61,6 +61,7 @@ def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
     spec.option.impratio = SOLVER.impratio
     spec.option.iterations = SOLVER.iterations
     spec.option.ls_iterations = SOLVER.ls_iterations
+    spec.option.jacobian = SOLVER.jacobian
     world = spec.worldbody
     world.add_light(pos=[0.0, -0.3, 0.8], dir=[0.0, 0.3, -0.8])
     add_table(world, obj.solid)
