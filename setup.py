@@ -1,7 +1,8 @@
 """The one C extension, mimicgrasp.core._step (env.py's sense + observe, compiled); all
 other packaging is in pyproject.toml. It builds against the headers and library of the
-MuJoCo wheel named in [build-system] (the same version the project pins), and is optional:
-where it cannot build, env.py runs the same steps in numpy."""
+MuJoCo wheel named in [build-system] (the same version the project pins). It is required:
+the compiled step is the one path the environment runs (docs/DESIGN.md "Environment"), so an
+install without a C compiler fails here rather than serving at 1.7x the cost."""
 
 from __future__ import annotations
 
@@ -31,7 +32,6 @@ setup(
             ]
             if _LIBS
             else [],
-            optional=True,
         )
     ]
 )

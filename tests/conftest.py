@@ -43,8 +43,9 @@ def metric_value(text: str, name: str) -> float:
 
 
 # A stack arena this small runs out inside the constraint solver once the fingers touch a
-# lambda 0.75 ball (MuJoCo's fatal error "mj_stackAlloc: out of memory", near step 75).
-SMALL_ARENA_BYTES = 25_000
+# lambda 0.75 ball (MuJoCo's fatal error "mj_stackAlloc: out of memory", near step 75; sparse
+# constraint Jacobians need less than dense ones did).
+SMALL_ARENA_BYTES = 13_000
 
 
 def starve_arena(monkeypatch: pytest.MonkeyPatch, obj: ObjectSpec, hand: HandSpec | None = None) -> None:

@@ -21,7 +21,7 @@ CELLS = [("sphere", 0.75, 1.0), ("cube", 0.5, 0.8), ("cylinder", 1.2, (0.7, 1.0,
 
 
 def test_the_extension_is_built_and_used() -> None:
-    # The build makes it optional (no compiler: numpy); this project's install must build it.
+    # The one path the environment runs (setup.py builds it; the install fails without it).
     assert env.kernel_available()
     state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
     assert state.kernel is not None
@@ -64,10 +64,10 @@ def test_a_step_result_is_not_overwritten_by_the_next_step() -> None:
     assert np.array_equal(first.sensed.tip_distance, kept[2])
 
 
-def test_pure_python_switch_gives_the_same_episode(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_numpy_reference_gives_the_same_episode(monkeypatch: pytest.MonkeyPatch) -> None:
     obj = ObjectSpec("cube", 0.75)
     compiled = rollout(CurlUntilContactPolicy(), obj, seed=4)
-    monkeypatch.setenv("MIMICGRASP_PURE_PYTHON", "1")
+    monkeypatch.setattr(env, "NUMPY_REFERENCE", True)
     state, _ = env.reset(np.random.default_rng(0), obj)
     assert state.kernel is None and not env.kernel_available()
     numpy_only = rollout(CurlUntilContactPolicy(), obj, seed=4)
@@ -125,14 +125,14 @@ def _reference_episode(obj: ObjectSpec) -> tuple[int, str]:
     return -1, ""
 
 
-@pytest.mark.parametrize("pure_python", [False, True])
+@pytest.mark.parametrize("numpy_reference", [False, True])
 def test_a_mujoco_fatal_error_is_a_domain_error_and_the_process_goes_on(
-    monkeypatch: pytest.MonkeyPatch, pure_python: bool
+    monkeypatch: pytest.MonkeyPatch, numpy_reference: bool
 ) -> None:
     """MuJoCo's default handler exits the process on mju_error: from the compiled step it
     would have killed a server worker. Both paths raise SimulationFailed at the same step."""
-    if pure_python:
-        monkeypatch.setenv("MIMICGRASP_PURE_PYTHON", "1")
+    if numpy_reference:
+        monkeypatch.setattr(env, "NUMPY_REFERENCE", True)
     obj = ObjectSpec("sphere", 0.75)
     with monkeypatch.context() as m:
         starve_arena(m, obj)
@@ -141,7 +141,7 @@ def test_a_mujoco_fatal_error_is_a_domain_error_and_the_process_goes_on(
     assert f"control step {t + 1}" in message and "mj_stackAlloc" in message
     # The same process keeps stepping ordinary scenes, on the compiled path when it is on.
     state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
-    assert (state.kernel is None) == pure_python
+    assert (state.kernel is None) == numpy_reference
     for _ in range(30):
         env.step(state, np.full(N_DOFS, 1.0), reward=False)
 

@@ -9,9 +9,7 @@ bit for bit. The only randomness is the initial finger pose noise drawn in ``res
 from __future__ import annotations
 
 import functools
-import logging
 import math
-import os
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import cast
@@ -153,17 +151,21 @@ def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
 
 # -- the compiled sense + observe (_step.c) -------------------------------------------------
 
-_KERNEL_ENV = "MIMICGRASP_PURE_PYTHON"  # set to 1: sense and observe in numpy only
+# The one path in production is the compiled step (docs/DESIGN.md "Environment": MuJoCo's
+# native sensors measured 1.23x its cost). sense() and observe() above stay as its
+# definition: tests set this to True to run them instead and compare (tests/test_kernel.py).
+NUMPY_REFERENCE = False
 
 
-def _load_kernel() -> ModuleType | None:
-    """The C extension, where it was built against this MuJoCo; else None (numpy path)."""
-    log = logging.getLogger(__name__)
+def _load_kernel() -> ModuleType:
+    """The C extension, built by setup.py against this MuJoCo; an ImportError otherwise."""
     try:
         from . import _step  # type: ignore[attr-defined]
     except ImportError as exc:
-        log.warning("the compiled step is not built (%s): sense and observe run in numpy", exc)
-        return None
+        raise ImportError(
+            f"mimicgrasp.core._step is not built ({exc}): install the project with a C compiler "
+            "(pip install -e . builds it against the pinned MuJoCo)"
+        ) from exc
     lay = _step.layout()
     expected = {
         "n_tips": len(FINGERS),
@@ -173,13 +175,11 @@ def _load_kernel() -> ModuleType | None:
     }
     wrong = {k: (lay[k], v) for k, v in expected.items() if lay[k] != v}
     if wrong:
-        log.warning("the compiled step does not match (built, running: %s): numpy instead", wrong)
-        return None
+        raise ImportError(
+            f"mimicgrasp.core._step was built for another core or MuJoCo (built, running: {wrong}):"
+            " reinstall the project to rebuild it"
+        )
     return cast(ModuleType, _step)
-
-
-def _use_kernel() -> bool:
-    return os.environ.get(_KERNEL_ENV, "") not in ("1", "true", "yes")
 
 
 class Kernel:
@@ -190,8 +190,6 @@ class Kernel:
     __slots__ = ("_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_sense")
 
     def __init__(self, state: EnvState) -> None:
-        if _KERNEL is None:
-            raise RuntimeError("the compiled step (mimicgrasp.core._step) is not available")
         lay = _LAYOUT
         sc, d = state.scene, state.data
         self._out = np.zeros(lay["out_size"])
@@ -278,13 +276,13 @@ class Kernel:
             raise InvalidInputError(
                 f"replay takes at most one episode of [n, {N_DOFS}] actions, got {a.shape}"
             )
-        if _KERNEL.replay(self._addr, a.ctypes.data, a.shape[0]) == 3:  # type: ignore[union-attr]
+        if _KERNEL.replay(self._addr, a.ctypes.data, a.shape[0]) == 3:
             raise _simulation_failed(-1, self.fatal_message())
 
     @staticmethod
     def fatal_message() -> str:
         """The MuJoCo fatal error that this thread's last compiled physics met."""
-        message: str = _KERNEL.fatal_message()  # type: ignore[union-attr]
+        message: str = _KERNEL.fatal_message()
         return message
 
     def result(self) -> tuple[Sensed, np.ndarray]:
@@ -315,19 +313,18 @@ _KERNEL_OFFSETS = (
     "tip_to_surface",
 )
 _KERNEL = _load_kernel()
-_LAYOUT: dict[str, int] = {} if _KERNEL is None else _KERNEL.layout()  # read once
-if _KERNEL is not None:
-    _O_JOINT_POS = slice(_LAYOUT["out_joint_pos"], _LAYOUT["out_joint_pos"] + 3 * N_JOINTS)
-    _O_TIPS = slice(_LAYOUT["out_tips"], _LAYOUT["out_tips"] + 3 * len(FINGERS))
-    _O_TIP_VEC = slice(_LAYOUT["out_tip_vec"], _LAYOUT["out_tip_vec"] + 3 * len(FINGERS))
-    _O_TIP_DIST = slice(_LAYOUT["out_tip_distance"], _LAYOUT["out_tip_distance"] + len(FINGERS))
-    _O_TOUCHING = slice(_LAYOUT["out_touching"], _LAYOUT["out_touching"] + len(FINGERS))
-    _O_CENTROID, _O_PEN = _LAYOUT["out_centroid"], _LAYOUT["out_penetration"]
+_LAYOUT: dict[str, int] = _KERNEL.layout()  # read once
+_O_JOINT_POS = slice(_LAYOUT["out_joint_pos"], _LAYOUT["out_joint_pos"] + 3 * N_JOINTS)
+_O_TIPS = slice(_LAYOUT["out_tips"], _LAYOUT["out_tips"] + 3 * len(FINGERS))
+_O_TIP_VEC = slice(_LAYOUT["out_tip_vec"], _LAYOUT["out_tip_vec"] + 3 * len(FINGERS))
+_O_TIP_DIST = slice(_LAYOUT["out_tip_distance"], _LAYOUT["out_tip_distance"] + len(FINGERS))
+_O_TOUCHING = slice(_LAYOUT["out_touching"], _LAYOUT["out_touching"] + len(FINGERS))
+_O_CENTROID, _O_PEN = _LAYOUT["out_centroid"], _LAYOUT["out_penetration"]
 
 
 def kernel_available() -> bool:
-    """Whether sense and observe run compiled (the C extension was built and matches)."""
-    return _KERNEL is not None and _use_kernel()
+    """Whether sense and observe run compiled (always, unless a test runs the reference)."""
+    return not NUMPY_REFERENCE
 
 
 _S = obs_mod.SLICES
@@ -376,7 +373,9 @@ def reset(
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
     state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
-    if _KERNEL is not None and _use_kernel() and Kernel.fits(scene):
+    if not NUMPY_REFERENCE:
+        if not Kernel.fits(scene):
+            raise RuntimeError("the scene's servos are not laid out as the compiled step writes them")
         state.kernel = Kernel(state)
         s, obs = state.kernel.sense(0, first=True)
     else:
