@@ -3,8 +3,10 @@
 Each cut is a change to the compiled scene (its options, a geom's collision bits or condim).
 For each, side by side in one run:
 
-- speed: mj_step's own time (``MjData.timer``) over every closed-loop episode of the quality
-  grid, per episode, and over that of ``before`` (the physics as it was before these cuts);
+- speed: the CPU time of one closed-loop episode of the default policy (policy, physics,
+  sensing) on three cells (sphere 0.75, cube 1.0, cylinder 0.3), the cuts taking turns
+  round by round (these shared cores drift by tens of percent within a minute), the least
+  of the rounds, and that over ``before`` (the physics as it was before these cuts);
 - quality: the default policy on the target cells of ``mimicgrasp-eval`` (evaluate.TARGET_GROUPS:
   the paper's cells and the hands), mean Sim, hold success and worst penetration per group,
   and any diverged episode.
@@ -12,12 +14,13 @@ For each, side by side in one run:
 The cuts act on the scene that ``scene.build_scene`` makes today, so ``current`` is what ships
 and ``before`` restores the settings that these cuts replaced.
 
-Run: .venv/bin/python bench/physics_cuts.py [--episodes 3] [--cuts before current ls5 ...]
+Run: .venv/bin/python bench/physics_cuts.py [--episodes 3] [--rounds 5] [--cuts before current ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import functools
@@ -33,6 +36,7 @@ import mujoco
 import numpy as np
 
 from mimicgrasp.core import env, scene
+from mimicgrasp.core.config import CONTROL_DT_S
 from mimicgrasp.core.errors import SimulationDiverged
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import ObjectSpec
@@ -92,6 +96,13 @@ CUTS: dict[str, Cut] = {
     "object condim 3": _both(BEFORE, _geom("object", condim=3)),
     # bodies at rest
     "sleep": _both(BEFORE, _sleep),
+    # the timestep: 4 ms x 5 physics steps a control step (the same 20 ms control step; the
+    # policies' contract records 2 ms x 10, so this cut would refuse every shipped policy)
+    "timestep 4 ms x 5": _both(BEFORE, _opt(timestep=0.004)),
+    # on top of what ships
+    "current + ls_tolerance 0.1": _opt(ls_tolerance=0.1),
+    "current + impratio 5": _opt(impratio=5.0),
+    "current + no hand-table contact": _geom("table", conaffinity=2),
 }
 
 
@@ -138,6 +149,11 @@ def _policy() -> OnnxPolicy:
 def _install(cut: Cut) -> None:
     global _CUT
     _CUT = cut
+    probe = copy.copy(_ORIGINAL_BUILD(HandSpec(), ObjectSpec()).model)
+    cut(probe)
+    # The control step stays 20 ms: a cut of the timestep takes fewer physics steps a control
+    # step (env reads SUBSTEPS when it builds an episode's compiled step).
+    setattr(env, "SUBSTEPS", round(CONTROL_DT_S / probe.opt.timestep))  # noqa: B010
     _cut_scene.cache_clear()
     # rollout() calls env.reset, which calls env's build_scene: both swapped in this process.
     setattr(env, "build_scene", _cut_scene)  # noqa: B010
@@ -147,7 +163,6 @@ def _install(cut: Cut) -> None:
 @dataclass
 class CutResult:
     groups: dict[str, tuple[float, float, float]]  # target group -> Sim, hold, worst pen mm
-    step_s: float  # mj_step seconds per episode (diverged ones left out)
     diverged: int
     episodes: int
 
@@ -171,33 +186,60 @@ def measure(cut: Cut, episodes: int, workers: int) -> CutResult:
             float(np.mean([r[4] for r in rs])),
             float(max(r[5] for r in rs)),
         )
-    ok = [r for r in rows if not r[7]]
-    return CutResult(groups, float(np.mean([r[6] for r in ok])), sum(r[7] for r in rows), len(rows))
+    return CutResult(groups, sum(r[7] for r in rows), len(rows))
+
+
+SPEED_CELLS = (ObjectSpec("sphere", 0.75), ObjectSpec("cube", 1.0), ObjectSpec("cylinder", 0.3))
+
+
+def speed(names: list[str], rounds: int) -> dict[str, float]:
+    """CPU seconds of this thread per closed-loop episode of each cut (a served grasp's cost
+    but the HTTP: policy, physics, sensing), the least over ``rounds`` interleaved rounds;
+    CPU time, not wall time, so that another process taking the core does not count. An
+    episode that diverges counts up to its divergence."""
+    best = dict.fromkeys(names, float("inf"))
+    for _ in range(rounds):
+        for name in names:
+            _install(CUTS[name])
+            total = 0.0
+            for obj in SPEED_CELLS:
+                t0 = time.thread_time()
+                with contextlib.suppress(SimulationDiverged):  # counted up to where it broke
+                    rollout(_policy(), obj, seed=0, reward=False)
+                total += time.thread_time() - t0
+            best[name] = min(best[name], total / len(SPEED_CELLS))
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=3, help="episodes per target cell")
+    ap.add_argument("--episodes", type=int, default=3, help="episodes per target cell (0: speed only)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the speed figure")
     ap.add_argument("--cuts", nargs="+", default=list(CUTS), choices=list(CUTS))
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; MuJoCo {mujoco.__version__}")
     names = list(dict.fromkeys(["before", *args.cuts]))
     results = {}
     t0 = time.perf_counter()
-    for name in names:
+    for name in names if args.episodes > 0 else []:
         results[name] = measure(CUTS[name], args.episodes, args.workers)
-    base = results["before"].step_s
-    head = "| cut | mj_step ms / episode | vs before | " + " | ".join(
+    fast = speed(names, args.rounds)
+    base = fast["before"]
+    head = "| cut | CPU ms / episode | vs before | " + " | ".join(
         f"{g}: Sim / hold / pen" for g in TARGET_GROUPS
     )
     print(f"{args.episodes} episodes a target cell, {time.perf_counter() - t0:.0f} s\n")
     print(head + " | diverged |")
     print("|---" * (len(TARGET_GROUPS) + 4) + "|")
-    for name, r in results.items():
+    for name in names:
+        cost = f"{fast[name] * 1e3:.1f} | {fast[name] / base:.2f}x"
+        r = results.get(name)
+        if r is None:
+            print(f"| {name} | {cost} |" + " – |" * (len(TARGET_GROUPS) + 1))
+            continue
         cells = " | ".join(f"{s:.1%} / {h:.0%} / {p:.1f}" for s, h, p in r.groups.values())
-        speed = f"{r.step_s * 1e3:.1f} | {r.step_s / base:.2f}x"
-        print(f"| {name} | {speed} | {cells} | {r.diverged} / {r.episodes} |")
+        print(f"| {name} | {cost} | {cells} | {r.diverged} / {r.episodes} |")
 
 
 if __name__ == "__main__":

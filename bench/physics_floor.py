@@ -1,0 +1,137 @@
+"""A served grasp against the lean capsule-hand floor, and grasps per second per core.
+
+- the floor: bench/lean_hand_floor.xml (a palm fixed in space, 20 hinge joints with position
+  servos, capsules, a free ball and a floor, at the same 2 ms step), mj_step from Python
+  after 500 warm-up steps from its initial state, for the grasp's simulated duration;
+- p50 of an uncached JSON /grasp on one worker (bench/server.py's server, pinned to one
+  core with this process), sampled alternately with the floor; with ``--before DIR``, a
+  server running the code of DIR (e.g. ``git archive main | tar -x -C DIR``) too, its
+  requests alternated with the others, so that the ratios before and after are side by side;
+- grasps per second of rollout.rollout_many in one process with 1 thread and with one
+  thread per core, and that per core.
+
+Run: .venv/bin/python bench/physics_floor.py [--requests 30] [--before /tmp/base]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import mujoco
+
+from mimicgrasp.core.config import SUBSTEPS, TIMESTEP_S
+from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.parallel import available_cores
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.reference import load_default_reference
+from mimicgrasp.core.rollout import RolloutJob, rollout_many
+
+sys.path.insert(0, str(Path(__file__).parent))
+import server as served  # a sibling script: its server process
+
+LEAN_FLOOR = Path(__file__).parent / "lean_hand_floor.xml"
+BODY = {"object": {"shape": "sphere", "scale": 0.75}, "seed": 0}
+
+
+def lean_floor(duration_s: float) -> float:
+    """Wall seconds of the lean hand's mj_step for ``duration_s`` simulated, after 500
+    warm-up steps from its initial state."""
+    m = mujoco.MjModel.from_xml_path(str(LEAN_FLOOR))
+    d = mujoco.MjData(m)
+    mujoco.mj_step(m, d, nstep=500)
+    n = round(duration_s / m.opt.timestep)
+    t0 = time.perf_counter()
+    mujoco.mj_step(m, d, nstep=n)
+    return time.perf_counter() - t0
+
+
+@contextlib.contextmanager
+def _code_of(tree: Path | None) -> Iterator[None]:
+    """Processes started in the block import the project from ``tree`` (None: this one)."""
+    if tree is None:
+        yield
+        return
+    before = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = ":".join(str(tree / p) for p in ("core", "trainer", "server", "client"))
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["PYTHONPATH"]
+        else:
+            os.environ["PYTHONPATH"] = before
+
+
+def latency(policies: Path, requests: int, before: Path | None) -> dict[str, tuple[float, float]]:
+    """Per server: (p50 of /grasp, p50 of the floor sampled just before each request)."""
+    ref = load_default_reference()
+    duration = ref.n_steps * SUBSTEPS * TIMESTEP_S
+    core = min(os.sched_getaffinity(0))
+    trees = {"after": None} if before is None else {"before": before, "after": None}
+    with contextlib.ExitStack() as stack:
+        bases = {}
+        for name, tree in trees.items():
+            with _code_of(tree):
+                bases[name] = stack.enter_context(
+                    served.server(policies, 1, concurrency=1, cache_entries=0, core=core)  # type: ignore[attr-defined]
+                )
+        allowed = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {core})
+        clients = {k: stack.enter_context(httpx.Client(base_url=b, timeout=60)) for k, b in bases.items()}
+        try:
+            for c in clients.values():
+                c.post("/grasp", json=BODY).raise_for_status()  # warm-up
+            times: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in clients}
+            for _ in range(requests):
+                for name, c in clients.items():
+                    times[name][1].append(lean_floor(duration))
+                    t0 = time.perf_counter()
+                    r = c.post("/grasp", json=BODY)
+                    times[name][0].append(time.perf_counter() - t0)
+                    r.raise_for_status()
+        finally:
+            os.sched_setaffinity(0, allowed)
+    return {k: (statistics.median(g), statistics.median(f)) for k, (g, f) in times.items()}
+
+
+def grasps_per_second(policies: Path, threads: int, n: int = 16) -> float:
+    policy = OnnxPolicy(policies / "default.onnx")
+    jobs = [RolloutJob(ObjectSpec("sphere", 0.75), seed=k, reward=False) for k in range(n)]
+    rollout_many(lambda: policy, jobs[:threads], threads)  # scenes compiled, threads warm
+    t0 = time.perf_counter()
+    rollout_many(lambda: policy, jobs, threads)
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policies", type=Path, default=Path("policies").resolve())
+    ap.add_argument("--requests", type=int, default=30)
+    ap.add_argument("--before", type=Path, help="a tree with the earlier code, served side by side")
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; MuJoCo {mujoco.__version__}")
+    for name, (grasp, floor) in latency(args.policies, args.requests, args.before).items():
+        print(
+            f"{name}: p50 uncached JSON /grasp, 1 worker: {grasp * 1e3:.1f} ms; lean floor"
+            f" {floor * 1e3:.1f} ms; ratio {grasp / floor:.2f}x"
+        )
+    cores = available_cores()
+    one = grasps_per_second(args.policies, 1)
+    many = grasps_per_second(args.policies, cores)
+    print(
+        f"rollout_many: 1 thread {one:.1f} grasps/s; {cores} threads {many:.1f} grasps/s"
+        f" = {many / one:.2f}x, {many / cores:.1f} grasps/s per core"
+    )
+
+
+if __name__ == "__main__":
+    main()
