@@ -7,7 +7,7 @@ physics step, and which geom pairs touch (the share of physics steps with that p
 contact list). Then the lean capsule-hand floor (the issue's yardstick) per simulated
 second, for scale.
 
-Run: .venv/bin/python bench/physics_profile.py [--cells sphere:0.75 cube:1.0 ...]
+Run: .venv/bin/python bench/physics_profile.py [--cells sphere:0.75 cube:1.0 ...] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -148,11 +148,16 @@ def _row(label: str, values: list[float], fmt: str, tail: str = "") -> str:
     return f"| {label} | " + " | ".join(format(v, fmt) for v in values) + f" | {tail}"
 
 
-def report(cells: list[ObjectSpec], policy: OnnxPolicy) -> list[str]:
+def report(cells: list[ObjectSpec], policy: OnnxPolicy, repeats: int = 3) -> list[str]:
+    """The tables; each time the least over ``repeats`` runs of the same (deterministic)
+    episode, since a shared core's preemptions land inside MuJoCo's wall-clock timers."""
     out: list[str] = []
     dt = 0.0
     for obj in cells:
         r = profile_cell(policy, obj)
+        for _ in range(repeats - 1):
+            again = profile_cell(policy, obj)
+            r.time = {ph: np.minimum(r.time[ph], again.time[ph]) for ph in PHASES}
         dt = r.dt
         total = sum(float(a[0]) for a in r.time.values())
         n_all = sum(r.steps.values())
@@ -179,7 +184,7 @@ def report(cells: list[ObjectSpec], policy: OnnxPolicy) -> list[str]:
     ref = load_default_reference()
     duration = ref.n_steps * SUBSTEPS * dt
     for keyframe, words in ((False, "at rest, open"), (True, "closed on the ball (its keyframe)")):
-        floor = lean_floor_per_sim_second(keyframe=keyframe)
+        floor = min(lean_floor_per_sim_second(keyframe=keyframe) for _ in range(repeats))
         out.append(
             f"lean capsule-hand floor, {words}: {floor * 1e3:.2f} ms per simulated second;"
             f" x the grasp's {duration:.2f} s = {floor * duration * 1e3:.1f} ms"
@@ -191,10 +196,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", type=Path, default=Path("policies/default.onnx"))
     ap.add_argument("--cells", nargs="+", default=["sphere:0.75", "cube:1.0", "cylinder:0.3"])
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each episode (the least time counts)")
     args = ap.parse_args()
     cells = [ObjectSpec(c.split(":")[0], float(c.split(":")[1])) for c in args.cells]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; MuJoCo {mujoco.__version__}")
-    for line in report(cells, OnnxPolicy(args.policy)):
+    for line in report(cells, OnnxPolicy(args.policy), args.repeats):
         print(line)
 
 
