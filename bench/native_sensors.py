@@ -195,7 +195,8 @@ def measure(rounds: int, policies: Path) -> list[str]:
         # compiled
         state, _ = env.reset(np.random.default_rng(0), OBJ)
         kernel = state.kernel
-        assert kernel is not None, "the compiled step is not built"
+        if kernel is None:
+            raise RuntimeError("the compiled step is not in use (env.NUMPY_REFERENCE is set)")
         ref_obs, ref_s = [], []
         t0 = time.perf_counter()
         for t, a in enumerate(actions):
