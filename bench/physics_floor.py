@@ -32,7 +32,7 @@ import mujoco
 
 from mimicgrasp.core.config import SUBSTEPS, TIMESTEP_S
 from mimicgrasp.core.objects import ObjectSpec
-from mimicgrasp.core.parallel import available_cores
+from mimicgrasp.core.parallel import available_cores, one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import RolloutJob, rollout_many
@@ -154,6 +154,7 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=30)
     ap.add_argument("--before", type=Path, help="a tree with the earlier code, served side by side")
     args = ap.parse_args()
+    one_blas_thread()  # as the server does: idle BLAS threads would spin on the rollout cores
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; MuJoCo {mujoco.__version__}")
     for name, (grasp, floor, grasp_cpu, floor_cpu) in latency(
         args.policies, args.requests, args.before
