@@ -112,11 +112,6 @@ def test_every_document_named_exists() -> None:
 _OUTSIDE = re.compile(r"\.\./shared|(?<![\w.])shared/METHOD|/work/|seed/000_")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="docs/DESIGN.md still names ../shared/METHOD.md (another helper's file): it must name "
-    "docs/METHOD.md; then this mark goes",
-)
 def test_nothing_points_outside_the_repository() -> None:
     files = _tracked(
         "*.md", "*.py", "*.toml", "*.mjs", "*.yml", "*.yaml", "Makefile", "Dockerfile", ".ci/run"
