@@ -10,8 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from mimicgrasp.core.joints import markdown_table
 from mimicgrasp.trainer.evaluate import runs_page
 

@@ -1,4 +1,6 @@
-"""The web viewer in a real browser: headless Chromium against uvicorn on loopback."""
+"""The web viewer as a product page, in headless Chromium over the DevTools protocol against
+uvicorn on loopback: the scene on load, playback, camera presets, the reference ghost, hand
+side and skeleton, downloads, explained metrics, screenshots that are not blank."""
 
 from __future__ import annotations
 
@@ -14,26 +16,38 @@ from .test_server_uvicorn import running_server
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_viewer_loads_requests_and_renders_a_grasp(policy_dir: Path, tmp_path: Path) -> None:
-    chromium = shutil.which("chromium")
-    if chromium is None:
-        pytest.fail("Debian's chromium is missing: make test installs it (apt-get install chromium)")
+def test_viewer_page_interactions(policy_dir: Path, tmp_path: Path) -> None:
+    if shutil.which("chromium") is None:
+        pytest.fail("Debian's chromium is missing: make test installs it (make system-deps)")
     with running_server(policy_dir) as base:
-        shot = tmp_path / "viewer.png"
         out = subprocess.run(
-            ["node", str(ROOT / "web" / "e2e.mjs"), f"{base}/", str(shot)],
+            ["node", str(ROOT / "web" / "viewer_page.mjs"), f"{base}/", str(tmp_path)],
             capture_output=True,
             text=True,
-            timeout=180,
+            timeout=420,
             check=False,
         )
     assert out.returncode == 0, out.stderr[-2000:]
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert result["errors"] == [], result["errors"]
-    assert result["status"].startswith("playing 'grasp'"), result
-    assert result["metrics"] == 6
-    assert result["colours"] > 20, "the canvas looks blank"
-    assert shot.stat().st_size > 10_000
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["errors"] == []
+    assert got["onLoad"]["status"].startswith("playing 'grasp'") and got["onLoad"]["colours"] > 20
+    assert len(got["onLoad"]["metrics"]) == 6
+    assert all(("better" in help or "good" in help) for help, _ in got["onLoad"]["metrics"])
+    assert got["downloads"]["glb"] == "glTF" and got["downloads"]["glbName"] == "grasp.glb"
+    assert got["downloads"]["jsonFrames"] == got["downloads"]["reference"] > 0
+    assert got["pause"] == {"paused": "true", "rate": 0}
+    duration = got["scrub"]["duration"]
+    assert got["scrub"]["half"] == pytest.approx(duration / 2, abs=0.05)
+    fast, slow = got["speed"]["2"], got["speed"]["0.25"]
+    assert 1.0 < fast < 3.0 and 0.0 < slow < 0.6 and fast > 3 * slow
+    assert got["noLoop"] == pytest.approx(duration)  # without loop it stops at the end
+    assert got["views"] == {"distinct": 3, "view": "top"}
+    assert got["ghostChanges"]
+    left = got["left"]
+    assert left["side"] == "left" and left["wrist"] and left["colours"] > 20
+    assert left["status"].startswith("playing 'grasp'")
+    for name in ("view-front", "view-thumb", "view-top", "ghost-on", "left-cube"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 10_000
 
 
 def test_the_served_bundle_is_a_fresh_build_of_web_src(tmp_path: Path) -> None:
