@@ -15,13 +15,22 @@ page.on("console", (m) => { if (m.type() === "error") errors.push(m.text()); });
 page.on("pageerror", (e) => errors.push(String(e)));
 const out = { errors };
 const time = async () => Number((await page.textContent("#time")).split("/")[0]);
-// Clip seconds per wall second over 1.5 s, measured inside the page (a click from here takes
-// several of a software renderer's frames).
+// Clip seconds per wall second over at least 1.5 s, measured inside the page at animation
+// frames (the viewer writes #time once a frame, and a loaded software renderer may draw only
+// a frame or two a second): each frame's advance is taken modulo the clip's duration (the
+// clip loops) and summed, so the figure does not depend on the frame rate.
 const rate = () => page.evaluate(() => new Promise((resolve) => {
   const read = () => document.getElementById("time").textContent.split("/").map((v) => Number(v.replace("s", "")));
-  const [a, duration] = read(); const t0 = performance.now();
-  // The clip loops: what it advanced is modulo its duration (2x for 1.5 s stays below it).
-  setTimeout(() => resolve(((read()[0] - a + duration) % duration) / ((performance.now() - t0) / 1000)), 1500);
+  let start = null, last = null, advanced = 0;
+  const tick = () => {
+    const [t, duration] = read(); const now = performance.now();
+    if (start === null) start = now;
+    else advanced += (t - last + duration) % duration;
+    last = t;
+    if (now - start >= 1500) return resolve(advanced / ((now - start) / 1000));
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
 }));
 const colours = () => page.evaluate(() => {
   const c = document.getElementById("view");
