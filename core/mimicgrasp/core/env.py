@@ -341,7 +341,7 @@ def observe(state: EnvState, s: Sensed, joint_vel: np.ndarray) -> np.ndarray:
     d, sc = state.data, state.scene
     out = np.zeros(obs_mod.OBS_SIZE)
     out[_S["phase"].start] = state.phase
-    out[_S["scale"].start] = sc.obj.scale
+    out[_S["scale"].start] = sc.obj.size_factor
     out[_S["tip_distance_sum"].start] = np.maximum(s.tip_distance, 0.0).sum()
     out[_S["centroid_distance"].start] = s.centroid_distance
     out[_S["joint_pos"]] = s.joint_pos.ravel()

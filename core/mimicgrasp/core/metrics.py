@@ -7,7 +7,10 @@
 - eta = ||dc||_t' / D(lambda) (eq. 16): the fingertip-centroid offset at t', the first
   moment all five fingertips touch, over the object's size at its scale (sphere and cylinder
   diameter, cube edge), which makes eta dimensionless as the paper's division by lambda
-  intends (the object's size is lambda times its size at lambda = 1).
+  intends (the object's size is lambda times its size at lambda = 1). For a sized object
+  (docs/DESIGN.md "Object model") the size is its characteristic size, the middle of its
+  three extents. The paper's own unit, ||dc|| in metres over lambda, is ``eta_m_per_lambda``,
+  for the paper's form only.
 """
 
 from __future__ import annotations
@@ -86,6 +89,7 @@ class GraspMetrics:
     lift_mm: float  # how far the object rose above its resting height at the end
     max_penetration_mm: float  # deepest hand-object interpenetration over the episode
     fingertip_contacts: tuple[float, ...]  # per finger, fraction of post-closing steps touching
+    eta_m_per_lambda: float | None = None  # ||dc|| at t' (m) over lambda; the paper's form only
 
     def as_dict(self) -> dict[str, object]:
         return dict(self.__dict__)
@@ -118,7 +122,10 @@ def grasp_metrics(
     close_end: float,
     lift_start: float,
     lift_end: float,
+    scale: float | None = None,
 ) -> GraspMetrics:
+    """``object_size``: the object's characteristic size (m); ``scale``: its lambda, for the
+    paper's form (None for a sized object: no ``eta_m_per_lambda``)."""
     all_five = np.all(tr.touching, axis=1)
     first = int(np.argmax(all_five)) if np.any(all_five) else None
     # Without a moment of five contacts, eta is read at the end of the closing phase.
@@ -143,4 +150,5 @@ def grasp_metrics(
         lift_mm=lift * 1000.0,
         max_penetration_mm=float(np.max(tr.penetration)) * 1000.0,
         fingertip_contacts=tuple(float(v) for v in np.mean(tr.touching[k_close:], axis=0)),
+        eta_m_per_lambda=None if scale is None else float(tr.centroid_distance[k_eta]) / scale,
     )

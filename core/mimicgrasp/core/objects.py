@@ -1,6 +1,13 @@
-"""The object library (METHOD section 4): sphere, cube and cylinder with the size factor lambda.
+"""The object model (METHOD section 4, extended): every form of ``ObjectSpec``.
 
-Sizes at lambda = 1, density and friction are documented in docs/DESIGN.md "Objects".
+- the paper's form: sphere, cube and cylinder with the size factor lambda (``scale``);
+- sized primitives, full extents in metres: ``box`` (``size`` x, y, z), ``sphere``
+  (``radius``), ``cylinder`` and ``capsule`` (``radius``, ``height`` end to end, axis along
+  the object's own z), ``ellipsoid`` (``size`` x, y, z).
+
+Every form takes an ``orientation`` (x, y, z, w), a unit quaternion in the world frame, and
+rests on the table with its lowest point on it. Sizes at lambda = 1, the characteristic size,
+density and friction are documented in docs/DESIGN.md "Objects" and "Object model".
 World frame: Z up, metres; the table top is the plane z = 0.
 """
 
@@ -16,7 +23,22 @@ import numpy as np
 from .errors import InvalidObjectError
 
 Shape = Literal["sphere", "cube", "cylinder"]
-SHAPES: tuple[str, ...] = get_args(Shape)
+SHAPES: tuple[str, ...] = get_args(Shape)  # the paper's shapes, sized by lambda
+SizedShape = Literal["box", "sphere", "cylinder", "capsule", "ellipsoid"]
+SIZED_SHAPES: tuple[str, ...] = get_args(SizedShape)
+ALL_SHAPES: tuple[str, ...] = (*SHAPES, *(s for s in SIZED_SHAPES if s not in SHAPES))
+# The size fields each sized shape takes (all of them, and no other).
+SIZE_FIELDS: dict[str, tuple[str, ...]] = {
+    "box": ("size",),
+    "sphere": ("radius",),
+    "cylinder": ("radius", "height"),
+    "capsule": ("radius", "height"),
+    "ellipsoid": ("size",),
+}
+# A hand-sized object: every full extent (edge, diameter, height) within these, m. Below
+# 1.5 cm a fingertip (about 1.6 cm across) covers it; above 25 cm it is past the hand's span.
+EXTENT_MIN_M, EXTENT_MAX_M = 0.015, 0.25
+UNIT_QUAT_TOLERANCE = 1e-6  # |1 - |q|| at most this: a unit quaternion, not a rotation + scale
 
 # Characteristic size D1 at lambda = 1 (m): sphere diameter, cube edge, cylinder diameter.
 # A lambda = 0.75 sphere (7.5 cm, a baseball) is the median training object.
@@ -38,48 +60,193 @@ OBJECT_CONTYPE, OBJECT_CONAFFINITY = 2, 1
 TABLE_CONTYPE, TABLE_CONAFFINITY = 4, 3
 
 
+# The paper's shape whose lambda a sized shape reports to the policy (``size_factor``).
+_FAMILY = {
+    "box": "cube",
+    "sphere": "sphere",
+    "cylinder": "cylinder",
+    "capsule": "cylinder",
+    "ellipsoid": "sphere",
+}
+_GEOM_TYPE = {
+    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+    "cube": mujoco.mjtGeom.mjGEOM_BOX,
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+}
+# The paper's cylinder lies along world X (across the palm): 90 degrees about Y, (w, x, y, z).
+_LYING = (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0)
+
+
 @dataclass(frozen=True)
 class ObjectSpec:
-    """A library object at rest on the table.
+    """An object at rest on the table (docs/DESIGN.md "Object model").
 
-    ``offset``: (x, y) of the object's centre on the table, m. ``yaw``: rotation about
-    world Z, rad. The default cylinder lies along world X, i.e. across the palm.
+    The paper's form: ``shape`` sphere, cube or cylinder and ``scale`` lambda (0.75 when no
+    size field is given). A sized form: ``shape`` and exactly its fields of ``SIZE_FIELDS``
+    (``size`` full extents x, y, z; ``radius``; ``height`` end to end), metres, no ``scale``.
+    ``orientation``: (x, y, z, w), a unit quaternion in the world frame, of the shape's own
+    frame (identity: a box's z, a cylinder's or capsule's axis vertical); None keeps the
+    default pose, which for the paper's cylinder lies along world X (across the palm).
+    ``offset``: (x, y) of the object's centre on the table, m. ``yaw``: a rotation about world
+    Z after the orientation, rad. The object rests with its lowest point on the table.
     ``solid=False`` makes free space: a ghost object and a table the hand passes through,
     to measure the hand's pure tracking (the "replay without an object" check).
     """
 
     shape: str = "sphere"
-    scale: float = 0.75
+    scale: float | None = None
     offset: tuple[float, float] = (0.0, 0.0)
     yaw: float = 0.0
     solid: bool = True
+    size_xyz: tuple[float, float, float] | None = None  # the wire's ``size``
+    radius: float | None = None
+    height: float | None = None
+    orientation: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        if self.shape not in SHAPES:
-            raise InvalidObjectError(f"shape must be one of {list(SHAPES)}, got {self.shape!r}")
-        _check_number("scale", self.scale, SCALE_MIN, SCALE_MAX)
+        if self.shape not in ALL_SHAPES:
+            raise InvalidObjectError(f"shape must be one of {list(ALL_SHAPES)}, got {self.shape!r}")
+        given = [f for f, v in self._size_fields().items() if v is not None]
+        if not given:
+            if self.shape not in SHAPES:
+                need = " and ".join(SIZE_FIELDS[self.shape])
+                raise InvalidObjectError(f"shape {self.shape!r} needs {need} (metres), got none")
+            if self.scale is None:
+                object.__setattr__(self, "scale", 0.75)
+            _check_number("scale", self.scale, SCALE_MIN, SCALE_MAX)
+        else:
+            self._check_sized(given)
         for name, v in zip(("offset[0]", "offset[1]"), self.offset, strict=True):
             _check_number(name, v, -MAX_OFFSET_M, MAX_OFFSET_M)
         _check_number("yaw", self.yaw, -math.pi, math.pi)
+        if self.orientation is not None:
+            q = _numbers("orientation", self.orientation, 4, -1.0, 1.0)
+            norm = math.sqrt(sum(v * v for v in q))
+            if abs(norm - 1.0) > UNIT_QUAT_TOLERANCE:
+                raise InvalidObjectError(
+                    f"orientation must be a unit quaternion [x, y, z, w] (length within "
+                    f"{UNIT_QUAT_TOLERANCE} of 1), got {list(self.orientation)!r} of length {norm:.9g}"
+                )
+            object.__setattr__(self, "orientation", q)
+
+    def _check_sized(self, given: list[str]) -> None:
+        if self.shape not in SIZE_FIELDS:
+            raise InvalidObjectError(
+                f"shape {self.shape!r} takes scale (lambda), not {', '.join(given)}; a sized cube is a 'box'"
+            )
+        if self.scale is not None:
+            raise InvalidObjectError(
+                f"scale (lambda) is the paper's form; give scale or {' and '.join(SIZE_FIELDS[self.shape])}"
+                f" for shape {self.shape!r}, not both (got scale {self.scale!r})"
+            )
+        need = SIZE_FIELDS[self.shape]
+        for f, v in self._size_fields().items():
+            if f in need and v is None:
+                raise InvalidObjectError(f"shape {self.shape!r} needs {' and '.join(need)}; {f} is missing")
+            if f not in need and v is not None:
+                takes = " and ".join(need)
+                raise InvalidObjectError(f"shape {self.shape!r} takes {takes}, not {f} (got {v!r})")
+        if self.size_xyz is not None:
+            xyz = _numbers("size", self.size_xyz, 3, EXTENT_MIN_M, EXTENT_MAX_M)
+            object.__setattr__(self, "size_xyz", xyz)
+        if self.radius is not None:
+            _check_number("radius", self.radius, EXTENT_MIN_M / 2, EXTENT_MAX_M / 2)
+        if self.height is not None:
+            _check_number("height", self.height, EXTENT_MIN_M, EXTENT_MAX_M)
+        r, h = self.radius, self.height
+        if self.shape == "capsule" and r is not None and h is not None and not h > 2.0 * r:
+            raise InvalidObjectError(
+                f"height of a capsule (end to end) must exceed 2 * radius = {2.0 * r!r}, got {h!r}"
+            )
+
+    def _size_fields(self) -> dict[str, object]:
+        """The size fields by their wire names."""
+        return {"size": self.size_xyz, "radius": self.radius, "height": self.height}
+
+    @property
+    def paper_form(self) -> bool:
+        """Whether this is the paper's form (shape and lambda)."""
+        return self.size_xyz is None and self.radius is None and self.height is None
+
+    @property
+    def extents(self) -> tuple[float, float, float]:
+        """Full extents along the shape's own axes x, y, z (m); the axis of a cylinder or
+        capsule is its z."""
+        if self.paper_form:
+            g = self.geom_size
+            if self.shape == "cylinder":
+                return (2 * g[0], 2 * g[0], 2 * g[1])
+            d = 2 * g[0]
+            return (d, d, d)
+        if self.size_xyz is not None:
+            return self.size_xyz
+        d = 2.0 * float(self.radius or 0.0)
+        return (d, d, d) if self.height is None else (d, d, float(self.height))
 
     @property
     def size(self) -> float:
-        """Characteristic size at this scale (m): diameter or edge. eta divides by it."""
-        return SIZE_AT_UNIT_SCALE[self.shape] * self.scale
+        """Characteristic size D (m): the middle of the three extents, the width a hand
+        closes across (docs/DESIGN.md "Object model"). eta divides by it."""
+        return self.size_at_scale if self.paper_form else sorted(self.extents)[1]
+
+    @property
+    def size_at_scale(self) -> float:
+        """The paper's form: diameter or edge at this lambda (m)."""
+        return SIZE_AT_UNIT_SCALE[self.shape] * float(self.scale or 0.0)
+
+    @property
+    def size_factor(self) -> float:
+        """lambda, or for a sized form the lambda of the paper's shape of its family (box:
+        cube; cylinder, capsule: cylinder; sphere, ellipsoid: sphere) with the same
+        characteristic size. The policy observes it; the wrist pinches below a value of it."""
+        if self.paper_form:
+            return float(self.scale or 0.0)
+        return self.size / SIZE_AT_UNIT_SCALE[_FAMILY[self.shape]]
 
     @property
     def half_height(self) -> float:
-        """Height of the centre above the table when resting (m)."""
-        return self.size / 2.0
+        """Height of the centre above the table when resting (m): half the vertical extent of
+        the oriented shape, exact for each primitive (an ellipsoid's by its support function)."""
+        if self.paper_form and self.orientation is None:
+            return self.size_at_scale / 2.0
+        r = np.zeros(9)
+        mujoco.mju_quat2Mat(r, np.asarray(self.own_quat))
+        up = r.reshape(3, 3)[2]  # the world z component of each of the shape's own axes
+        g = self.geom_size
+        if self.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
+            return g[0]
+        if self.geom_type == mujoco.mjtGeom.mjGEOM_BOX:
+            return float(np.sum(np.abs(up) * g))
+        if self.geom_type == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+            return float(np.linalg.norm(up * g))
+        axial = abs(float(up[2])) * g[1]
+        if self.geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            return axial + g[0]
+        return axial + g[0] * math.sqrt(max(0.0, 1.0 - float(up[2]) ** 2))
+
+    @property
+    def geom_type(self) -> mujoco.mjtGeom:
+        return _GEOM_TYPE[self.shape]
 
     @property
     def geom_size(self) -> list[float]:
-        half = self.size / 2.0
-        if self.shape == "sphere":
-            return [half, 0.0, 0.0]
-        if self.shape == "cube":
-            return [half, half, half]
-        return [half, half * CYLINDER_LENGTH_RATIO, 0.0]
+        """MuJoCo's size of the geom: half extents, radius, or radius and half length."""
+        if self.paper_form:
+            half = self.size_at_scale / 2.0
+            if self.shape == "sphere":
+                return [half, 0.0, 0.0]
+            if self.shape == "cube":
+                return [half, half, half]
+            return [half, half * CYLINDER_LENGTH_RATIO, 0.0]
+        if self.size_xyz is not None:
+            return [v / 2.0 for v in self.size_xyz]
+        r, h = float(self.radius or 0.0), self.height
+        if h is None:
+            return [r, 0.0, 0.0]
+        return [r, h / 2.0 - r, 0.0] if self.shape == "capsule" else [r, h / 2.0, 0.0]
 
     @property
     def rest_pos(self) -> np.ndarray:
@@ -87,14 +254,24 @@ class ObjectSpec:
         return np.array([self.offset[0], self.offset[1], self.half_height])
 
     @property
+    def own_quat(self) -> tuple[float, float, float, float]:
+        """(w, x, y, z): the shape's own frame before the yaw (``orientation``, normalised,
+        or the default pose)."""
+        if self.orientation is None:
+            return _LYING if self.paper_form and self.shape == "cylinder" else (1.0, 0.0, 0.0, 0.0)
+        x, y, z, w = self.orientation
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        return (w / n, x / n, y / n, z / n)
+
+    @property
     def rest_quat(self) -> np.ndarray:
-        """float64 [4], (w, x, y, z): yaw about Z, and for the cylinder its axis along X."""
+        """float64 [4], (w, x, y, z): the yaw about Z after the shape's own frame."""
         yaw = np.array([math.cos(self.yaw / 2), 0.0, 0.0, math.sin(self.yaw / 2)])
-        if self.shape != "cylinder":
+        own = self.own_quat
+        if own == (1.0, 0.0, 0.0, 0.0):
             return yaw
-        lay = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
         out = np.zeros(4)
-        mujoco.mju_mulQuat(out, yaw, lay)
+        mujoco.mju_mulQuat(out, yaw, np.array(own))
         return out
 
 
@@ -105,18 +282,22 @@ def _check_number(name: str, v: object, lo: float, hi: float) -> None:
         raise InvalidObjectError(f"{name} must be a finite number in [{lo}, {hi}], got {v!r}")
 
 
+def _numbers(name: str, v: object, n: int, lo: float, hi: float) -> tuple[float, ...]:
+    """``v`` as a tuple of ``n`` floats, each within [lo, hi]."""
+    if not isinstance(v, (tuple, list, np.ndarray)) or len(v) != n:
+        raise InvalidObjectError(f"{name} must be {n} numbers, got {v!r}")
+    for k, x in enumerate(v):
+        _check_number(f"{name}[{k}]", x, lo, hi)
+    return tuple(float(x) for x in v)
+
+
 def add_object(world: mujoco.MjsBody, obj: ObjectSpec) -> mujoco.MjsBody:
     """A free body named ``object`` with one geom ``object``, resting on the table."""
     body = world.add_body(name="object", pos=list(obj.rest_pos), quat=list(obj.rest_quat))
     body.add_freejoint(name="object")
-    geom_type = {
-        "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
-        "cube": mujoco.mjtGeom.mjGEOM_BOX,
-        "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-    }[obj.shape]
     body.add_geom(
         name="object",
-        type=geom_type,
+        type=obj.geom_type,
         size=obj.geom_size,
         density=DENSITY_KG_M3,
         friction=list(FRICTION),

@@ -180,4 +180,5 @@ def episode_metrics(traj: Trajectory, obj: ObjectSpec, ref: Reference) -> GraspM
         phase=phase_grid(ref.n_steps),
         control_dt=CONTROL_DT_S,
     )
-    return grasp_metrics(view, obj.size, LIFT_HEIGHT_M, tl.close_end, tl.lift_start, tl.lift_end)
+    scale = obj.scale if obj.paper_form else None
+    return grasp_metrics(view, obj.size, LIFT_HEIGHT_M, tl.close_end, tl.lift_start, tl.lift_end, scale)

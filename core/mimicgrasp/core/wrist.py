@@ -88,7 +88,7 @@ def pinch_point(hand: HandSpec) -> tuple[float, float, float, float]:
 
 def pinched(obj: ObjectSpec) -> bool:
     """Whether the wrist places ``obj`` for a pinch (at the pinch point) instead of a wrap."""
-    return obj.scale < PINCH_BELOW_SCALE
+    return obj.size_factor < PINCH_BELOW_SCALE
 
 
 def grasp_centre(obj: ObjectSpec, hand: HandSpec) -> tuple[float, float, float]:
@@ -99,8 +99,10 @@ def grasp_centre(obj: ObjectSpec, hand: HandSpec) -> tuple[float, float, float]:
         # than the table's clearance: the wrist then rises, the object a little under it.
         px, py, pz, lowest = pinch_point(hand)
         return px, py, max(pz, lowest + PALM_CLEARANCE_M - obj.half_height) - PALM_HALF[2]
+    # The palm clears the object's top; the backoff is by half its characteristic size
+    # (docs/DESIGN.md "Object model"). For the paper's forms both are its radius.
     radius = obj.size / 2.0
-    depth = max(radius + PALM_CLEARANCE_M, wrap_centre_depth(hand))
+    depth = max(obj.half_height + PALM_CLEARANCE_M, wrap_centre_depth(hand))
     return GRASP_X_M, MCP_LINE_Y_M - GRASP_BACKOFF_RADII * radius, depth
 
 

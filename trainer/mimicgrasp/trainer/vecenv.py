@@ -85,7 +85,7 @@ class _Shard:
 
     def _start(self, i: int) -> np.ndarray:
         obj, hand = sample_task(self.rngs[i], self.task)
-        setting = episode_setting(self.task, self.setting, obj.scale)
+        setting = episode_setting(self.task, self.setting, obj.size_factor)
         state, obs = env.reset(self.rngs[i], obj, hand, self.ref, setting)
         rec = EpisodeRecorder(state.reference.n_steps)
         rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
