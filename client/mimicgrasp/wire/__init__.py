@@ -11,9 +11,20 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
-SHAPES = ("sphere", "cube", "cylinder")
+SHAPES = ("sphere", "cube", "cylinder")  # the paper's form: sized by lambda (scale)
+# Sized forms and the size fields each takes, all of them and no other (docs/API.md "Objects").
+SIZE_FIELDS: dict[str, tuple[str, ...]] = {
+    "box": ("size",),
+    "sphere": ("radius",),
+    "cylinder": ("radius", "height"),
+    "capsule": ("radius", "height"),
+    "ellipsoid": ("size",),
+}
+ALL_SHAPES = (*SHAPES, *(s for s in SIZE_FIELDS if s not in SHAPES))
+EXTENT_MIN_M, EXTENT_MAX_M = 0.015, 0.25  # every full extent of a sized object, metres
+UNIT_QUAT_TOLERANCE = 1e-6
 SCALE_MIN, SCALE_MAX = 0.25, 1.5
 FINGER_SCALE_MIN, FINGER_SCALE_MAX = 0.6, 1.5
 MAX_OFFSET_M = 0.10
@@ -27,6 +38,11 @@ _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
 Scale = Annotated[float, Field(ge=SCALE_MIN, le=SCALE_MAX, allow_inf_nan=False)]
 FingerScale = Annotated[float, Field(ge=FINGER_SCALE_MIN, le=FINGER_SCALE_MAX, allow_inf_nan=False)]
 Offset = Annotated[float, Field(ge=-MAX_OFFSET_M, le=MAX_OFFSET_M, allow_inf_nan=False)]
+Extent = Annotated[float, Field(ge=EXTENT_MIN_M, le=EXTENT_MAX_M, allow_inf_nan=False)]
+Radius = Annotated[float, Field(ge=EXTENT_MIN_M / 2, le=EXTENT_MAX_M / 2, allow_inf_nan=False)]
+QuatPart = Annotated[
+    float, Field(ge=-1.0 - UNIT_QUAT_TOLERANCE, le=1.0 + UNIT_QUAT_TOLERANCE, allow_inf_nan=False)
+]
 
 
 def _lax_float(v: object) -> object:
@@ -48,13 +64,40 @@ def _integral(v: object) -> object:
 Integral = Annotated[int, BeforeValidator(_integral)]
 
 
+_EXTENTS = f"each in [{EXTENT_MIN_M}, {EXTENT_MAX_M}] m"
+
+
 class ObjectRequest(BaseModel):
-    """The object: a library primitive at the paper's size factor lambda."""
+    """The object, in one of its forms (docs/API.md "Objects"): the paper's ``shape`` sphere,
+    cube or cylinder with ``scale`` (lambda); or a sized primitive: ``box`` or ``ellipsoid``
+    with ``size``, ``sphere`` with ``radius``, ``cylinder`` or ``capsule`` with ``radius`` and
+    ``height``. Any form takes ``orientation``, ``position`` and ``yaw``; it rests on the table."""
 
     model_config = _STRICT
 
-    shape: Literal["sphere", "cube", "cylinder"] = Field(description="Object primitive.")
-    scale: Scale = Field(description=f"The paper's lambda, in [{SCALE_MIN}, {SCALE_MAX}].")
+    shape: Literal["sphere", "cube", "cylinder", "box", "capsule", "ellipsoid"] = Field(
+        description="Object primitive. sphere, cube, cylinder with scale: the paper's form."
+    )
+    scale: Scale | None = Field(
+        None, description=f"The paper's lambda, in [{SCALE_MIN}, {SCALE_MAX}]; sphere, cube, cylinder only."
+    )
+    size: tuple[Extent, Extent, Extent] | None = Field(
+        None, description=f"box, ellipsoid: full extents (x, y, z) in the object's own frame, {_EXTENTS}."
+    )
+    radius: Radius | None = Field(
+        None, description=f"sphere, cylinder, capsule: metres; the diameter {_EXTENTS[5:]}."
+    )
+    height: Extent | None = Field(
+        None, description=f"cylinder, capsule: end-to-end length along the own z axis, {_EXTENTS[5:]}."
+    )
+    orientation: tuple[QuatPart, QuatPart, QuatPart, QuatPart] | None = Field(
+        None,
+        description=(
+            "(x, y, z, w), a unit quaternion (length within 1e-6 of 1, stored normalised), world frame, "
+            "of the object's own frame; identity: a box's z, a cylinder's or capsule's axis up. Omitted: "
+            "identity, except the paper's cylinder, which lies along x (across the palm)."
+        ),
+    )
     position: tuple[Offset, Offset] = Field(
         (0.0, 0.0), description="Object centre on the table (x, y), metres, world frame."
     )
@@ -62,15 +105,60 @@ class ObjectRequest(BaseModel):
         0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False, description="Rotation about up, rad."
     )
 
-    @field_validator("scale", "yaw", mode="before")
+    @field_validator("scale", "radius", "height", "yaw", mode="before")
     @classmethod
     def _floats(cls, v: object) -> object:
         return _lax_float(v)
 
-    @field_validator("position", mode="before")
+    @field_validator("position", "size", "orientation", mode="before")
     @classmethod
     def _pair(cls, v: object) -> object:
         return tuple(_lax_float(x) for x in v) if isinstance(v, list | tuple) else v
+
+    @field_validator("orientation")
+    @classmethod
+    def _unit(cls, v: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
+        if v is None:
+            return v
+        norm = math.sqrt(sum(x * x for x in v))
+        if abs(norm - 1.0) > UNIT_QUAT_TOLERANCE:
+            raise ValueError(
+                f"expected a unit quaternion [x, y, z, w] (length within {UNIT_QUAT_TOLERANCE} of 1), "
+                f"got length {norm:.9g}"
+            )
+        x, y, z, w = (c / norm for c in v)
+        return (x, y, z, w)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ObjectRequest:
+        given = [f for f in ("size", "radius", "height") if getattr(self, f) is not None]
+        sized = SIZE_FIELDS.get(self.shape)
+        if not given:
+            if self.scale is None:
+                forms = (["scale"] if self.shape in SHAPES else []) + ([" and ".join(sized)] if sized else [])
+                raise ValueError(f"shape {self.shape!r} needs {' or '.join(forms)}; got none")
+            return self
+        if sized is None:
+            raise ValueError(
+                f"shape {self.shape!r} takes scale, not {', '.join(given)}; a sized cube is a 'box'"
+            )
+        need = sized
+        if self.scale is not None:
+            raise ValueError(
+                f"scale (lambda) is the paper's form: give scale or {' and '.join(need)} for shape "
+                f"{self.shape!r}, not both"
+            )
+        for f in ("size", "radius", "height"):
+            if f in need and f not in given:
+                raise ValueError(f"shape {self.shape!r} needs {' and '.join(need)}; {f} is missing")
+            if f not in need and f in given:
+                raise ValueError(f"shape {self.shape!r} takes {' and '.join(need)}, not {f}")
+        r, h = self.radius, self.height
+        if self.shape == "capsule" and r is not None and h is not None and not h > 2.0 * r:
+            raise ValueError(
+                f"height of a capsule (end to end) must exceed 2 * radius = {2.0 * r!r}, got {h!r}"
+            )
+        return self
 
 
 class HandRequest(BaseModel):
@@ -106,6 +194,15 @@ class GraspRequest(BaseModel):
         json_schema_extra={
             "examples": [
                 {"object": {"shape": "sphere", "scale": 0.75}},
+                {"object": {"shape": "box", "size": [0.05, 0.05, 0.12]}},
+                {
+                    "object": {
+                        "shape": "cylinder",
+                        "radius": 0.02,
+                        "height": 0.18,
+                        "orientation": [0.7071068, 0.0, 0.0, 0.7071068],
+                    }
+                },
                 {
                     "object": {"shape": "cylinder", "scale": 1.0},
                     "hand": {"finger_scale": [1.0, 1.1, 1.1, 1.0, 0.9]},
@@ -156,7 +253,16 @@ class ReferenceFrames(BaseModel):
 
 class Metrics(BaseModel):
     sim: float = Field(description="Naturalness, eq. 15 of the paper, fraction 0..1.")
-    eta: float = Field(description="Centroid offset ratio, eq. 16, fraction of the object's size.")
+    eta: float = Field(
+        description=(
+            "Centroid offset ratio, eq. 16, fraction of the object's characteristic size (the "
+            "middle of its three extents: sphere and cylinder diameter, cube edge)."
+        )
+    )
+    eta_m_per_lambda: float | None = Field(
+        None,
+        description="The paper's own unit: the centroid offset in metres over lambda; the paper's form only.",
+    )
     contact_time: float | None = Field(
         description=(
             "t', s: the first moment all five fingertips touch the object at once, where eta is "

@@ -203,7 +203,7 @@ class Kernel:
         tip_mass = np.ascontiguousarray(sc.tip_mass, dtype=np.float64)
         wrist = np.ascontiguousarray(state.wrist, dtype=np.float64)
         dt = SUBSTEPS * sc.model.opt.timestep
-        reals = np.array([sc.tip_mass_sum, sc.obj.scale, dt, MAX_DOF_SPEED, MAX_QVEL, _DISTMAX])
+        reals = np.array([sc.tip_mass_sum, sc.obj.size_factor, dt, MAX_DOF_SPEED, MAX_QVEL, _DISTMAX])
         if reals.size != lay["reals_size"]:
             raise RuntimeError(
                 f"the compiled step expects {lay['reals_size']} reals, env.py has {reals.size}"

@@ -167,18 +167,31 @@ def _primitive(buf: _Buffer, verts: np.ndarray, norms: np.ndarray, faces: np.nda
     }
 
 
-def _object_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def primitive_mesh(geom_type: int, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A MuJoCo primitive's triangle mesh in its own frame, m: (vertices [n, 3], faces [k, 3]).
+    ``size`` is MuJoCo's geom size (half extents; radius; radius and half length along z)."""
     import trimesh
 
-    size = scene.model.geom_size[scene.object_geom]
-    shape = scene.obj.shape
-    if shape == "sphere":
+    g = mujoco.mjtGeom
+    if geom_type == g.mjGEOM_SPHERE:
         mesh = trimesh.creation.icosphere(subdivisions=3, radius=size[0])
-    elif shape == "cube":
-        mesh = trimesh.creation.box(extents=2 * size[:3])
-    else:
+    elif geom_type == g.mjGEOM_BOX:
+        mesh = trimesh.creation.box(extents=2 * np.asarray(size[:3]))
+    elif geom_type == g.mjGEOM_CYLINDER:
         mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=32)
-    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    elif geom_type == g.mjGEOM_CAPSULE:  # trimesh's height: between the two sphere centres
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[32, 32])
+    elif geom_type == g.mjGEOM_ELLIPSOID:
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+        mesh.apply_scale(np.asarray(size[:3]))
+    else:
+        raise ValueError(f"no mesh for MuJoCo geom type {geom_type}")
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
+def _object_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    g = scene.object_geom
+    verts, faces = primitive_mesh(int(scene.model.geom_type[g]), scene.model.geom_size[g])
     return verts, _vertex_normals(verts, faces), faces
 
 

@@ -123,7 +123,8 @@ class ObjectSpec:
             _check_number(name, v, -MAX_OFFSET_M, MAX_OFFSET_M)
         _check_number("yaw", self.yaw, -math.pi, math.pi)
         if self.orientation is not None:
-            q = _numbers("orientation", self.orientation, 4, -1.0, 1.0)
+            bound = 1.0 + UNIT_QUAT_TOLERANCE
+            q = _numbers("orientation", self.orientation, 4, -bound, bound)
             norm = math.sqrt(sum(v * v for v in q))
             if abs(norm - 1.0) > UNIT_QUAT_TOLERANCE:
                 raise InvalidObjectError(

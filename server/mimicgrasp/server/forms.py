@@ -1,7 +1,9 @@
 """The GET form of a grasp request, built from the wire model: each scalar field of
 ``GraspRequest`` (nested ones by their own name: ``shape``, ``scale``, ``yaw``,
 ``finger_scale``) is a query parameter with the model's own type, bounds, default and
-description. Fields with no scalar form (``object.position``, per-finger scales) need POST.
+description. A field of a fixed number of numbers (``size``, ``orientation``, ``position``)
+is one parameter of comma-separated numbers: ``size=0.05,0.05,0.12``; the wire model checks
+each. Per-finger scales need POST.
 
 As strict as the body: an unknown parameter or a repeated one is a 422 naming it."""
 
@@ -32,6 +34,22 @@ def _scalar(ann: Any) -> Any | None:
     return None
 
 
+def _numbers(ann: Any) -> int | None:
+    """n if ``ann`` (or its non-None union member) is a tuple of n numbers, else None."""
+    if get_origin(ann) in (Union, types.UnionType):
+        members = [a for a in get_args(ann) if a is not type(None)]
+        return _numbers(members[0]) if len(members) == 1 else None
+    if get_origin(ann) is tuple:
+        args = get_args(ann)
+        base = [get_args(a)[0] if get_origin(a) is Annotated else a for a in args]
+        return len(args) if args and Ellipsis not in args and all(b is float for b in base) else None
+    return None
+
+
+# Query parameters of n comma-separated numbers, by name: n.
+NUMBER_LISTS: dict[str, int] = {}
+
+
 def _leaves(
     model: type[BaseModel], path: tuple[str, ...] = ()
 ) -> dict[str, tuple[Any, FieldInfo, tuple[str, ...]]]:
@@ -40,6 +58,12 @@ def _leaves(
         ann = field.annotation
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             out.update(_leaves(ann, (*path, name)))
+            continue
+        n = _numbers(ann)
+        if n is not None:
+            NUMBER_LISTS[name] = n
+            text = f"{n} comma-separated numbers: {field.description or ''}"
+            out[name] = (str | None, FieldInfo(default=None, description=text), (*path, name))
             continue
         scalar = _scalar(ann)
         if scalar is None:
@@ -76,11 +100,31 @@ def to_request(query: BaseModel) -> GraspRequest:
         node = data
         for part in path[:-1]:
             node = node.setdefault(part, {})
-        node[path[-1]] = getattr(query, name)
+        value = getattr(query, name)
+        if name in NUMBER_LISTS:
+            if value is None:
+                continue  # the model's default
+            value = _split(name, value)
+        node[path[-1]] = value
     try:
         return GraspRequest.model_validate(data)
     except ValidationError as exc:
         raise RequestValidationError(exc.errors()) from exc
+
+
+def _split(name: str, text: str) -> Any:
+    """``"0.05,0.05,0.12"`` -> a tuple of floats; the wire model checks count and bounds."""
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        n = NUMBER_LISTS[name]
+        error = {
+            "type": "numbers",
+            "loc": ("query", name),
+            "msg": f"expected {n} comma-separated numbers",
+            "input": text,
+        }
+        raise RequestValidationError([error]) from None
 
 
 def repeated_parameters(query_string: bytes) -> list[dict[str, Any]]:

@@ -21,7 +21,7 @@ from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError, digest_path, rea
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import RolloutResult, rollout
 from mimicgrasp.core.scene import build_scene
-from mimicgrasp.wire import POLICY_NAME_PATTERN, Conventions, GraspRequest
+from mimicgrasp.wire import POLICY_NAME_PATTERN, Conventions, GraspRequest, ObjectRequest
 
 from .errors import ServiceError
 
@@ -97,13 +97,28 @@ class PolicyRegistry:
 
 
 def simulate(req: GraspRequest, policy: OnnxPolicy, deadline: float | None = None) -> RolloutResult:
-    x, y = req.object.position
-    obj = ObjectSpec(req.object.shape, req.object.scale, offset=(x, y), yaw=req.object.yaw)
+    obj = object_spec(req.object)
     try:
         hand = HandSpec.from_scale(req.hand.finger_scale)
         return rollout(policy, obj, hand, seed=req.seed, reward=False, deadline=deadline)
     except PolicyOutputError as exc:
         raise PolicyOutputError(f"policy {policy.info.name!r}: {exc}") from exc
+
+
+def object_spec(o: ObjectRequest) -> ObjectSpec:
+    """The core's object for the wire's (the one mapping: the wire's ``size`` is the core's
+    ``size_xyz``)."""
+    x, y = o.position
+    return ObjectSpec(
+        o.shape,
+        o.scale,
+        offset=(x, y),
+        yaw=o.yaw,
+        size_xyz=o.size,
+        radius=o.radius,
+        height=o.height,
+        orientation=o.orientation,
+    )
 
 
 def _r(a: object, nd: int = 6) -> np.ndarray:
@@ -117,6 +132,7 @@ def metrics_body(res: RolloutResult) -> dict[str, object]:
     return {
         "sim": round(m.sim, 6),
         "eta": round(m.eta, 6),
+        "eta_m_per_lambda": None if m.eta_m_per_lambda is None else round(m.eta_m_per_lambda, 6),
         "contact_time": None if m.contact_time is None else round(m.contact_time, 6),
         "hold_success": m.hold_success,
         "slip_mm": round(m.slip_mm, 3),
