@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import json
+import math
 import re
 import socket
 import subprocess
@@ -26,6 +27,7 @@ from mimicgrasp.client import (
     GraspClient,
     LocalValidationError,
     NotFound,
+    Object,
     Overloaded,
     ServerError,
 )
@@ -304,13 +306,70 @@ def test_batch_writes_glb_and_names_the_row_and_column_of_a_mistake(
         "shape,scale,x\nsphere,0.6,0.5\n": "bad.csv row 2, column x: ",
         "shape,scale,seed\ntorus,0.6,1\n": "bad.csv row 2, column shape: ",
         "shape,scale,colour\nsphere,0.6,red\n": "bad.csv row 1, column colour: unknown column",
-        "shape,size\nsphere,0.6\n": "bad.csv row 1, column scale: the header row has no 'scale' column",
+        "scale,seed\n0.6,1\n": "bad.csv row 1, column shape: the header row has no 'shape' column",
+        "shape,size\nbox,0.05 0.05\n": "bad.csv row 2, column size: Field required",
+        "shape,size\nbox,0.05 wide 0.1\n": "bad.csv row 2, column size: expected numbers separated by spaces",
+        "shape,radius\ncapsule,0.02\n": "bad.csv row 2, column object: Value error, shape 'capsule' needs",
+        "shape,radius,orientation\nsphere,0.03,0 0 0 2\n": "bad.csv row 2, column orientation: ",
     }
     bad = tmp_path / "bad.csv"
     for text, message in cases.items():
         bad.write_text(text)
         assert cli(["--url", "http://127.0.0.1:9", "batch", str(bad), "-o", str(tmp_path / "x")]) == 2
         assert capsys.readouterr().err.startswith(f"error: {message}"), text
+
+
+def test_the_sdk_and_cli_take_every_object_form(
+    sdk: GraspClient, policy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    box = sdk.grasp("box", size=(0.05, 0.05, 0.12), fps=10)
+    assert (
+        box.response.request.object.size == (0.05, 0.05, 0.12) and box.response.request.object.scale is None
+    )
+    assert box.frames.object_pos[0][2] == pytest.approx(0.06, abs=1e-6)
+    lying = Object(shape="cylinder", radius=0.02, height=0.18, orientation=(0.7071068, 0.0, 0.0, 0.7071068))
+    res = sdk.grasp(lying, fps=10)
+    assert res.response.request.object.orientation == pytest.approx(
+        (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))
+    )
+    assert res.frames.object_pos[0][2] == pytest.approx(0.02, abs=1e-6)
+    assert res.metrics.eta_m_per_lambda is None
+    with pytest.raises(TypeError, match="radius"):
+        sdk.grasp(lying, radius=0.03)
+    with pytest.raises(LocalValidationError, match="height is missing"):
+        sdk.grasp("cylinder", radius=0.03)
+    csv_path = tmp_path / "forms.csv"
+    csv_path.write_text(
+        "shape,scale,size,radius,height,orientation\n"
+        "box,,0.12 0.07 0.04,,,\n"
+        'capsule,,,0.02,0.11,"0.7071068 0 0 0.7071068"\n'
+        "cube,0.6,,,,\n"
+    )
+    with running_server(policy_dir) as base:
+        out = tmp_path / "box.glb"
+        argv = [
+            "--url",
+            base,
+            "grasp",
+            "box",
+            "--size",
+            "0.05",
+            "0.05",
+            "0.12",
+            "--orientation",
+            "0",
+            "0",
+            "0",
+            "1",
+        ]
+        assert cli([*argv, "-o", str(out)]) == 0
+        assert out.read_bytes()[:4] == b"glTF"
+        assert cli(["--url", base, "batch", str(csv_path), "-o", str(tmp_path / "forms")]) == 0
+    written = sorted(p.name for p in (tmp_path / "forms").iterdir())
+    assert written == ["0001_box_0.12x0.07x0.04.json", "0002_capsule_r0.02_h0.11.json", "0003_cube_0.6.json"]
+    capsule = json.loads((tmp_path / "forms" / written[1]).read_text())
+    assert capsule["frames"]["object_pos"][0][2] == pytest.approx(0.02, abs=1e-6)
+    assert "3 succeeded, 0 failed" in capsys.readouterr().out
 
 
 def _readme_block(heading: str, language: str) -> str:

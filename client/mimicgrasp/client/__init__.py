@@ -1,5 +1,7 @@
 """MimicGrasp's Python SDK: ``GraspClient`` and ``AsyncGraspClient`` (httpx + pydantic only)."""
 
+from mimicgrasp.wire import ObjectRequest as Object
+
 from ._async import AsyncGraspClient
 from ._base import GraspResult
 from ._sync import GraspClient
@@ -29,6 +31,7 @@ __all__ = [
     "MimicGraspClientError",
     "NotAcceptable",
     "NotFound",
+    "Object",
     "Overloaded",
     "RateLimited",
     "ServerError",

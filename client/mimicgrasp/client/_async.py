@@ -13,7 +13,7 @@ import httpx
 from mimicgrasp.wire import GraspRequest, PolicyList
 
 from . import _constants as C
-from ._base import GLB, JSON, BaseClient, Call, GraspResult
+from ._base import GLB, JSON, BaseClient, Call, GraspResult, ObjectLike
 from .errors import ConnectionFailed, MimicGraspClientError, Overloaded
 
 
@@ -58,13 +58,15 @@ class AsyncGraspClient(BaseClient):
                 return self.parse(response)
             await asyncio.sleep(delay)
 
-    async def grasp(self, shape: str, scale: float, **kw: Any) -> GraspResult:
+    async def grasp(self, shape: ObjectLike, scale: float | None = None, **kw: Any) -> GraspResult:
         return self.result(await self._send(self.grasp_call(self.build_request(shape, scale, **kw), JSON)))
 
-    async def grasp_glb(self, shape: str, scale: float, **kw: Any) -> bytes:
+    async def grasp_glb(self, shape: ObjectLike, scale: float | None = None, **kw: Any) -> bytes:
         return (await self._send(self.grasp_call(self.build_request(shape, scale, **kw), GLB))).content
 
-    async def save_glb(self, path: str | Path, shape: str, scale: float, **kw: Any) -> Path:
+    async def save_glb(
+        self, path: str | Path, shape: ObjectLike, scale: float | None = None, **kw: Any
+    ) -> Path:
         target = Path(path)
         target.write_bytes(await self.grasp_glb(shape, scale, **kw))
         return target

@@ -15,7 +15,15 @@ from typing import Any
 import httpx
 from pydantic import ValidationError
 
-from mimicgrasp.wire import Frames, GraspRequest, GraspResponse, Metrics, PolicyList, describe_errors
+from mimicgrasp.wire import (
+    Frames,
+    GraspRequest,
+    GraspResponse,
+    Metrics,
+    ObjectRequest,
+    PolicyList,
+    describe_errors,
+)
 
 from . import _constants as C
 from .errors import LocalValidationError, error_for
@@ -23,6 +31,9 @@ from .errors import LocalValidationError, error_for
 JSON = "application/json"
 GLB = "model/gltf-binary"
 FingerScale = float | Sequence[float] | Sequence[Sequence[float]]
+# What ``grasp`` takes as its object: a shape's name (with scale or its size keywords), or a
+# whole ``Object`` (``mimicgrasp.wire.ObjectRequest``).
+ObjectLike = str | ObjectRequest
 
 
 @dataclass(frozen=True)
@@ -84,9 +95,13 @@ class BaseClient:
 
     @staticmethod
     def build_request(
-        shape: str,
-        scale: float,
+        shape: ObjectLike,
+        scale: float | None = None,
         *,
+        size: Sequence[float] | None = None,
+        radius: float | None = None,
+        height: float | None = None,
+        orientation: Sequence[float] | None = None,
         position: Sequence[float] = (0.0, 0.0),
         yaw: float = 0.0,
         finger_scale: FingerScale = 1.0,
@@ -97,10 +112,24 @@ class BaseClient:
         include_reference: bool = False,
     ) -> GraspRequest:
         """Every field of the request (docs/API.md "POST /grasp"), validated locally: a cheap
-        mistake fails here, with the server's own message. ``position`` is the object's
-        centre (x, y) on the table in metres, ``yaw`` its rotation about up in radians."""
+        mistake fails here, with the server's own message. The object: the paper's form
+        ``("sphere", 0.75)``, or a sized one: ``("box", size=(0.05, 0.05, 0.12))``,
+        ``("sphere", radius=0.03)``, ``("cylinder", radius=0.033, height=0.12)``, ``("capsule",
+        radius=, height=)``, ``("ellipsoid", size=)``, in metres, with an optional ``orientation``
+        (x, y, z, w); or an ``ObjectRequest`` as ``shape``. ``position`` is the object's centre
+        (x, y) on the table in metres, ``yaw`` its rotation about up in radians."""
+        form = {"scale": scale, "size": size, "radius": radius, "height": height, "orientation": orientation}
+        if isinstance(shape, ObjectRequest):
+            given = [k for k, v in form.items() if v is not None]
+            if given or tuple(position) != (0.0, 0.0) or yaw != 0.0:
+                extra = ", ".join(given) or "position, yaw"
+                raise TypeError(f"an ObjectRequest carries its own fields; do not also pass {extra}")
+            obj: dict[str, Any] = shape.model_dump(mode="json", exclude_none=True)
+        else:
+            obj = {"shape": shape, "position": _plain(position), "yaw": yaw}
+            obj.update({k: _plain(v) for k, v in form.items() if v is not None})
         data = {
-            "object": {"shape": shape, "scale": scale, "position": _plain(position), "yaw": yaw},
+            "object": obj,
             "hand": {"finger_scale": _plain(finger_scale)},
             "policy": policy,
             "seed": seed,
@@ -161,8 +190,9 @@ class BaseClient:
         return PolicyList.model_validate_json(response.content)
 
 
-def _plain(v: FingerScale) -> Any:
-    if isinstance(v, (int, float)):
+def _plain(v: Any) -> Any:
+    """Numbers as they are, sequences (tuples, numpy arrays) as nested lists."""
+    if isinstance(v, (int, float, str)):
         return v
     return [_plain(x) for x in v]
 

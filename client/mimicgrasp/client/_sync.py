@@ -14,7 +14,7 @@ import httpx
 from mimicgrasp.wire import GraspRequest, PolicyList
 
 from . import _constants as C
-from ._base import GLB, JSON, BaseClient, Call, GraspResult
+from ._base import GLB, JSON, BaseClient, Call, GraspResult, ObjectLike
 from .errors import ConnectionFailed, MimicGraspClientError, Overloaded
 
 
@@ -59,15 +59,15 @@ class GraspClient(BaseClient):
                 return self.parse(response)
             time.sleep(delay)
 
-    def grasp(self, shape: str, scale: float, **kw: Any) -> GraspResult:
+    def grasp(self, shape: ObjectLike, scale: float | None = None, **kw: Any) -> GraspResult:
         """One grasp as JSON (see ``BaseClient.build_request`` for the keywords)."""
         return self.result(self._send(self.grasp_call(self.build_request(shape, scale, **kw), JSON)))
 
-    def grasp_glb(self, shape: str, scale: float, **kw: Any) -> bytes:
+    def grasp_glb(self, shape: ObjectLike, scale: float | None = None, **kw: Any) -> bytes:
         """One grasp as an animated GLB."""
         return self.grasp_request_glb(self.build_request(shape, scale, **kw))
 
-    def save_glb(self, path: str | Path, shape: str, scale: float, **kw: Any) -> Path:
+    def save_glb(self, path: str | Path, shape: ObjectLike, scale: float | None = None, **kw: Any) -> Path:
         target = Path(path)
         target.write_bytes(self.grasp_glb(shape, scale, **kw))
         return target

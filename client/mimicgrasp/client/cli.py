@@ -1,6 +1,7 @@
 """``mimicgrasp``: the SDK on the command line.
 
 mimicgrasp grasp sphere --scale 0.75 -o grasp.glb      (format from the suffix)
+mimicgrasp grasp box --size 0.05 0.05 0.12 --orientation 0 0 0 1 -o box.glb
 mimicgrasp batch objects.csv -o out/ --format glb       (CSV with a header row: BATCH_COLUMNS)
 mimicgrasp policies
 mimicgrasp health
@@ -34,8 +35,23 @@ def _metrics_of_glb(data: bytes) -> dict[str, Any]:
     return metrics
 
 
+def _numbers(text: str) -> list[float]:
+    """A CSV cell of several numbers: ``0.05 0.05 0.12``, ``0.05,0.05,0.12`` or a JSON list."""
+    text = text.strip()
+    if text.startswith("["):
+        value = json.loads(text)
+        if not isinstance(value, list):
+            raise ValueError(text)
+        return [float(v) for v in value]
+    return [float(v) for v in text.replace(",", " ").split()]
+
+
 def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
     kw = {
+        "size": a.size,
+        "radius": a.radius,
+        "height": a.height,
+        "orientation": a.orientation,
         "position": tuple(a.position),
         "yaw": a.yaw,
         "finger_scale": _finger_scale(a.finger_scale),
@@ -59,11 +75,17 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
     return 0
 
 
-# The batch CSV's columns (a header row names them, in any order): shape and scale are
-# required; a column left empty in a row takes the request's default.
+# The batch CSV's columns (a header row names them, in any order): shape is required; each
+# row gives the paper's scale or the shape's size fields (docs/API.md "Objects"); size and
+# orientation are several numbers in one cell ("0.05 0.05 0.12"); a column left empty in a
+# row takes the request's default.
 BATCH_COLUMNS = (
     "shape",
     "scale",
+    "size",
+    "radius",
+    "height",
+    "orientation",
     "finger_scale",
     "seed",
     "policy",
@@ -74,11 +96,15 @@ BATCH_COLUMNS = (
     "yaw",
     "name",
 )
-_REQUIRED_COLUMNS = ("shape", "scale")
+_REQUIRED_COLUMNS = ("shape",)
 # Where each request field comes from (the field's dotted name in the server's problem).
 _COLUMN_OF_FIELD = {
     "object.shape": "shape",
     "object.scale": "scale",
+    "object.size": "size",
+    "object.radius": "radius",
+    "object.height": "height",
+    "object.orientation": "orientation",
     "object.position": "x",
     "object.yaw": "yaw",
     "hand.finger_scale": "finger_scale",
@@ -98,7 +124,8 @@ def _cell(path: Path, row: int, column: str, text: str, parse: Any) -> Any:
     try:
         return parse(text)
     except (ValueError, json.JSONDecodeError):
-        kind = {float: "a number", int: "an integer"}.get(parse, "a number or a JSON list")
+        kinds = {float: "a number", int: "an integer", _numbers: "numbers separated by spaces"}
+        kind = kinds.get(parse, "a number or a JSON list")
         raise BatchError(path, row, column, f"expected {kind}, got {text!r}") from None
 
 
@@ -110,7 +137,11 @@ def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> GraspRequest
     try:
         return GraspClient.build_request(
             (cells.get("shape") or "").strip(),
-            get("scale", float, float("nan")),
+            get("scale", float, None),
+            size=get("size", _numbers, None),
+            radius=get("radius", float, None),
+            height=get("height", float, None),
+            orientation=get("orientation", _numbers, None),
             position=(get("x", float, 0.0), get("y", float, 0.0)),
             yaw=get("yaw", float, 0.0),
             finger_scale=get("finger_scale", _finger_scale, 1.0),
@@ -143,9 +174,19 @@ def _read_batch(path: Path) -> list[tuple[str, GraspRequest]]:
         for k, cells in enumerate(reader, start=1):
             row = reader.line_num
             req = _request_of_row(path, row, cells)
-            name = (cells.get("name") or "").strip() or f"{k:04d}_{req.object.shape}_{req.object.scale}"
+            name = (cells.get("name") or "").strip() or f"{k:04d}_{_label(req)}"
             items.append((name, req))
     return items
+
+
+def _label(req: GraspRequest) -> str:
+    """``cube_0.7`` for the paper's form, ``box_0.05x0.05x0.12``, ``cylinder_r0.02_h0.18``."""
+    o = req.object
+    if o.scale is not None:
+        return f"{o.shape}_{o.scale}"
+    if o.size is not None:
+        return f"{o.shape}_" + "x".join(f"{v:g}" for v in o.size)
+    return f"{o.shape}_r{o.radius:g}" + ("" if o.height is None else f"_h{o.height:g}")
 
 
 def cmd_batch(c: GraspClient, a: argparse.Namespace) -> int:
@@ -210,8 +251,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--api-key", help="API key (default: $MIMICGRASP_API_KEY)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("grasp", help="one grasp to a .glb or .json file")
-    g.add_argument("shape", help="sphere, cube or cylinder")
-    g.add_argument("--scale", type=float, required=True, help="the paper's lambda")
+    g.add_argument(
+        "shape", help="sphere, cube or cylinder with --scale; box, sphere, cylinder, capsule, ellipsoid"
+    )
+    g.add_argument("--scale", type=float, help="the paper's lambda (sphere, cube, cylinder)")
+    g.add_argument(
+        "--size", type=float, nargs=3, metavar=("X", "Y", "Z"), help="box, ellipsoid: full extents, metres"
+    )
+    g.add_argument("--radius", type=float, help="sphere, cylinder, capsule: metres")
+    g.add_argument("--height", type=float, help="cylinder, capsule: end-to-end length, metres")
+    g.add_argument(
+        "--orientation",
+        type=float,
+        nargs=4,
+        metavar=("X", "Y", "Z", "W"),
+        help="a unit quaternion, world frame (identity: a box's z, a cylinder's axis up)",
+    )
     g.add_argument("--finger-scale", default="1.0", help="a number, or JSON: 5 numbers or 5 lists of 3")
     g.add_argument(
         "--position",
@@ -232,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         help="grasps for every row of a CSV",
         description="A header row names the columns: "
         + ", ".join(BATCH_COLUMNS)
-        + " (shape and scale required; x, y in metres, yaw in radians; name: the output file's).",
+        + " (shape required, and scale or the shape's size, radius, height; size and orientation:"
+        " numbers separated by spaces in one cell; metres, radians; name: the output file's).",
     )
     b.add_argument("csv")
     b.add_argument("-o", "--output", required=True, help="output folder")
