@@ -348,3 +348,26 @@ def test_the_validator_passes_every_form(client: TestClient, tmp_path: Path) -> 
     assert len(reports) == len(paths), out.stderr
     for rep in reports:
         assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, rep
+
+
+def _core_kwargs(body: dict[str, Any]) -> dict[str, Any]:
+    """The wire's object as the core's keywords, without the wire model in between."""
+    names = {"size": "size_xyz", "position": "offset"}
+    out = {names.get(k, k): tuple(v) if isinstance(v, list) else v for k, v in body.items()}
+    return out
+
+
+@pytest.mark.parametrize("body", [b for b, _, _ in BAD_WIRE], ids=[f for _, f, _ in BAD_WIRE])
+def test_the_core_and_the_wire_refuse_the_same_forms(body: dict[str, Any]) -> None:
+    with pytest.raises(InvalidObjectError):
+        ObjectSpec(**_core_kwargs(body))
+    with pytest.raises(ValueError):  # pydantic's ValidationError is one
+        wire.ObjectRequest.model_validate(body)
+
+
+@pytest.mark.parametrize("name", list(GRID))
+def test_the_core_and_the_wire_accept_the_same_forms(name: str) -> None:
+    direct = ObjectSpec(**_core_kwargs(GRID[name]))
+    via_wire = _spec(GRID[name])
+    assert direct.half_height == pytest.approx(via_wire.half_height, abs=1e-12)
+    assert direct.size == via_wire.size and direct.geom_size == via_wire.geom_size
