@@ -15,7 +15,7 @@ from mimicgrasp.core.gltf import bone_names
 from mimicgrasp.core.joints import JOINTS
 
 from . import glbutil
-from .test_server import client, policy_dir  # noqa: F401  (fixtures)
+from .test_server import client  # noqa: F401  (fixture; policy_dir is conftest's)
 
 ROOT = Path(__file__).resolve().parents[1]
 VALIDATOR = ROOT / "web" / "validate.mjs"

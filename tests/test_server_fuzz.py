@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from .test_server import client, policy_dir  # noqa: F401  (fixtures)
+from .test_server import client  # noqa: F401  (fixture; policy_dir is conftest's)
 
 numbers = st.one_of(
     st.floats(allow_nan=False, allow_infinity=False, width=32),
