@@ -25,10 +25,15 @@ def test_scale_out_of_range(scale: float) -> None:
         ObjectSpec("sphere", scale)
 
 
-@pytest.mark.parametrize("scale", [True, "0.5", None])
+@pytest.mark.parametrize("scale", [True, "0.5"])
 def test_scale_not_a_number(scale: object) -> None:
     with pytest.raises(InvalidObjectError, match="scale must be a number"):
         ObjectSpec("sphere", scale)  # type: ignore[arg-type]
+
+
+def test_no_scale_and_no_size_is_the_default_lambda() -> None:
+    """None is "not given" (a sized form has no scale): the paper's shapes take 0.75."""
+    assert ObjectSpec("sphere", None) == ObjectSpec("sphere", 0.75)
 
 
 def test_offset_and_yaw_bounds() -> None:
