@@ -211,6 +211,7 @@ BAD_WIRE: list[tuple[dict[str, Any], str, str]] = [
     ({"shape": "ellipsoid", "size": [0.01, 0.05, 0.05]}, "object.size.0", "greater than or equal to 0.015"),
     ({"shape": "sphere", "radius": 0.2}, "object.radius", "0.125"),
     ({"shape": "sphere", "radius": 0.03, "height": 0.05}, "object", "not height"),
+    ({"shape": "box", "radius": 0.03}, "object", "takes size, not radius"),
     ({"shape": "sphere", "scale": 0.5, "radius": 0.03}, "object", "not both"),
     ({"shape": "cylinder", "radius": 0.03}, "object", "height is missing"),
     ({"shape": "capsule", "radius": 0.03, "height": 0.06}, "object", "2 * radius"),

@@ -148,11 +148,12 @@ class ObjectRequest(BaseModel):
                 f"scale (lambda) is the paper's form: give scale or {' and '.join(need)} for shape "
                 f"{self.shape!r}, not both"
             )
-        for f in ("size", "radius", "height"):
-            if f in need and f not in given:
-                raise ValueError(f"shape {self.shape!r} needs {' and '.join(need)}; {f} is missing")
-            if f not in need and f in given:
+        for f in given:  # an extra field first: it says more than a missing one
+            if f not in need:
                 raise ValueError(f"shape {self.shape!r} takes {' and '.join(need)}, not {f}")
+        for f in need:
+            if f not in given:
+                raise ValueError(f"shape {self.shape!r} needs {' and '.join(need)}; {f} is missing")
         r, h = self.radius, self.height
         if self.shape == "capsule" and r is not None and h is not None and not h > 2.0 * r:
             raise ValueError(

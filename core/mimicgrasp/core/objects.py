@@ -144,12 +144,14 @@ class ObjectSpec:
                 f" for shape {self.shape!r}, not both (got scale {self.scale!r})"
             )
         need = SIZE_FIELDS[self.shape]
-        for f, v in self._size_fields().items():
-            if f in need and v is None:
-                raise InvalidObjectError(f"shape {self.shape!r} needs {' and '.join(need)}; {f} is missing")
+        fields = self._size_fields()
+        for f, v in fields.items():  # an extra field first: it says more than a missing one
             if f not in need and v is not None:
                 takes = " and ".join(need)
                 raise InvalidObjectError(f"shape {self.shape!r} takes {takes}, not {f} (got {v!r})")
+        for f in need:
+            if fields[f] is None:
+                raise InvalidObjectError(f"shape {self.shape!r} needs {' and '.join(need)}; {f} is missing")
         if self.size_xyz is not None:
             xyz = _numbers("size", self.size_xyz, 3, EXTENT_MIN_M, EXTENT_MAX_M)
             object.__setattr__(self, "size_xyz", xyz)
