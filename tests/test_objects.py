@@ -372,3 +372,25 @@ def test_the_core_and_the_wire_accept_the_same_forms(name: str) -> None:
     via_wire = _spec(GRID[name])
     assert direct.half_height == pytest.approx(via_wire.half_height, abs=1e-12)
     assert direct.size == via_wire.size and direct.geom_size == via_wire.geom_size
+
+
+def test_the_get_form_is_generated_for_every_object_field(client: TestClient) -> None:  # noqa: F811
+    """forms.py builds the GET parameters from the wire model: every object field has one,
+    the lists as comma-separated text, described as such."""
+    params = {
+        p["name"]: p for p in client.get("/openapi.json").json()["paths"]["/grasp"]["get"]["parameters"]
+    }
+    assert set(wire.ObjectRequest.model_fields) <= set(params)
+    for name, n in (("size", 3), ("orientation", 4), ("position", 2)):
+        assert params[name]["description"].startswith(f"{n} comma-separated numbers"), params[name]
+
+
+def test_near_unit_orientations_are_one_canonical_request(client: TestClient) -> None:  # noqa: F811
+    """Stored normalised, a quaternion 1e-7 off unit length and the exact one are the same
+    request: the same bytes, the same ETag (the cache's canonical rounding keeps it valid)."""
+    exact = {"shape": "box", "size": [0.06, 0.04, 0.03], "orientation": [S2, 0.0, 0.0, S2]}
+    near = {**exact, "orientation": [S2 * (1 + 1e-7), 0.0, 0.0, S2 * (1 + 1e-7)]}
+    a = client.post("/grasp", json={"object": exact, "fps": 10})
+    b = client.post("/grasp", json={"object": near, "fps": 10})
+    assert a.status_code == b.status_code == 200, (a.text, b.text)
+    assert a.content == b.content and a.headers["etag"] == b.headers["etag"]
