@@ -201,7 +201,7 @@ class Kernel:
         tip_mass = np.ascontiguousarray(sc.tip_mass, dtype=np.float64)
         wrist = np.ascontiguousarray(state.wrist, dtype=np.float64)
         dt = SUBSTEPS * sc.model.opt.timestep
-        reals = np.array([sc.tip_mass_sum, sc.obj.scale, dt, MAX_DOF_SPEED, MAX_QVEL, _DISTMAX])
+        reals = np.array([sc.tip_mass_sum, sc.obj.size_factor, dt, MAX_DOF_SPEED, MAX_QVEL, _DISTMAX])
         if reals.size != lay["reals_size"]:
             raise RuntimeError(
                 f"the compiled step expects {lay['reals_size']} reals, env.py has {reals.size}"
@@ -338,7 +338,7 @@ def observe(state: EnvState, s: Sensed, joint_vel: np.ndarray) -> np.ndarray:
     d, sc = state.data, state.scene
     out = np.zeros(obs_mod.OBS_SIZE)
     out[_S["phase"].start] = state.phase
-    out[_S["scale"].start] = sc.obj.scale
+    out[_S["scale"].start] = sc.obj.size_factor
     out[_S["tip_distance_sum"].start] = np.maximum(s.tip_distance, 0.0).sum()
     out[_S["centroid_distance"].start] = s.centroid_distance
     out[_S["joint_pos"]] = s.joint_pos.ravel()

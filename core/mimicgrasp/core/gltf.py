@@ -125,12 +125,8 @@ def _primitive(buf: _Buffer, verts: np.ndarray, norms: np.ndarray, faces: np.nda
 def _object_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from . import objmesh
 
-    size = scene.model.geom_size[scene.object_geom]
-    if scene.obj.shape == "sphere":
-        return objmesh.sphere(float(size[0]))
-    if scene.obj.shape == "cube":
-        return objmesh.box(size[:3])
-    return objmesh.cylinder(float(size[0]), float(size[1]))
+    g = scene.object_geom
+    return objmesh.of_geom(int(scene.model.geom_type[g]), scene.model.geom_size[g])
 
 
 def _palm_world(side: Side) -> np.ndarray:

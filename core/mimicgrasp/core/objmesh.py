@@ -69,3 +69,45 @@ def sphere(radius: float) -> Mesh:
     mesh = trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=radius)
     verts = np.asarray(mesh.vertices, dtype=np.float64)
     return verts, verts / np.linalg.norm(verts, axis=1, keepdims=True), np.asarray(mesh.faces)
+
+
+def capsule(radius: float, half_length: float) -> Mesh:
+    """A smooth capsule along Z, its cylinder ``half_length`` either side of the centre:
+    each vertex's normal points away from the nearest point of the axis segment."""
+    import trimesh
+
+    mesh = trimesh.creation.capsule(height=2 * half_length, radius=radius, count=[CYLINDER_SECTIONS] * 2)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    axis = np.zeros_like(verts)
+    axis[:, 2] = np.clip(verts[:, 2], -half_length, half_length)
+    out = verts - axis
+    return verts, out / np.linalg.norm(out, axis=1, keepdims=True), np.asarray(mesh.faces)
+
+
+def ellipsoid(half: np.ndarray) -> Mesh:
+    """A smooth ellipsoid of semi-axes ``half``: a scaled sphere, normals p / half^2."""
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=1.0)
+    verts = np.asarray(mesh.vertices, dtype=np.float64) * np.asarray(half[:3])
+    grad = verts / np.square(np.asarray(half[:3]))
+    return verts, grad / np.linalg.norm(grad, axis=1, keepdims=True), np.asarray(mesh.faces)
+
+
+def of_geom(geom_type: int, size: np.ndarray) -> Mesh:
+    """The drawn mesh of a MuJoCo primitive in its own frame, from its geom type and size
+    (half extents; radius; radius and half length along Z)."""
+    import mujoco
+
+    g = mujoco.mjtGeom
+    if geom_type == g.mjGEOM_SPHERE:
+        return sphere(float(size[0]))
+    if geom_type == g.mjGEOM_BOX:
+        return box(np.asarray(size[:3]))
+    if geom_type == g.mjGEOM_CYLINDER:
+        return cylinder(float(size[0]), float(size[1]))
+    if geom_type == g.mjGEOM_CAPSULE:
+        return capsule(float(size[0]), float(size[1]))
+    if geom_type == g.mjGEOM_ELLIPSOID:
+        return ellipsoid(np.asarray(size[:3]))
+    raise ValueError(f"no drawn mesh for MuJoCo geom type {geom_type}")
