@@ -404,7 +404,7 @@ def _unit(*q: float) -> tuple[float, float, float, float]:
 @pytest.mark.parametrize(
     "obj",
     [
-        ObjectSpec("box", size_xyz=(0.12, 0.07, 0.04), orientation=_unit(0.2, 0.3, 0.1, 0.9), offset=(0.01, 0)),
+        ObjectSpec("box", size_xyz=(0.12, 0.07, 0.04), orientation=_unit(0.2, 0.3, 0.1, 0.9), yaw=-0.3),
         ObjectSpec("capsule", radius=0.02, height=0.11, orientation=_unit(0.0, 1.0, 0.0, 1.0), yaw=0.4),
     ],
     ids=["tilted-box", "lying-capsule"],
