@@ -26,6 +26,8 @@ from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mimicgrasp.core.errors import MimicGraspError
+from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.handmesh import hand_mesh
 from mimicgrasp.core.parallel import one_blas_thread
 
 from . import errors
@@ -50,6 +52,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if not state.registry.policies:
             log.error("no policy could be loaded from %s", settings.policies)
         _drain_on_sigterm(state)
+        # The standard hand's drawn mesh (core/handmesh.py, cached per hand) costs about 0.5 s
+        # to build: build it before the server is ready, so the first GLB does not wait for it
+        # (and no request shares the cores with the build).
+        await asyncio.to_thread(hand_mesh, HandSpec())
         yield
         state.draining = True
 
