@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 
 from mimicgrasp.core.joints import markdown_table
+from mimicgrasp.core.reward import SETTINGS
+from mimicgrasp.trainer.config import PRESETS
 from mimicgrasp.trainer.evaluate import runs_page
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +77,9 @@ def test_readme_headline_table_is_the_evaluation_reports() -> None:
 
 def test_runs_page_is_generated_from_the_logs() -> None:
     assert (ROOT / "docs" / "RUNS.md").read_text() == runs_page(ROOT / "reports" / "logs"), "run `make runs`"
-    assert "| wrap-c |" in runs_page(ROOT / "reports" / "logs")  # the default's band run is listed
+    page = runs_page(ROOT / "reports" / "logs")
+    for log in sorted((ROOT / "reports" / "logs").glob("*.csv")):
+        assert f"| {log.stem} |" in page, f"{log.name} is not on the runs page"
 
 
 def test_bench_page_is_written_by_bench_all(tmp_path: Path) -> None:
@@ -124,12 +128,13 @@ def test_nothing_points_outside_the_repository() -> None:
     assert not pointing
 
 
-# Names of training runs (the logs in reports/logs/): lineage, kept in docs/TRAINING.md, the
-# generated docs/RUNS.md and the shipped policies' own metadata, never in code.
-_RUN_NAME = re.compile(
-    r"\b(?:wrap-[a-e]|chain-[234][a-z]?|small-[a-d]|small-3m|large-[a-c]|hands-[a-cr]|hands-3m|t-[234]"
-    r"|ft-hold[\w-]*|ours-v1|ours-seed1)\b"
+# Names of training runs: the logs in reports/logs/ that are neither a preset nor a reward
+# setting. They are lineage, kept in docs/TRAINING.md, the generated docs/RUNS.md and the
+# shipped policies' own metadata, never in code.
+_RUN_NAMES = sorted(
+    {p.stem for p in (ROOT / "reports" / "logs").glob("*.csv")} - set(PRESETS) - set(SETTINGS), key=len
 )
+_RUN_NAME = re.compile(r"(?<![\w.-])(?:" + "|".join(map(re.escape, reversed(_RUN_NAMES))) + r")(?![\w.-])")
 
 
 def test_no_run_names_in_code() -> None:

@@ -13,7 +13,7 @@ from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
-from mimicgrasp.trainer.config import preset_of
+from mimicgrasp.trainer.config import PRESETS, preset_of
 from mimicgrasp.trainer.evaluate import components
 
 POLICIES = Path(__file__).resolve().parents[1] / "policies"
@@ -88,7 +88,9 @@ def test_the_default_pinches_exactly_where_the_wrist_does() -> None:
     bands = {p["scale_band"][0] for p in parts if isinstance(p["scale_band"], list)}
     assert bands == {PINCH_BELOW_SCALE}
     below = [preset_of(json.loads(p["training_config"])) for p in parts if p["scale_band"] == "below"]
-    assert below == ["small-2"]  # the run trained on the pinched sizes only
+    # One run below the band, of a preset trained on the pinched sizes only.
+    [name] = below
+    assert PRESETS[name][1].task.scale_range[1] < PINCH_BELOW_SCALE
 
 
 @pytest.mark.parametrize(("hand", "shape", "scale"), [("long", "cylinder", 0.5), ("short", "cylinder", 1.0)])

@@ -151,7 +151,9 @@ def test_convergence_reads_every_seed_of_a_setting(tmp_path: Path) -> None:
     setting's reruns (name-s1, ...) are found beside it."""
     ramp = [0.0] * 10 + [float(i) for i in range(1, 11)] + [10.0] * 20
     _log(tmp_path / "paper-ours", ramp, [0.0] * 15 + [1.0] * 25)
-    _log(tmp_path / "paper-ours-s1", ramp[5:] + [10.0] * 5, [0.0] * 10 + [1.0] * 30)
+    seed = 1
+    rerun = f"paper-ours-s{seed}"  # seed_runs finds a preset's reruns as <name>-s<seed>
+    _log(tmp_path / rerun, ramp[5:] + [10.0] * 5, [0.0] * 10 + [1.0] * 30)
     _log(tmp_path / "paper-deepmimic", ramp, [0.5] * 40)
     c = evaluate.run_convergence(list(csv.DictReader((tmp_path / "paper-ours" / "log.csv").open())))
     # Average j covers rows j..j+4 and is logged at row j + 4 ((j + 5) * 1000 steps). 90% of
@@ -162,7 +164,7 @@ def test_convergence_reads_every_seed_of_a_setting(tmp_path: Path) -> None:
     assert c.steps_to_hold == 19_000
     assert [p.parent.name for p in evaluate.seed_runs(tmp_path, "paper-ours")] == [
         "paper-ours",
-        "paper-ours-s1",
+        rerun,
     ]
     rows = {line.split(" | ")[0].strip("| "): line for line in evaluate.convergence(tmp_path)[2:]}
     assert set(rows) == {"ours", "deepmimic"}
