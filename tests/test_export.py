@@ -108,7 +108,7 @@ def _tamper(src: Path, dst: Path, key: str, value: str | None) -> Path:
 @pytest.mark.parametrize(
     ("key", "value", "message"),
     [
-        ("obs_layout_hash", "0000", "obs_layout_hash: expected"),
+        ("obs_layout_hash", "0000", "another observation layout.*0000.*paper"),
         ("dof_names", json.dumps(["a"] * 20), "dof_names: expected"),
         ("control_dt", "0.01", "control_dt: expected"),
         ("reference", "other:1234", "reference: expected"),

@@ -51,6 +51,8 @@ class EnvState:
     wrist: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # wrist_offsets, per step
     sensed: Sensed | None = None  # what the last reset or step measured
     kernel: Kernel | None = None  # the compiled sense + observe, where it is built
+    layout: obs_mod.Layout = obs_mod.PAPER  # what the observation holds (observation.LAYOUTS)
+    general: GeneralFrame | None = None  # the general layout's per-episode constants
 
     @property
     def phase(self) -> float:
@@ -81,9 +83,21 @@ class Sensed:
     penetration: float
 
 
+@dataclass(frozen=True)
+class GeneralFrame:
+    """What the general layout's extra fields need that stays fixed over an episode:
+    extents: float [3] m, the object's full extents along its principal axes of inertia;
+    approach: float [3], unit, world: the direction of the wrist's approach motion;
+    palm_geom: the palm's collider (palm_to_surface is measured from it)."""
+
+    extents: np.ndarray
+    approach: np.ndarray
+    palm_geom: int
+
+
 @dataclass(slots=True)
 class StepResult:  # read-only by convention, as Sensed
-    obs: np.ndarray  # float64 [OBS_SIZE]
+    obs: np.ndarray  # float64 [state.layout.size]
     reward: float
     terms: dict[str, float]
     sensed: Sensed
@@ -349,6 +363,70 @@ def observe(state: EnvState, s: Sensed, joint_vel: np.ndarray) -> np.ndarray:
     return out
 
 
+_G = obs_mod.GENERAL.slices
+
+
+@functools.lru_cache(maxsize=512)  # one per scene (scenes hash by identity)
+def principal_extents(scene: Scene) -> np.ndarray:
+    """float [3] m, read-only: the object's full extents along its body's principal axes of
+    inertia (the frame of ``MjData.ximat``), over the corners of its geoms' bounding boxes
+    (exact for one primitive, whose frame those axes are) and the vertices of its meshes."""
+    m, body = scene.model, scene.object_body
+    points = []
+    for g in np.flatnonzero(m.geom_bodyid == body):
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mesh = m.geom_dataid[g]
+            adr, n = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
+            local = np.asarray(m.mesh_vert[adr : adr + n], dtype=np.float64)
+        else:
+            centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+            local = centre + signs * half
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, m.geom_quat[g])
+        points.append(local @ rot.reshape(3, 3).T + m.geom_pos[g])
+    inertial = np.empty(9)
+    mujoco.mju_quat2Mat(inertial, m.body_iquat[body])
+    pts = (np.concatenate(points) - m.body_ipos[body]) @ inertial.reshape(3, 3)
+    out = pts.max(axis=0) - pts.min(axis=0)
+    out.setflags(write=False)
+    return out
+
+
+def _general_frame(state: EnvState) -> GeneralFrame:
+    sc, ref = state.scene, state.reference
+    k = round(ref.timeline.approach_end * ref.n_steps)
+    # The wrist's slide targets are world displacements (wrist.WRIST_AXES).
+    move = state.wrist[min(k, len(state.wrist) - 1)] - state.wrist[0]
+    norm = float(np.linalg.norm(move))
+    approach = move / norm if norm > 0 else np.array([0.0, 0.0, -1.0])
+    palm_geom = int(mujoco.mj_name2id(sc.model, mujoco.mjtObj.mjOBJ_GEOM, "palm"))
+    return GeneralFrame(principal_extents(sc), approach, palm_geom)
+
+
+def observe_general(state: EnvState, g: GeneralFrame, paper_obs: np.ndarray) -> np.ndarray:
+    """float64 [GENERAL.size]: the paper observation followed by the general fields
+    (observation.GENERAL_FIELDS), all in the hand frame."""
+    d, sc = state.data, state.scene
+    rot = d.xmat[sc.palm_body].reshape(3, 3)
+    out = np.empty(obs_mod.GENERAL.size)
+    out[: obs_mod.OBS_SIZE] = paper_obs
+    out[_G["object_extents"]] = g.extents
+    # ximat's columns are the principal axes in the world; as rows, v @ rot is rot^T v.
+    out[_G["object_axes"]] = (d.ximat[sc.object_body].reshape(3, 3).T @ rot).ravel()
+    out[_G["up"]] = rot[2]
+    out[_G["approach_axis"]] = g.approach @ rot
+    fromto = np.empty(6)
+    mujoco.mj_geomDistance(sc.model, d, g.palm_geom, sc.object_geom, _DISTMAX, fromto)
+    out[_G["palm_to_surface"]] = (fromto[3:] - fromto[:3]) @ rot
+    return out
+
+
+def _observed(state: EnvState, paper_obs: np.ndarray) -> np.ndarray:
+    g = state.general
+    return paper_obs if g is None else observe_general(state, g, paper_obs)
+
+
 def reset(
     rng: np.random.Generator,
     obj: ObjectSpec,
@@ -356,8 +434,12 @@ def reset(
     reference: Reference | None = None,
     setting: str | RewardSetting = "ours",
     init_noise: float = INIT_NOISE_RAD,
+    layout: str | obs_mod.Layout = obs_mod.PAPER,
 ) -> tuple[EnvState, np.ndarray]:
-    """Start an episode: the hand above the object in the reference's first pose."""
+    """Start an episode: the hand above the object in the reference's first pose.
+    ``layout``: the observation's (observation.LAYOUTS), the policy's own."""
+    if isinstance(layout, str):
+        layout = obs_mod.layout_named(layout)
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
     if isinstance(setting, str):
@@ -373,6 +455,9 @@ def reset(
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
     state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
+    state.layout = layout
+    if layout is not obs_mod.PAPER:
+        state.general = _general_frame(state)
     if not NUMPY_REFERENCE:
         if not Kernel.fits(scene):
             raise RuntimeError("the scene's servos are not laid out as the compiled step writes them")
@@ -383,7 +468,7 @@ def reset(
         obs = observe(state, s, np.zeros((N_JOINTS, 3)))
     state.prev_joint_pos = s.joint_pos
     state.sensed = s
-    return state, obs
+    return state, _observed(state, obs)
 
 
 def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepResult:
@@ -424,6 +509,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         obs = observe(state, s, joint_vel)
     state.prev_joint_pos = s.joint_pos
     state.sensed = s
+    obs = _observed(state, obs)
     if not reward:
         return StepResult(obs, 0.0, {}, s, state.done)
     k = state.t

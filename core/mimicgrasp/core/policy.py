@@ -23,7 +23,7 @@ from .config import CONTROL_DT_S, SUBSTEPS, TIMESTEP_S
 from .errors import MimicGraspError
 from .hand import MAX_DOF_SPEED
 from .joints import DOF_NAMES, JOINT_NAMES, N_DOFS
-from .observation import OBS_LAYOUT_HASH, OBS_SIZE
+from .observation import LAYOUT_BY_HASH, LAYOUTS, PAPER, Layout
 from .reference import Reference, load_default_reference
 
 FORMAT = "mimicgrasp-policy/1"
@@ -40,15 +40,16 @@ def reference_digest(ref: Reference) -> str:
     return hashlib.sha256(np.ascontiguousarray(ref.dof, dtype=np.float64).tobytes()).hexdigest()[:16]
 
 
-def core_contract(reference: Reference | None = None) -> dict[str, str]:
-    """The metadata a policy must match to run on this core (values are strings)."""
+def core_contract(reference: Reference | None = None, layout: Layout = PAPER) -> dict[str, str]:
+    """The metadata a policy of observation ``layout`` must match to run on this core
+    (values are strings)."""
     ref = reference or load_default_reference()
     return {
         "format": FORMAT,
         "dof_names": json.dumps(list(DOF_NAMES)),
         "joint_names": json.dumps(list(JOINT_NAMES)),
-        "obs_size": str(OBS_SIZE),
-        "obs_layout_hash": OBS_LAYOUT_HASH,
+        "obs_size": str(layout.size),
+        "obs_layout_hash": layout.hash,
         "control_dt": repr(CONTROL_DT_S),
         "physics_dt": repr(TIMESTEP_S),
         "substeps": str(SUBSTEPS),
@@ -167,7 +168,8 @@ class OnnxPolicy:
             raise PolicyLoadError(f"cannot load policy {p.name!r}: {exc}") from exc
         meta = self._session.get_modelmeta().custom_metadata_map
         found = {k[len(PREFIX) :]: v for k, v in meta.items() if k.startswith(PREFIX)}
-        _check_contract(p.name, found, core_contract(reference))
+        self.layout = _layout_of(p.name, found)
+        _check_contract(p.name, found, core_contract(reference, self.layout))
         self._check_io(p.name)
         # The file name is the policy's name (what requests use); the metadata keeps the run's.
         self.info = PolicyInfo(p.stem, str(p), sha, found, digest_recorded=want is not None)
@@ -181,9 +183,10 @@ class OnnxPolicy:
                 f"policy {name!r}: expected one input {INPUT_NAME!r} and one output {OUTPUT_NAME!r}, "
                 f"got {[i.name for i in ins]} -> {[o.name for o in outs]}"
             )
-        if ins[0].shape[-1] != OBS_SIZE or outs[0].shape[-1] != N_DOFS:
+        size = self.layout.size
+        if ins[0].shape[-1] != size or outs[0].shape[-1] != N_DOFS:
             raise PolicyLoadError(
-                f"policy {name!r}: expected shapes [B, {OBS_SIZE}] -> [B, {N_DOFS}], "
+                f"policy {name!r}: expected shapes [B, {size}] -> [B, {N_DOFS}], "
                 f"got {ins[0].shape} -> {outs[0].shape}"
             )
 
@@ -191,13 +194,13 @@ class OnnxPolicy:
         return None
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
-        """float [B, 199] -> float64 [B, 20] rad/s."""
-        x = np.ascontiguousarray(obs, dtype=np.float32).reshape(-1, OBS_SIZE)
+        """float [B, layout.size] -> float64 [B, 20] rad/s."""
+        x = np.ascontiguousarray(obs, dtype=np.float32).reshape(-1, self.layout.size)
         out: Any = self._session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
         return np.asarray(out, dtype=np.float64)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """float [199] -> float64 [20] rad/s; the same numbers as ``act_batch``.
+        """float [layout.size] -> float64 [20] rad/s; the same numbers as ``act_batch``.
 
         One observation per control step is the closed loop's hot path, so it runs through
         an I/O binding onto preallocated buffers (9 us of the 25 a step in session.run's
@@ -212,7 +215,7 @@ class OnnxPolicy:
         return out[0].astype(np.float64)
 
     def _bind(self) -> tuple[np.ndarray, np.ndarray, Any]:
-        x = np.zeros((1, OBS_SIZE), dtype=np.float32)
+        x = np.zeros((1, self.layout.size), dtype=np.float32)
         out = np.zeros((1, N_DOFS), dtype=np.float32)
         binding = self._session.io_binding()
         binding.bind_ortvalue_input(INPUT_NAME, self._ort.OrtValue.ortvalue_from_numpy(x))
@@ -220,12 +223,29 @@ class OnnxPolicy:
         return x, out, binding
 
 
-def _check_contract(name: str, found: dict[str, str], expected: dict[str, str]) -> None:
+def _layout_of(name: str, found: dict[str, str]) -> Layout:
+    """The observation layout a policy's metadata names; PolicyLoadError for any other."""
+    _check_format(name, found)
+    layout = LAYOUT_BY_HASH.get(found.get("obs_layout_hash", ""))
+    if layout is None:
+        known = ", ".join(f"{n} ({lay.hash}, {lay.size} values)" for n, lay in LAYOUTS.items())
+        raise PolicyLoadError(
+            f"policy {name!r} was made for another observation layout: its obs_layout_hash "
+            f"{found.get('obs_layout_hash')!r} ({found.get('obs_size')} values) is none of this "
+            f"core's layouts: {known}; retrain or re-export it against this core"
+        )
+    return layout
+
+
+def _check_format(name: str, found: dict[str, str]) -> None:
     if found.get("format") != FORMAT:
         raise PolicyLoadError(
             f"policy {name!r} is not a MimicGrasp policy: expected metadata format {FORMAT!r}, "
             f"got {found.get('format')!r}"
         )
+
+
+def _check_contract(name: str, found: dict[str, str], expected: dict[str, str]) -> None:
     diffs = [f"{k}: expected {v!r}, got {found.get(k)!r}" for k, v in expected.items() if found.get(k) != v]
     if diffs:
         raise PolicyLoadError(f"policy {name!r} was made for another core; " + "; ".join(diffs))

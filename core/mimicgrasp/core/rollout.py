@@ -19,14 +19,15 @@ from .hand import HandSpec
 from .joints import FINGERS, N_DOFS
 from .metrics import GraspMetrics, TrajectoryView, grasp_metrics, phase_grid
 from .objects import ObjectSpec
-from .observation import OBS_SIZE
+from .observation import PAPER, Layout
 from .reference import Reference, load_default_reference
 from .wrist import LIFT_HEIGHT_M
 
 
 class Policy(Protocol):
-    """Maps an observation (float [OBS_SIZE], observation.FIELDS) to DoF velocities
-    (float [20], rad/s, joint-table order). ``reset`` is called before each episode."""
+    """Maps an observation (float [layout.size], of its ``layout``; a policy without one
+    takes the paper layout, observation.PAPER) to DoF velocities (float [20], rad/s,
+    joint-table order). ``reset`` is called before each episode."""
 
     def reset(self) -> None: ...
 
@@ -41,7 +42,7 @@ class Trajectory:
     palm's orientation is fixed: wrist.PALM_DOWN_QUAT). object_pos: float [n+1, 3] m world.
     object_quat: float [n+1, 4] (w, x, y, z). touching: bool [n+1, 5]. centroid_distance,
     penetration: float [n+1] m. terms: reward term -> float [n] (steps 1..n).
-    obs: float [n+1, OBS_SIZE] when recorded, else None.
+    obs: float [n+1, layout size] when recorded, else None.
     """
 
     time: np.ndarray
@@ -77,7 +78,7 @@ class EpisodeRecorder:
     into a Trajectory and its metrics. The rollout below and the trainer's batched workers
     both record through it."""
 
-    def __init__(self, n_steps: int, record_obs: bool = False) -> None:
+    def __init__(self, n_steps: int, record_obs: bool = False, layout: Layout = PAPER) -> None:
         n1 = n_steps + 1
         self.k = 0
         self.dof = np.empty((n1, N_DOFS))
@@ -88,7 +89,7 @@ class EpisodeRecorder:
         self.dc = np.empty(n1)
         self.pen = np.empty(n1)
         self.terms: dict[str, list[float]] = {}
-        self.obs: np.ndarray | None = np.empty((n1, OBS_SIZE)) if record_obs else None
+        self.obs: np.ndarray | None = np.empty((n1, layout.size)) if record_obs else None
 
     def add(self, state: env.EnvState, sensed: env.Sensed, obs: np.ndarray) -> None:
         d, sc, k = state.data, state.scene, self.k
@@ -147,8 +148,9 @@ def rollout(
     stops the work, not only the wait for it."""
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
-    state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise)
-    rec = EpisodeRecorder(ref.n_steps, record_obs)
+    layout: Layout = getattr(policy, "layout", PAPER)
+    state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise, layout)
+    rec = EpisodeRecorder(ref.n_steps, record_obs, layout)
     rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
     policy.reset()
     while not state.done:

@@ -33,6 +33,14 @@ class TaskConfig:
     per finger."""
     offset_jitter_m: float = 0.0
     """Uniform +/- jitter of the object's position on the table."""
+    sized_share: float = 0.0
+    """Share of episodes whose object is a sized primitive (objects.SIZED_SHAPES, drawn
+    uniformly) instead of the paper's form: each extent log-uniform in sized_extent_range,
+    resting upright or lying (lying_share) at a uniform yaw (vecenv.sample_sized)."""
+    sized_extent_range: tuple[float, float] = (0.02, 0.17)
+    """m: the range of each full extent (edge, diameter, height) of sized primitives."""
+    lying_share: float = 0.5
+    """Share of sized primitives laid on their side (their z axis horizontal)."""
     pinch_setting: str = ""
     """Reward setting of the episodes whose object the wrist pinches (lambda below
     wrist.PINCH_BELOW_SCALE); empty: the run's setting."""
@@ -112,6 +120,10 @@ class TrainConfig:
     """Worker processes stepping the environments (0: step them in the main process)."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes: with input and output, the paper's 4-layer network."""
+    obs_layout: str = "paper"
+    """Observation layout (observation.LAYOUTS): paper, the 199 values of eq. 1, or general,
+    those and the object's extents and axes, world up, the approach axis and the
+    palm-to-surface vector (docs/DESIGN.md "Observation")."""
     residual: bool = True
     """Actions are corrections to the reference's velocity at the current phase (the
     feed-forward lives inside the exported graph), instead of raw velocities."""
@@ -131,6 +143,17 @@ class TrainConfig:
     """The earlier stage of a curriculum, whose network (weights and observation normaliser)
     this run starts from: a preset's name (its run's ``<out_dir>/<preset>/checkpoint.pt``) or a
     checkpoint's path. The optimiser, step count and log start afresh."""
+    teacher: str = ""
+    """A policy file (ONNX, of either observation layout) that this stage imitates by DAgger
+    (Ross et al. 2011) instead of learning by PPO: the student acts, the teacher labels every
+    state it visits, and the actor regresses the teacher's actions over the last
+    teacher_buffer updates while the critic fits the episodes' returns. A warm start for the
+    PPO stage that starts from it (init_from); docs/TRAINING.md "Distillation"."""
+    teacher_mix: float = 0.5
+    """Probability that the teacher's action is the one executed, at the first update of a
+    distillation stage; it falls linearly to 0 at the last."""
+    teacher_buffer: int = 8
+    """Updates of labelled states the distillation regresses on (DAgger's aggregate, bounded)."""
     torch_threads: int = 1
     """Torch intra-op threads in the learner."""
     progress: bool = True

@@ -15,7 +15,7 @@ import numpy as np
 import onnx
 import torch
 
-from mimicgrasp.core.observation import OBS_SIZE, layout_document
+from mimicgrasp.core.observation import PAPER, Layout
 from mimicgrasp.core.policy import INPUT_NAME, OUTPUT_NAME, PREFIX, OnnxPolicy, core_contract, record_digest
 
 from .config import TrainConfig, run_settings
@@ -45,6 +45,11 @@ def legacy_export() -> Iterator[None]:
         yield
 
 
+def _layout(model: ActorCritic | torch.nn.Module) -> Layout:
+    """The observation layout of what is exported (a composition's runs are paper's)."""
+    return getattr(model, "layout", PAPER)
+
+
 def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
     """What the graph holds: a trained model's deterministic policy, or a module that is one
     already (compose.ComposedPolicy)."""
@@ -53,9 +58,10 @@ def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
 
 def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[str, str]) -> Path:
     """Write ``path`` and its digest ``<path>.sha256`` (checked at load); the graph maps raw
-    observations [B, 199] to velocities [B, 20]."""
+    observations [B, layout size] to velocities [B, 20]."""
     policy = _exported(model)
-    dummy = torch.zeros(2, OBS_SIZE)
+    layout = _layout(model)
+    dummy = torch.zeros(2, layout.size)
     with legacy_export():
         torch.onnx.export(
             policy,
@@ -68,7 +74,7 @@ def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[st
             dynamo=False,
         )
     proto = onnx.load(str(path))
-    meta = {**core_contract(), "obs_layout": json.dumps(layout_document()), **extra}
+    meta = {**core_contract(layout=layout), "obs_layout": json.dumps(layout.document()), **extra}
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = PREFIX + key, value
@@ -79,7 +85,7 @@ def export_onnx(model: ActorCritic | torch.nn.Module, path: Path, extra: dict[st
 
 
 def parity_error(model: ActorCritic | torch.nn.Module, path: Path, obs: np.ndarray) -> float:
-    """Largest |torch - onnxruntime| over a batch of observations float [B, 199]."""
+    """Largest |torch - onnxruntime| over a batch of observations float [B, layout size]."""
     policy = _exported(model)
     with torch.no_grad():
         expected = policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
@@ -120,7 +126,7 @@ def export_checked(model: ActorCritic | torch.nn.Module, path: Path, extra: dict
     64 random observations."""
     path = export_onnx(model, path, {"version": time.strftime("%Y%m%d", time.gmtime()), **extra})
     rng = np.random.default_rng(0)
-    err = parity_error(model, path, rng.normal(size=(64, OBS_SIZE)).astype(np.float32))
+    err = parity_error(model, path, rng.normal(size=(64, _layout(model).size)).astype(np.float32))
     if err > PARITY_ATOL:
         raise RuntimeError(f"torch-vs-onnxruntime parity failed: max error {err:.2e} > {PARITY_ATOL}")
     return path

@@ -1,4 +1,5 @@
-"""The actor-critic (METHOD section 5): a 4-layer MLP 199 -> 256 -> 256 -> 20, tanh.
+"""The actor-critic (METHOD section 5): a 4-layer MLP 199 -> 256 -> 256 -> 20, tanh (220
+inputs with the general observation layout).
 
 The observation normaliser and the action head (reference feed-forward, scaling to rad/s,
 clipping) are modules of the model, so the exported ONNX graph contains them and the server
@@ -12,7 +13,7 @@ from torch import nn
 
 from mimicgrasp.core.hand import MAX_DOF_SPEED
 from mimicgrasp.core.joints import N_DOFS
-from mimicgrasp.core.observation import OBS_SIZE, SLICES
+from mimicgrasp.core.observation import PAPER, SLICES, Layout
 
 PHASE_INDEX = SLICES["phase"].start
 OBS_CLIP = 10.0
@@ -81,20 +82,34 @@ class ActionHead(nn.Module):
         self.n_steps = int(ref_velocity.shape[0]) - 1
 
     def forward(self, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        phase = obs[:, PHASE_INDEX]
-        k = torch.clamp(torch.round(phase * self.n_steps), 0, self.n_steps - 1).to(torch.int64)
-        vel = self.ref_velocity[k] + self.scale * u
+        vel = self.ref_velocity[self._step(obs)] + self.scale * u
         return torch.clamp(vel, -MAX_DOF_SPEED, MAX_DOF_SPEED)
+
+    def inverse(self, obs: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
+        """The normalised action u whose velocity (before clipping) is ``vel``: a teacher's
+        velocities as the actor's targets (distillation, train.py)."""
+        return (vel - self.ref_velocity[self._step(obs)]) / self.scale
+
+    def _step(self, obs: torch.Tensor) -> torch.Tensor:
+        phase = obs[:, PHASE_INDEX]
+        return torch.clamp(torch.round(phase * self.n_steps), 0, self.n_steps - 1).to(torch.int64)
 
 
 class ActorCritic(nn.Module):
     def __init__(
-        self, ref_velocity: torch.Tensor, hidden: tuple[int, ...], residual: bool, init_log_std: float
+        self,
+        ref_velocity: torch.Tensor,
+        hidden: tuple[int, ...],
+        residual: bool,
+        init_log_std: float,
+        layout: Layout = PAPER,
     ) -> None:
         super().__init__()
-        self.norm = RunningNorm(OBS_SIZE)
-        self.actor = mlp([OBS_SIZE, *hidden, N_DOFS], 0.01)
-        self.critic = mlp([OBS_SIZE, *hidden, 1], 1.0)
+        self.layout = layout
+        size = layout.size
+        self.norm = RunningNorm(size)
+        self.actor = mlp([size, *hidden, N_DOFS], 0.01)
+        self.critic = mlp([size, *hidden, 1], 1.0)
         self.log_std = nn.Parameter(torch.full((N_DOFS,), init_log_std))
         self.head = ActionHead(ref_velocity, residual)
 
@@ -108,11 +123,12 @@ class ActorCritic(nn.Module):
 
 
 class DeterministicPolicy(nn.Module):
-    """What is exported: raw observation float32 [B, 199] -> velocities float32 [B, 20]."""
+    """What is exported: raw observation float32 [B, layout size] -> velocities float32 [B, 20]."""
 
     def __init__(self, model: ActorCritic) -> None:
         super().__init__()
         self.norm, self.actor, self.head = model.norm, model.actor, model.head
+        self.layout = model.layout
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.head(obs, self.actor(self.norm(obs)))

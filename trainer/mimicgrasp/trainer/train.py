@@ -12,13 +12,15 @@ import json
 import platform
 import random
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from mimicgrasp.core.observation import is_prefix, layout_named
+from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS
 
@@ -37,15 +39,17 @@ def seed_everything(seed: int) -> None:
 
 def build_model(cfg: TrainConfig) -> ActorCritic:
     ref_vel = torch.as_tensor(load_default_reference().velocity, dtype=torch.float32)
-    return ActorCritic(ref_vel, cfg.hidden, cfg.residual, cfg.ppo.init_log_std)
+    return ActorCritic(ref_vel, cfg.hidden, cfg.residual, cfg.ppo.init_log_std, layout_named(cfg.obs_layout))
 
 
 class Rollout:
-    """One update's worth of experience, [T, N] per field."""
+    """One update's worth of experience, [T, N] per field; ``target``: a teacher's actions
+    (normalised, as ``u``) in a distillation stage."""
 
     def __init__(self, T: int, N: int, obs_size: int, act_size: int) -> None:
         self.obs = torch.zeros(T, N, obs_size)
         self.u = torch.zeros(T, N, act_size)
+        self.target = torch.zeros(T, N, act_size)
         self.logp = torch.zeros(T, N)
         self.value = torch.zeros(T, N)
         self.reward = torch.zeros(T, N)
@@ -53,11 +57,42 @@ class Rollout:
         self.terms = np.zeros((T, N, len(TERM_NAMES)))
 
 
+@dataclass
+class Teacher:
+    """A distillation stage's teacher (TrainConfig.teacher) and its share of the executed
+    actions this update (``mix``): it reads the first ``policy.layout.size`` values of the
+    student's observation, which are its own layout's (observation.is_prefix)."""
+
+    policy: OnnxPolicy
+    mix: float
+    rng: np.random.Generator
+
+    @staticmethod
+    def of(cfg: TrainConfig) -> Teacher | None:
+        if not cfg.teacher:
+            return None
+        policy = OnnxPolicy(cfg.teacher)
+        student = layout_named(cfg.obs_layout)
+        if not is_prefix(policy.layout, student):
+            raise ValueError(
+                f"teacher {cfg.teacher!r} observes the {policy.layout.name} layout, which does not begin "
+                f"the student's {student.name} layout: it cannot label the student's states"
+            )
+        return Teacher(policy, cfg.teacher_mix, np.random.default_rng(cfg.seed))
+
+
 def collect(
-    vec: VecEnv, model: ActorCritic, obs: np.ndarray, buf: Rollout, reward_scale: float
+    vec: VecEnv,
+    model: ActorCritic,
+    obs: np.ndarray,
+    buf: Rollout,
+    reward_scale: float,
+    teacher: Teacher | None = None,
 ) -> tuple[np.ndarray, list[dict[str, float]], int]:
     """One update's steps into ``buf``: the last observation, the episodes that ended and
-    how many episodes' physics broke (vecenv.py)."""
+    how many episodes' physics broke (vecenv.py). With a ``teacher``, every state gets its
+    action as ``buf.target``, and each step executes the teacher's action instead of the
+    student's with probability ``teacher.mix``."""
     episodes: list[dict[str, float]] = []
     failures = 0
     for t in range(buf.obs.shape[0]):
@@ -66,6 +101,13 @@ def collect(
             dist, value = model.distribution(o)
             u = dist.sample()
             vel = model.head(o, u)
+        if teacher is not None:
+            taught = torch.as_tensor(
+                teacher.policy.act_batch(obs[:, : teacher.policy.layout.size]), dtype=torch.float32
+            )
+            buf.target[t] = model.head.inverse(o, taught)
+            rows = torch.as_tensor(teacher.rng.random(len(obs)) < teacher.mix)
+            vel[rows] = taught[rows]
         batch = vec.step(vel.numpy().astype(np.float64))
         buf.obs[t], buf.u[t], buf.value[t] = o, u, value
         buf.logp[t] = dist.log_prob(u).sum(-1)
@@ -120,6 +162,41 @@ def learn(
             opt.step()
         if stats["loss/approx_kl"] > p.target_kl:
             break
+    stats["policy/std"] = float(model.log_std.detach().exp().mean())
+    return stats
+
+
+def imitate(
+    model: ActorCritic,
+    opt: torch.optim.Optimizer,
+    buf: Rollout,
+    memory: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+    cfg: TrainConfig,
+) -> dict[str, float]:
+    """A distillation update (DAgger): ``buf``'s labelled states join ``memory`` (the last
+    cfg.teacher_buffer updates); the actor's mean regresses the teacher's actions and the
+    critic the episodes' discounted returns (episodes end together, so nothing bootstraps)."""
+    p = cfg.ppo
+    _, ret = gae(buf.reward, buf.value, buf.done, torch.zeros(buf.reward.shape[1]), p.gamma, 1.0)
+    memory.append((buf.obs.flatten(0, 1).clone(), buf.target.flatten(0, 1).clone(), ret.flatten()))
+    del memory[: -cfg.teacher_buffer]
+    obs, target, returns = (torch.cat(parts) for parts in zip(*memory, strict=True))
+    size = buf.obs.shape[0] * buf.obs.shape[1] // p.minibatches
+    stats: dict[str, float] = {}
+    for _ in range(p.epochs):
+        perm = torch.randperm(obs.shape[0])
+        for start in range(0, obs.shape[0] - size + 1, size):
+            idx = perm[start : start + size]
+            z = model.norm(obs[idx])
+            action_loss = (model.actor(z) - target[idx]).square().mean()
+            value_loss = 0.5 * (model.critic(z).squeeze(-1) - returns[idx]).square().mean()
+            opt.zero_grad()
+            (action_loss + p.value_coef * value_loss).backward()
+            torch.nn.utils.clip_grad_norm_(model.actor.parameters(), p.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(model.critic.parameters(), p.max_grad_norm)
+            opt.step()
+            stats = {"distil/action_mse": action_loss.item(), "loss/value": value_loss.item()}
+    stats["distil/memory"] = float(obs.shape[0])
     stats["policy/std"] = float(model.log_std.detach().exp().mean())
     return stats
 
@@ -185,6 +262,8 @@ def train(cfg: TrainConfig) -> Path:
     T = load_default_reference().n_steps
     n_updates = max(1, cfg.total_steps // (T * cfg.num_envs))
     start, steps, wall0 = 0, 0, 0.0
+    teacher = Teacher.of(cfg)
+    memory: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
     init = init_checkpoint(cfg)
     if init is not None and not cfg.resume:
         if not init.exists():
@@ -205,7 +284,7 @@ def train(cfg: TrainConfig) -> Path:
     t0 = time.perf_counter() - wall0
     bar = _progress(cfg, n_updates, start)
     with (
-        VecEnv(cfg.num_envs, cfg.num_workers, cfg.task, cfg.setting, cfg.seed + start) as vec,
+        VecEnv(cfg.num_envs, cfg.num_workers, cfg.task, cfg.setting, cfg.seed + start, cfg.obs_layout) as vec,
         log_path.open("a", newline="") as log,
     ):
         obs = vec.reset()
@@ -213,8 +292,13 @@ def train(cfg: TrainConfig) -> Path:
         for update in range(start, n_updates):
             for group in opt.param_groups:  # linear annealing
                 group["lr"] = cfg.ppo.learning_rate * (1 - update / n_updates)
-            obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale)
-            stats = learn(model, opt, buf, obs, cfg)
+            if teacher is not None:  # the teacher's share falls linearly to 0
+                teacher.mix = cfg.teacher_mix * (1 - update / max(1, n_updates - 1))
+            obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale, teacher)
+            if teacher is None:
+                stats = learn(model, opt, buf, obs, cfg)
+            else:
+                stats = imitate(model, opt, buf, memory, cfg)
             model.norm.update(buf.obs)  # frozen during an update, refreshed between them
             steps += T * cfg.num_envs
             row = summarise(update + 1, steps, time.perf_counter() - t0, buf, episodes, stats, failures)

@@ -26,8 +26,8 @@ from mimicgrasp.core import env
 from mimicgrasp.core.errors import SimulationDiverged, SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
-from mimicgrasp.core.objects import ObjectSpec
-from mimicgrasp.core.observation import OBS_SIZE
+from mimicgrasp.core.objects import SIZED_SHAPES, ObjectSpec
+from mimicgrasp.core.observation import Layout, layout_named
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.reference import Reference, load_default_reference
 from mimicgrasp.core.reward import TERM_RANGES
@@ -42,12 +42,41 @@ TERM_NAMES = tuple(TERM_RANGES)
 FAILURE_REWARD = TERM_RANGES["total"][0]
 
 
+def sample_sized(rng: np.random.Generator, task: TaskConfig, offset: tuple[float, float]) -> ObjectSpec:
+    """A sized primitive of ``task``'s ranges: shape uniform over objects.SIZED_SHAPES, each
+    extent log-uniform in ``sized_extent_range`` (rounded to 1 mm, so scenes are reused),
+    upright or lying on its side, at a yaw uniform in [-1.5, 1.5] rad (rounded to 0.05), which
+    with the shapes' symmetry covers every heading."""
+    shape = str(rng.choice(list(SIZED_SHAPES)))
+    lo, hi = np.log(task.sized_extent_range)
+    ext = np.round(np.exp(rng.uniform(lo, hi, 3)), 3)
+    forms: dict[str, dict[str, Any]] = {
+        "box": {"size_xyz": tuple(float(v) for v in ext)},
+        "ellipsoid": {"size_xyz": tuple(float(v) for v in ext)},
+        "sphere": {"radius": float(ext[0]) / 2},
+        "cylinder": {"radius": float(ext[0]) / 2, "height": float(ext[2])},
+        # A capsule's height is end to end: more than its diameter.
+        "capsule": {"radius": float(ext[0]) / 2, "height": float(max(ext[0] + 0.005, ext[2]))},
+    }
+    fields = forms[shape]
+    lying = bool(rng.random() < task.lying_share)
+    yaw = round(float(rng.uniform(-1.5, 1.5)) / 0.05) * 0.05
+    # Lying: 90 degrees about world X, (x, y, z, w); the yaw then turns it on the table.
+    orientation = (float(np.sin(np.pi / 4)), 0.0, 0.0, float(np.cos(np.pi / 4))) if lying else None
+    return ObjectSpec(shape, offset=offset, yaw=round(yaw, 6), orientation=orientation, **fields)
+
+
 def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec, HandSpec]:
     shape = str(rng.choice(list(task.shapes)))
     lo, hi = task.scale_range
     scale = round(float(rng.uniform(lo, hi)) / task.scale_step) * task.scale_step
     offset = tuple(float(v) for v in rng.uniform(-task.offset_jitter_m, task.offset_jitter_m, 2))
-    obj = ObjectSpec(shape, round(scale, 6), offset=(round(offset[0], 3), round(offset[1], 3)))
+    where = (round(offset[0], 3), round(offset[1], 3))
+    # The share is drawn only when it is set, so that runs without it keep their draws.
+    if task.sized_share and rng.random() < task.sized_share:
+        obj = sample_sized(rng, task, where)
+    else:
+        obj = ObjectSpec(shape, round(scale, 6), offset=where)
     hand = HandSpec()
     if rng.random() < task.hand_randomisation:
         flo, fhi = task.finger_scale_range
@@ -63,7 +92,7 @@ def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec,
 class Batch:
     """One control step of every environment."""
 
-    obs: np.ndarray  # float32 [N, OBS_SIZE]
+    obs: np.ndarray  # float32 [N, layout size]
     reward: np.ndarray  # float32 [N]
     done: np.ndarray  # bool [N]
     terms: np.ndarray  # float32 [N, len(TERM_NAMES)]
@@ -74,10 +103,13 @@ class Batch:
 class _Shard:
     """The environments one process steps."""
 
-    def __init__(self, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str) -> None:
+    def __init__(
+        self, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str, layout: Layout
+    ) -> None:
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.task = task
         self.setting = setting
+        self.layout = layout
         self.ref: Reference = load_default_reference()
         self.states: list[env.EnvState] = []
         self.recorders: list[EpisodeRecorder] = []
@@ -86,7 +118,7 @@ class _Shard:
     def _start(self, i: int) -> np.ndarray:
         obj, hand = sample_task(self.rngs[i], self.task)
         setting = episode_setting(self.task, self.setting, obj.size_factor)
-        state, obs = env.reset(self.rngs[i], obj, hand, self.ref, setting)
+        state, obs = env.reset(self.rngs[i], obj, hand, self.ref, setting, layout=self.layout)
         rec = EpisodeRecorder(state.reference.n_steps)
         rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
         if i < len(self.states):
@@ -103,7 +135,7 @@ class _Shard:
 
     def step(self, actions: np.ndarray) -> Batch:
         n = len(self.states)
-        obs = np.empty((n, OBS_SIZE), dtype=np.float32)
+        obs = np.empty((n, self.layout.size), dtype=np.float32)
         reward = np.empty(n, dtype=np.float32)
         done = np.zeros(n, dtype=bool)
         terms = np.empty((n, len(TERM_NAMES)), dtype=np.float32)
@@ -143,9 +175,11 @@ class _Shard:
         }
 
 
-def _worker(conn: Connection, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str) -> None:
+def _worker(
+    conn: Connection, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str, layout: str
+) -> None:
     one_blas_thread()  # the two workers must not steal each other's core (core/parallel.py)
-    shard = _Shard(seeds, task, setting)
+    shard = _Shard(seeds, task, setting, layout_named(layout))
     while True:
         cmd, payload = conn.recv()
         if cmd not in ("reset", "step"):
@@ -160,9 +194,18 @@ def _worker(conn: Connection, seeds: list[np.random.SeedSequence], task: TaskCon
 
 
 class VecEnv:
-    """``num_envs`` environments over ``num_workers`` processes (0: in this process)."""
+    """``num_envs`` environments over ``num_workers`` processes (0: in this process), their
+    observations of ``layout`` (observation.LAYOUTS)."""
 
-    def __init__(self, num_envs: int, num_workers: int, task: TaskConfig, setting: str, seed: int) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        num_workers: int,
+        task: TaskConfig,
+        setting: str,
+        seed: int,
+        layout: str = "paper",
+    ) -> None:
         seeds = np.random.SeedSequence(seed).spawn(num_envs)
         self.num_envs = num_envs
         self.n_steps = load_default_reference().n_steps
@@ -171,14 +214,14 @@ class VecEnv:
         self._procs: list[Any] = []
         self._bounds: list[tuple[int, int]] = []
         if num_workers <= 0:
-            self._local = _Shard(seeds, task, setting)
+            self._local = _Shard(seeds, task, setting, layout_named(layout))
             return
         ctx = mp.get_context("spawn")
         splits = np.array_split(np.arange(num_envs), num_workers)
         for part in splits:
             parent, child = ctx.Pipe()
             proc = ctx.Process(
-                target=_worker, args=(child, [seeds[i] for i in part], task, setting), daemon=True
+                target=_worker, args=(child, [seeds[i] for i in part], task, setting, layout), daemon=True
             )
             proc.start()
             child.close()
