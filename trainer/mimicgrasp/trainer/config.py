@@ -216,8 +216,60 @@ def from_sizes_grip(name: str, setting: str, scale_range: tuple[float, float], m
 
 SMALL = from_sizes_grip("small", "pinch", (0.25, 0.47), 12.0)
 
+# The default policy's task: every object form (the paper's lambda forms and sized primitives,
+# upright and lying), every hand of the service's range (whole and per finger), each size
+# with its own reward (pinched objects: pinch; above the band: ours-track).
+GENERAL_TASK = TaskConfig(
+    shapes=SHAPES,
+    scale_range=(0.25, 1.35),
+    hand_randomisation=0.75,
+    finger_scale_range=(0.6, 1.5),
+    uniform_hand_share=0.5,
+    offset_jitter_m=0.01,
+    pinch_setting="pinch",
+    large_setting="ours-track",
+    sized_share=0.4,
+)
+GENERAL_DISTIL = TrainConfig(
+    name="general-distil",
+    setting="ours-grip",
+    task=GENERAL_TASK,
+    obs_layout="general",
+    teacher="policies/default.onnx",
+    total_steps=2_000_000,
+    max_minutes=12.0,
+)
+GENERAL = replace(
+    GENERAL_DISTIL,
+    name="general",
+    teacher="",
+    ppo=PPOConfig(learning_rate=3e-5),
+    total_steps=6_000_000,
+    max_minutes=45.0,
+    init_from="general-distil",
+)
+
 # The four Table 2 runs share one budget, so that their return curves (Fig. 6) compare.
 ABLATION = TrainConfig(task=PAPER_TASK, total_steps=420_000, max_minutes=8.0)
+
+SMOKE = TrainConfig(
+    name="smoke",
+    task=PAPER_TASK,
+    num_envs=4,
+    num_workers=0,
+    total_steps=2_880,
+    hidden=(64, 64),
+    checkpoint_every=1,
+    progress=False,
+)
+SMOKE_DISTIL = replace(
+    SMOKE,
+    name="smoke-distil",
+    obs_layout="general",
+    teacher="policies/paper-ours.onnx",
+    task=replace(GENERAL_TASK, shapes=("sphere",)),
+    total_steps=2 * 4 * 180,
+)
 
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "ours": (
@@ -302,6 +354,17 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # the default's policy above its core band for the standard hand (compose.py).
         from_sizes_grip("large", "ours-track", (1.05, 1.35), 10.0),
     ),
+    "general-distil": (
+        "The default's first stage: one network distils the size-band policy by DAgger (12 min).",
+        # The teacher is the size-band composition shipped before one network did; its states
+        # are the general task's, which widens it (docs/TRAINING.md "Distillation").
+        GENERAL_DISTIL,
+    ),
+    "general": (
+        "The default's second stage: PPO over every object form and hand, from general-distil.",
+        # At the distilled network's own pace: a small step, so the warm start is not lost.
+        GENERAL,
+    ),
     "paper-ours": (
         "Table 2 ablation: spheres, lambda in [0.5, 1], eq. 5 weights.",
         replace(ABLATION, name="paper-ours", setting="ours"),
@@ -318,21 +381,31 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "Table 2 ablation: DeepMimic, w^I = w^G = 1 throughout.",
         replace(ABLATION, name="paper-deepmimic", setting="deepmimic"),
     ),
-    "smoke": (
-        "CI smoke run: a few thousand steps on spheres.",
-        TrainConfig(
-            name="smoke",
-            task=PAPER_TASK,
-            num_envs=4,
-            num_workers=0,
-            total_steps=2_880,
-            hidden=(64, 64),
-            checkpoint_every=1,
-            progress=False,
-        ),
+    "smoke": ("CI smoke run: a few thousand steps on spheres.", SMOKE),
+    "smoke-distil": (
+        "CI smoke of a distillation stage: the general layout, a shipped teacher, a few steps.",
+        SMOKE_DISTIL,
+    ),
+    "smoke-general": (
+        "CI smoke of a PPO stage from smoke-distil.",
+        replace(SMOKE_DISTIL, name="smoke-general", teacher="", init_from="smoke-distil"),
     ),
 }
 
+
+# Chains: one command trains a shipped policy from a clean tree (``mimicgrasp-train default``),
+# stage after stage; each stage is a preset, and each after the first starts from the one
+# before it (init_from names it). The last stage's network is the policy.
+CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "default": (
+        "The default policy: general-distil, then general; evaluated and exported (57 min).",
+        ("general-distil", "general"),
+    ),
+    "smoke-chain": (
+        "CI smoke of the chain: a distillation and a PPO stage of a few steps each.",
+        ("smoke-distil", "smoke-general"),
+    ),
+}
 
 # Fields that say where and how a run was watched, not what it learned; and where it started,
 # its lineage (a preset names the preset it starts from; a shipped run's card and

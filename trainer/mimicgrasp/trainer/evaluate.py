@@ -476,8 +476,18 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
             + ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"), with the reward settings'
             + f" `{meta.get('reward_setting', '?')}` between them:"
         )
-    for part in parts:
-        lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
+    if "stages" not in meta:
+        for part in parts:
+            lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
+    else:
+        stages = json.loads(meta["stages"])
+        lines.append(
+            f"- trained by `mimicgrasp-train {Path(path).stem}` in {len(stages)} stages, code "
+            f"{meta.get('code_version', '?')}:"
+        )
+        lines += [
+            f"  - preset `{st['preset']}`: {st['steps']:,} steps in {st['minutes']} min" for st in stages
+        ]
     lines.append(f"- the results below measured with code {measured_with}")
     lines += [
         "",

@@ -132,6 +132,35 @@ def export_checked(model: ActorCritic | torch.nn.Module, path: Path, extra: dict
     return path
 
 
+def export_chain(name: str, stages: list[tuple[Path, TrainConfig]], path: Path) -> Path:
+    """A chain's policy (config.CHAINS): its last stage's network, named ``name``, with every
+    stage's preset, steps, minutes and code version in the metadata (``stages``)."""
+    parts = []
+    wall = 0.0
+    for run, cfg in stages:
+        _, meta = load_run(run, cfg)
+        wall += float(meta["training_wall_s"])
+        parts.append(
+            {
+                "preset": cfg.name,
+                "steps": int(meta["training_steps"]),
+                "minutes": round(float(meta["training_wall_s"]) / 60, 1),
+                "code_version": meta["code_version"],
+            }
+        )
+    model, meta = load_run(*stages[-1])
+    versions = sorted({p["code_version"] for p in parts})
+    meta = {
+        **meta,
+        "name": name,
+        "stages": json.dumps(parts),
+        "code_version": versions[0] if len(versions) == 1 else " + ".join(versions),
+        "training_steps": str(sum(p["steps"] for p in parts)),
+        "training_wall_s": f"{wall:.0f}",
+    }
+    return export_checked(model, path, meta)
+
+
 def export_run(run: Path, cfg: TrainConfig) -> Path:
     """Export a finished run's checkpoint as ``<run>/<name>.onnx``."""
     model, meta = load_run(run, cfg)

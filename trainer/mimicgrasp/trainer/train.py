@@ -1,18 +1,20 @@
 """``mimicgrasp-train``: PPO over the batched core environments, top to bottom.
 
-mimicgrasp-train ours                     # the default policy
+mimicgrasp-train default                  # the default policy: its whole chain, evaluated
+mimicgrasp-train general --max-minutes 5  # one stage (a preset), with overrides
 mimicgrasp-train paper-imitation --total-steps 500000
 mimicgrasp-train ours --resume runs/ours/checkpoint.pt
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import platform
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +26,7 @@ from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS
 
-from .config import PRESETS, TrainConfig, init_checkpoint
+from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint
 from .model import ActorCritic
 from .ppo import gae, ppo_loss
 from .vecenv import TERM_NAMES, VecEnv
@@ -364,10 +366,59 @@ def _progress(cfg: TrainConfig, total: int, start: int) -> Any:
     return show
 
 
+def train_chain(name: str, out_dir: str, episodes: int = 10, workers: int = 2) -> Path:
+    """Train chain ``name`` of config.CHAINS stage after stage in ``out_dir``, export its last
+    stage as ``<out_dir>/<name>/<name>.onnx`` with every stage's steps and minutes in its
+    metadata, then evaluate it there (mimicgrasp-eval: EVAL.md, figures, the model card).
+    Returns the policy's path."""
+    from . import evaluate
+    from .export import export_chain, export_run
+
+    stages = CHAINS[name][1]
+    check_chain(name)
+    done: list[tuple[Path, TrainConfig]] = []
+    for stage in stages:
+        cfg = replace(PRESETS[stage][1], out_dir=out_dir)
+        run = train(cfg)
+        print(f"stage {stage}: exported {export_run(run, cfg)}")
+        done.append((run, cfg))
+    folder = Path(out_dir) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    policy = export_chain(name, done, folder / f"{name}.onnx")
+    evaluate.main(
+        [str(policy), "--episodes", str(episodes), "--workers", str(workers), "--out", str(folder), "--cards"]
+    )
+    return policy
+
+
+def check_chain(name: str) -> None:
+    """A chain is closed: every stage is a preset, the first starts from nothing and each
+    other from the stage before it, so the chain remakes its policy from a clean tree."""
+    stages = CHAINS[name][1]
+    missing = [s for s in stages if s not in PRESETS]
+    if missing:
+        raise ValueError(f"chain {name!r}: stages {missing} are not presets (config.PRESETS)")
+    starts = [PRESETS[s][1].init_from for s in stages]
+    expected = ["", *stages[:-1]]
+    if starts != expected:
+        raise ValueError(f"chain {name!r}: its stages start from {starts}, expected {expected}")
+
+
 def main(argv: list[str] | None = None) -> None:
+    import sys
+
     import tyro
 
-    cfg = tyro.extras.overridable_config_cli(PRESETS, prog="mimicgrasp-train", args=argv)
+    args = sys.argv[1:] if argv is None else argv
+    if args and args[0] in CHAINS:
+        ap = argparse.ArgumentParser(prog=f"mimicgrasp-train {args[0]}", description=CHAINS[args[0]][0])
+        ap.add_argument("--out-dir", default="runs", help="where every stage's run folder goes")
+        ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes per cell")
+        ap.add_argument("--workers", type=int, default=2, help="evaluation processes")
+        opts = ap.parse_args(args[1:])
+        print(f"exported {train_chain(args[0], opts.out_dir, opts.episodes, opts.workers)}")
+        return
+    cfg = tyro.extras.overridable_config_cli(PRESETS, prog="mimicgrasp-train", args=args)
     run = train(cfg)
     from .export import export_run
 
