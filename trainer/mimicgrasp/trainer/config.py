@@ -144,7 +144,8 @@ class TrainConfig:
     this run starts from: a preset's name (its run's ``<out_dir>/<preset>/checkpoint.pt``) or a
     checkpoint's path. The optimiser, step count and log start afresh."""
     teacher: str = ""
-    """A policy file (ONNX, of either observation layout) that this stage imitates by DAgger
+    """A policy (a teacher's name, of teacher_path, or an ONNX file of either observation
+    layout) that this stage imitates by DAgger
     (Ross et al. 2011) instead of learning by PPO: the student acts, the teacher labels every
     state it visits, and the actor regresses the teacher's actions over the last
     teacher_buffer updates while the critic fits the episodes' returns. A warm start for the
@@ -235,7 +236,7 @@ GENERAL_DISTIL = TrainConfig(
     setting="ours-grip",
     task=GENERAL_TASK,
     obs_layout="general",
-    teacher="policies/default.onnx",
+    teacher="size-bands",
     total_steps=2_000_000,
     max_minutes=12.0,
 )
@@ -266,7 +267,7 @@ SMOKE_DISTIL = replace(
     SMOKE,
     name="smoke-distil",
     obs_layout="general",
-    teacher="policies/paper-ours.onnx",
+    teacher="size-bands",
     task=replace(GENERAL_TASK, shapes=("sphere",)),
     total_steps=2 * 4 * 180,
 )
@@ -429,6 +430,17 @@ def preset_of(run_config: dict[str, object]) -> str | None:
         if learned(json.loads(json.dumps(asdict(cfg)))) == target:
             return name
     return None
+
+
+# Teachers of distillation stages, by name: the size-band composition that was the default
+# before one network was (five runs chosen by lambda and hand; its card is beside it).
+TEACHERS = Path(__file__).parent / "teachers"
+
+
+def teacher_path(name: str) -> Path:
+    """The policy file a stage's ``teacher`` names: one of TEACHERS, else a path."""
+    own = TEACHERS / f"{name}.onnx"
+    return own if own.exists() else Path(name)
 
 
 def init_checkpoint(cfg: TrainConfig) -> Path | None:

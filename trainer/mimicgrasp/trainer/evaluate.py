@@ -56,12 +56,48 @@ def hand_of(name: str) -> HandSpec:
     return HAND_PRESETS[name] if name in HAND_PRESETS else HandSpec.from_scale(OTHER_HANDS[name])
 
 
+_LYING_X = (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # 90 degrees about world X, (x, y, z, w)
+_ACROSS = (0.0, math.sqrt(0.5), 0.0, math.sqrt(0.5))  # about world Y: along the palm's width
+
+# Sized objects the report measures (the "any object" issue's grid and more of our own), by
+# name. No training or tuning draws them: the trainer draws extents from continuous ranges
+# (vecenv.sample_sized), and nothing is chosen on these cells.
+OBJECTS: dict[str, ObjectSpec] = {
+    "box 5x5x12 cm standing": ObjectSpec("box", size_xyz=(0.05, 0.05, 0.12)),
+    "box 12x7x4 cm flat": ObjectSpec("box", size_xyz=(0.12, 0.07, 0.04)),
+    "box 6 cm cube": ObjectSpec("box", size_xyz=(0.06, 0.06, 0.06)),
+    "box 3x8x15 cm lying": ObjectSpec("box", size_xyz=(0.03, 0.08, 0.15), orientation=_LYING_X),
+    "cylinder r 3.3 h 12 cm standing": ObjectSpec("cylinder", radius=0.033, height=0.12),
+    "cylinder r 2 h 18 cm lying": ObjectSpec("cylinder", radius=0.02, height=0.18, orientation=_LYING_X),
+    "cylinder r 3.5 h 20 cm lying across": ObjectSpec(
+        "cylinder", radius=0.035, height=0.20, orientation=_ACROSS
+    ),
+    "cylinder r 4 h 8 cm standing": ObjectSpec("cylinder", radius=0.04, height=0.08),
+    "capsule r 2 h 11 cm standing": ObjectSpec("capsule", radius=0.02, height=0.11),
+    "capsule r 2 h 11 cm lying across": ObjectSpec("capsule", radius=0.02, height=0.11, orientation=_ACROSS),
+    "capsule r 1.5 h 14 cm lying": ObjectSpec("capsule", radius=0.015, height=0.14, orientation=_LYING_X),
+    "ellipsoid 9x6x5 cm": ObjectSpec("ellipsoid", size_xyz=(0.09, 0.06, 0.05)),
+    "ellipsoid 4x4x10 cm standing": ObjectSpec("ellipsoid", size_xyz=(0.04, 0.04, 0.10)),
+    "sphere r 3 cm": ObjectSpec("sphere", radius=0.03),
+    "sphere r 5 cm": ObjectSpec("sphere", radius=0.05),
+    "sphere r 1.5 cm": ObjectSpec("sphere", radius=0.015),
+}
+
+
 @dataclass(frozen=True)
 class Cell:
     policy: str  # "replay", "curl" or a path to an ONNX file
     shape: str
     scale: float
     hand: str = "normal"
+    obj: str = ""  # a key of OBJECTS: that object (shape is its family, scale -1)
+
+    def object_spec(self) -> ObjectSpec:
+        return OBJECTS[self.obj] if self.obj else ObjectSpec(self.shape, self.scale)
+
+
+def object_cell(policy: str, name: str, hand: str = "normal") -> Cell:
+    return Cell(policy, OBJECTS[name].shape, -1.0, hand, name)
 
 
 @dataclass(frozen=True)
@@ -101,7 +137,7 @@ def run_cell(args: tuple[Cell, int]) -> CellResult:
     policy = make_policy(cell.policy)
     episodes_ = []
     for s in range(episodes):
-        m = rollout(policy, ObjectSpec(cell.shape, cell.scale), hand_of(cell.hand), seed=s).metrics
+        m = rollout(policy, cell.object_spec(), hand_of(cell.hand), seed=s).metrics
         episodes_.append(
             CellResult(
                 cell,
@@ -198,6 +234,23 @@ def report(
     out += ["", "## Other hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", HEADER]
     for hand in OTHER_HANDS:
         out.append(_row(f"{hand} hand, learned", _mean(results, default, SHAPES, TRAIN_SCALES, hand)))
+    out += [
+        "",
+        "## Sized objects (the standard hand; eta normalised by each object's characteristic size)",
+        "",
+        HEADER,
+    ]
+    sized = {name: results[object_cell(default, name)] for name in OBJECTS}
+    for name, r in sized.items():
+        out.append(_row(name, r))
+    for family in sorted({o.shape for o in OBJECTS.values()}):
+        rs = [r for name, r in sized.items() if OBJECTS[name].shape == family]
+        out.append(_row(f"every {family}", _aggregate(rs[0].cell, rs)))
+    out.append(
+        _row(
+            "every sized object", _aggregate(object_cell(default, next(iter(OBJECTS))), list(sized.values()))
+        )
+    )
     return out
 
 
@@ -215,6 +268,7 @@ def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
     for pol in (default, "replay", "curl"):
         cells += [Cell(pol, *c) for group in TARGET_GROUPS.values() for c in group]
     cells += [Cell(default, s, lam, h) for h in OTHER_HANDS for s in SHAPES for lam in TRAIN_SCALES]
+    cells += [object_cell(default, name) for name in OBJECTS]
     for path in ablation.values():
         cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
     return list(dict.fromkeys(cells))
@@ -411,6 +465,37 @@ def shape_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Pa
     return target
 
 
+def size_figure(default: str, results: dict[Cell, CellResult], out: Path) -> Path:
+    """Hold success against the object's characteristic size (cm): the paper's forms at every
+    lambda of the report and the sized objects, the standard hand."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for shape in SHAPES:
+        pts = sorted(
+            (c.object_spec().size * 100, r.hold)
+            for c, r in results.items()
+            if c.policy == default and c.hand == "normal" and not c.obj and c.shape == shape
+        )
+        ax.plot(*zip(*pts, strict=True), marker="o", label=f"{shape} (lambda)")
+    sized = [
+        (c.object_spec().size * 100, r.hold) for c, r in results.items() if c.policy == default and c.obj
+    ]
+    ax.scatter(*zip(*sized, strict=True), marker="s", color="k", label="sized objects", zorder=3)
+    ax.set_xlabel("characteristic size, cm")
+    ax.set_ylabel("hold success")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    target = out / "sizes.png"
+    fig.savefig(target, dpi=120)
+    plt.close(fig)
+    return target
+
+
 def _run_words(cfg: dict[str, object], where: str) -> str:
     """A run by its preset (the recipe that remakes it); a run of no preset by its name."""
     name = preset_of(cfg)
@@ -562,7 +647,7 @@ def main(argv: list[str] | None = None) -> None:
         "",
         *report(args.policy, ablation, results, args.episodes),
     ]
-    figs = [shape_figure(args.policy, results, args.out)]
+    figs = [shape_figure(args.policy, results, args.out), size_figure(args.policy, results, args.out)]
     if args.logs:
         curve = return_curves(args.logs, args.out)
         if curve:

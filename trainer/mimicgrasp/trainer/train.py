@@ -26,7 +26,7 @@ from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS
 
-from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint
+from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint, teacher_path
 from .model import ActorCritic
 from .ppo import gae, ppo_loss
 from .vecenv import TERM_NAMES, VecEnv
@@ -73,7 +73,7 @@ class Teacher:
     def of(cfg: TrainConfig) -> Teacher | None:
         if not cfg.teacher:
             return None
-        policy = OnnxPolicy(cfg.teacher)
+        policy = OnnxPolicy(teacher_path(cfg.teacher))
         student = layout_named(cfg.obs_layout)
         if not is_prefix(policy.layout, student):
             raise ValueError(
