@@ -42,14 +42,15 @@ def physics_in_contact(repeats: int = 2000) -> tuple[float, int]:
     return (time.perf_counter() - t0) / repeats * 1e6, int(d.ncon)
 
 
-def env_steps_per_second(episodes: int = 20) -> float:
-    """Control steps per second on one core, constant action (no policy cost)."""
+def env_steps_per_second(episodes: int = 20, layout: str = "paper") -> float:
+    """Control steps per second on one core, constant action (no policy cost), with the
+    observation of ``layout`` (observation.LAYOUTS)."""
     obj = ObjectSpec("sphere", 0.75)
     action = np.full(N_DOFS, 0.5)
     steps = 0
     t0 = time.perf_counter()
     for k in range(episodes):
-        state, _ = env.reset(np.random.default_rng(k), obj)
+        state, _ = env.reset(np.random.default_rng(k), obj, layout=layout)
         while not state.done:
             env.step(state, action)
             steps += 1
@@ -103,16 +104,19 @@ def baseline_table(episodes: int) -> None:
 def figures() -> list[str]:
     us, ncon = physics_in_contact()
     # Alternate the two so that both see the same machine.
-    envs, phys = [], []
+    envs, phys, general = [], [], []
     for _ in range(3):
         envs.append(env_steps_per_second(7))
         phys.append(physics_steps_per_second(7))
-    e, p = float(np.median(envs)), float(np.median(phys))
+        general.append(env_steps_per_second(7, "general"))
+    e, p, g = float(np.median(envs)), float(np.median(phys)), float(np.median(general))
     return [
         f"scene compile: {compile_ms():.1f} ms",
         f"mj_step with the hand in contact: {us:.1f} us ({ncon} contacts)",
         f"environment, one core: {e:.0f} control steps/s (10 physics steps each)",
         f"physics alone, same steps: {p:.0f} control steps/s; environment / physics: {e / p:.0%}",
+        f"environment, general observation layout: {g:.0f} control steps/s"
+        f" ({(1 / g - 1 / e) * 1e6:+.0f} us a step against the paper layout, {g / e:.0%} of its rate)",
     ]
 
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from mimicgrasp.trainer.config import PRESETS, init_checkpoint, preset_of
+from mimicgrasp.trainer.config import CHAINS, PRESETS, init_checkpoint, preset_of, teacher_path
+from mimicgrasp.trainer.train import check_chain
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
@@ -43,3 +44,23 @@ def test_a_path_still_names_a_checkpoint() -> None:
     cfg = replace(PRESETS["ours"][1], init_from="elsewhere/run/checkpoint.pt")
     assert init_checkpoint(cfg) == Path("elsewhere/run/checkpoint.pt")
     assert init_checkpoint(replace(cfg, init_from="")) is None
+
+
+@pytest.mark.parametrize("name", list(CHAINS))
+def test_every_chain_is_closed_and_its_teachers_exist(name: str) -> None:
+    """A chain trains its policy from a clean tree: its stages are presets, the first starts
+    from nothing and each other from the one before; every teacher it names is there."""
+    check_chain(name)
+    for stage in CHAINS[name][1]:
+        teacher = PRESETS[stage][1].teacher
+        if teacher:
+            assert teacher_path(teacher).exists(), f"{stage}: teacher {teacher!r} is missing"
+
+
+def test_a_chain_that_is_not_closed_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(CHAINS, "broken", ("", ("general", "general-distil")))
+    with pytest.raises(ValueError, match="start from"):
+        check_chain("broken")
+    monkeypatch.setitem(CHAINS, "missing", ("", ("general-distil", "nowhere")))
+    with pytest.raises(ValueError, match="not presets"):
+        check_chain("missing")

@@ -238,7 +238,7 @@ GENERAL_DISTIL = TrainConfig(
     obs_layout="general",
     teacher="size-bands",
     total_steps=2_000_000,
-    max_minutes=12.0,
+    max_minutes=10.0,
 )
 GENERAL = replace(
     GENERAL_DISTIL,
@@ -246,7 +246,7 @@ GENERAL = replace(
     teacher="",
     ppo=PPOConfig(learning_rate=3e-5),
     total_steps=6_000_000,
-    max_minutes=45.0,
+    max_minutes=35.0,
     init_from="general-distil",
 )
 
@@ -356,7 +356,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         from_sizes_grip("large", "ours-track", (1.05, 1.35), 10.0),
     ),
     "general-distil": (
-        "The default's first stage: one network distils the size-band policy by DAgger (12 min).",
+        "The default's first stage: one network distils the size-band policy by DAgger (10 min).",
         # The teacher is the size-band composition shipped before one network did; its states
         # are the general task's, which widens it (docs/TRAINING.md "Distillation").
         GENERAL_DISTIL,
@@ -399,7 +399,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 # before it (init_from names it). The last stage's network is the policy.
 CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": (
-        "The default policy: general-distil, then general; evaluated and exported (57 min).",
+        "The default policy: general-distil, then general (45 min); evaluated and exported.",
         ("general-distil", "general"),
     ),
     "smoke-chain": (
