@@ -171,3 +171,26 @@ def test_convergence_reads_every_seed_of_a_setting(tmp_path: Path) -> None:
     # The rerun is 5 updates ahead: 17k to the gain, 14k to the hold.
     assert "| 2 |" in rows["ours"] and "(22k, 17k)" in rows["ours"] and "(19k, 14k)" in rows["ours"]
     assert "| 1 |" in rows["deepmimic"] and rows["deepmimic"].endswith("| 22k | never |")
+
+
+def test_a_chain_trains_its_stages_exports_one_network_and_evaluates_it(tmp_path: Path) -> None:
+    """`mimicgrasp-train smoke-chain`: both stages (a distillation, then PPO from it), one
+    exported network that names every stage, its evaluation and its card."""
+    from mimicgrasp.trainer.config import CHAINS
+    from mimicgrasp.trainer.train import main
+
+    main(["smoke-chain", "--out-dir", str(tmp_path), "--episodes", "1", "--workers", "1"])
+    folder = tmp_path / "smoke-chain"
+    policy = OnnxPolicy(folder / "smoke-chain.onnx")
+    stages = json.loads(policy.info.metadata["stages"])
+    assert [s["preset"] for s in stages] == list(CHAINS["smoke-chain"][1])
+    assert sum(s["steps"] for s in stages) == int(policy.info.metadata["training_steps"])
+    assert policy.layout.name == PRESETS["smoke-general"][1].obs_layout
+    distil_log = list(csv.DictReader((tmp_path / "smoke-distil" / "log.csv").open()))
+    assert all(np.isfinite(float(r["distil/action_mse"])) for r in distil_log)
+    assert "distil/action_mse" not in next(csv.DictReader((tmp_path / "smoke-general" / "log.csv").open()))
+    report = (folder / "EVAL.md").read_text()
+    assert "## Sized objects" in report and (folder / "sizes.png").exists()
+    card = (folder / "smoke-chain.md").read_text()
+    assert "one network, trained by `mimicgrasp-train smoke-chain` in 2 stages" in card
+    assert "preset `smoke-distil`" in card and "preset `smoke-general`" in card

@@ -566,12 +566,18 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
             lines += _run_lines(part, indent="  " if len(parts) > 1 else "")
     else:
         stages = json.loads(meta["stages"])
-        lines.append(
-            f"- trained by `mimicgrasp-train {Path(path).stem}` in {len(stages)} stages, code "
-            f"{meta.get('code_version', '?')}:"
-        )
+        cfg = json.loads(meta.get("training_config", "{}"))
+        task = cfg.get("task", {})
         lines += [
-            f"  - preset `{st['preset']}`: {st['steps']:,} steps in {st['minutes']} min" for st in stages
+            f"- one network, trained by `mimicgrasp-train {Path(path).stem}` in {len(stages)} stages with "
+            f"code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')}, on "
+            f"{meta.get('training_machine', '?')}:",
+            *(f"  - preset `{st['preset']}`: {st['steps']:,} steps in {st['minutes']} min" for st in stages),
+            f"- observation layout `{cfg.get('obs_layout', 'paper')}`; reward settings "
+            f"`{meta.get('reward_setting', '?')}`; objects: {', '.join(task.get('shapes', []))} with lambda "
+            f"in {task.get('scale_range')} and sized primitives in {task.get('sized_share', 0):.0%} of "
+            f"episodes; randomised hands (finger scales {task.get('finger_scale_range')}) in "
+            f"{task.get('hand_randomisation', 0):.0%}",
         ]
     lines.append(f"- the results below measured with code {measured_with}")
     lines += [
@@ -593,6 +599,11 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
             lines.append(_row(f"{hand} hand", _mean(results, path, SHAPES, TRAIN_SCALES, hand)))
         others = [_mean(results, path, SHAPES, TRAIN_SCALES, h) for h in OTHER_HANDS]
         lines.append(_row(f"the {len(others)} other hands of the report", _aggregate(others[0].cell, others)))
+        sized = [results[object_cell(path, name)] for name in OBJECTS if object_cell(path, name) in results]
+        if sized:
+            lines.append(
+                _row(f"the {len(sized)} sized objects of the report", _aggregate(sized[0].cell, sized))
+            )
     return "\n".join(lines) + "\n"
 
 
