@@ -135,11 +135,14 @@ def export_checked(model: ActorCritic | torch.nn.Module, path: Path, extra: dict
 def export_chain(name: str, stages: list[tuple[Path, TrainConfig]], path: Path) -> Path:
     """A chain's policy (config.CHAINS): its last stage's network, named ``name``, with every
     stage's preset, steps, minutes and code version in the metadata (``stages``)."""
-    parts = []
-    wall = 0.0
+    parts: list[dict[str, str | int | float]] = []
+    versions: set[str] = set()
+    steps, wall = 0, 0.0
     for run, cfg in stages:
         _, meta = load_run(run, cfg)
+        steps += int(meta["training_steps"])
         wall += float(meta["training_wall_s"])
+        versions.add(meta["code_version"])
         parts.append(
             {
                 "preset": cfg.name,
@@ -149,13 +152,12 @@ def export_chain(name: str, stages: list[tuple[Path, TrainConfig]], path: Path) 
             }
         )
     model, meta = load_run(*stages[-1])
-    versions = sorted({p["code_version"] for p in parts})
     meta = {
         **meta,
         "name": name,
         "stages": json.dumps(parts),
-        "code_version": versions[0] if len(versions) == 1 else " + ".join(versions),
-        "training_steps": str(sum(p["steps"] for p in parts)),
+        "code_version": " + ".join(sorted(versions)),  # one, as train_chain runs every stage
+        "training_steps": str(steps),
         "training_wall_s": f"{wall:.0f}",
     }
     return export_checked(model, path, meta)
