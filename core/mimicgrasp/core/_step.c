@@ -40,7 +40,7 @@ enum {
   P_N_STEPS, P_PALM, P_OBJECT_BODY, P_OBJECT_GEOM, P_STRIDE,
   P_OFF_PHASE, P_OFF_SCALE, P_OFF_TIPSUM, P_OFF_CENTROID, P_OFF_JOINT_POS, P_OFF_JOINT_VEL,
   P_OFF_TIP_TO_SURFACE, P_OBS_SIZE,
-  P_ACTION, P_WRIST, P_FINGER_ACT_START, P_WRIST_ACT_START, P_SUBSTEPS,
+  P_ACTION, P_WRIST, P_FINGER_ACT_START, P_WRIST_ACT_START, P_SUBSTEPS, P_OBJECT_NGEOM,
   P_TIP_GEOM,                              /* 5 */
   P_JOINT_BODY = P_TIP_GEOM + N_TIPS,      /* 15 */
   P_DOF_QPOS = P_JOINT_BODY + N_JOINTS,    /* 20 */
@@ -85,13 +85,23 @@ static void sense_observe(const int64_t* p, long t, int first) {
   const double* tip_mass = (const double*)(intptr_t)p[P_TIP_MASS];
   const double* reals = (const double*)(intptr_t)p[P_REALS];
   const int palm = (int)p[P_PALM], obj_body = (int)p[P_OBJECT_BODY], og = (int)p[P_OBJECT_GEOM];
+  const int ong = (int)p[P_OBJECT_NGEOM];
   const int64_t stride = p[P_STRIDE];
 
-  /* fingertip-to-object distances and the nearest points, as env.sense */
+  /* fingertip-to-object distances and the nearest points, as env.sense: the nearest of the
+   * object's geoms (one, or a mesh's hulls, contiguous from og) */
   mjtNum fromto[6 * N_TIPS];
   double* dist = out + O_TIP_DIST;
   for (int i = 0; i < N_TIPS; i++) {
     dist[i] = mj_geomDistance(m, d, (int)p[P_TIP_GEOM + i], og, reals[R_DISTMAX], fromto + 6 * i);
+    for (int h = og + 1; h < og + ong; h++) {
+      mjtNum other[6];
+      mjtNum dh = mj_geomDistance(m, d, (int)p[P_TIP_GEOM + i], h, reals[R_DISTMAX], other);
+      if (dh < dist[i]) {
+        dist[i] = dh;
+        memcpy(fromto + 6 * i, other, sizeof(other));
+      }
+    }
   }
   const mjtNum* rot = d->xmat + 9 * palm;
   const mjtNum* origin = d->xpos + 3 * palm;
@@ -313,7 +323,7 @@ static PyObject* layout(PyObject* self, PyObject* unused) {
       {"model", P_MODEL}, {"data", P_DATA}, {"out", P_OUT}, {"obs", P_OBS}, {"prev", P_PREV},
       {"pair_tip", P_PAIR_TIP}, {"pair_hand", P_PAIR_HAND}, {"tip_mass", P_TIP_MASS},
       {"reals", P_REALS}, {"n_steps", P_N_STEPS}, {"palm", P_PALM}, {"object_body", P_OBJECT_BODY},
-      {"object_geom", P_OBJECT_GEOM}, {"stride", P_STRIDE}, {"off_phase", P_OFF_PHASE},
+      {"object_geom", P_OBJECT_GEOM}, {"object_ngeom", P_OBJECT_NGEOM}, {"stride", P_STRIDE}, {"off_phase", P_OFF_PHASE},
       {"off_scale", P_OFF_SCALE}, {"off_tip_distance_sum", P_OFF_TIPSUM},
       {"off_centroid_distance", P_OFF_CENTROID}, {"off_joint_pos", P_OFF_JOINT_POS},
       {"off_joint_vel", P_OFF_JOINT_VEL}, {"off_tip_to_surface", P_OFF_TIP_TO_SURFACE},

@@ -117,6 +117,13 @@ def sense(scene: Scene, d: mujoco.MjData) -> Sensed:
     dist = np.empty(len(FINGERS))
     for i, g in enumerate(scene.tip_geom_ids):
         dist[i] = mujoco.mj_geomDistance(m, d, g, og, _DISTMAX, fromto[i])
+    if scene.object_ngeom > 1:  # a mesh's hulls: the nearest of them (_step.c alike)
+        other = np.empty(6)
+        for i, g in enumerate(scene.tip_geom_ids):
+            for h in range(og + 1, og + scene.object_ngeom):
+                dh = mujoco.mj_geomDistance(m, d, g, h, _DISTMAX, other)
+                if dh < dist[i]:
+                    dist[i], fromto[i] = dh, other
     palm = scene.palm_body
     xpos = d.xpos
     rot = d.xmat[palm].reshape(3, 3)
@@ -223,6 +230,7 @@ class Kernel:
             "palm": sc.palm_body,
             "object_body": sc.object_body,
             "object_geom": sc.object_geom,
+            "object_ngeom": sc.object_ngeom,
             "stride": sc.model.ngeom + 1,
             "finger_act_start": int(sc.finger_act[0]),
             "wrist_act_start": int(sc.wrist_act[0]),

@@ -18,6 +18,15 @@ class InvalidObjectError(InvalidInputError):
     """Unknown object shape, or a scale or pose out of the supported range."""
 
 
+class InvalidMeshError(InvalidObjectError):
+    """An uploaded mesh that cannot be read, is not a solid, or is out of the limits."""
+
+
+class UnknownMeshError(InvalidObjectError):
+    """A mesh id this process does not hold (never uploaded here, or evicted): the server
+    answers 404 with its own problem type, and the SDK uploads again."""
+
+
 class InvalidHandError(InvalidInputError):
     """Finger scales of the wrong shape or outside the supported range."""
 

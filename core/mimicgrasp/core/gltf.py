@@ -125,6 +125,8 @@ def _primitive(buf: _Buffer, verts: np.ndarray, norms: np.ndarray, faces: np.nda
 def _object_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from . import objmesh
 
+    if scene.obj.mesh is not None:  # the user's own surface, not the hulls it collides as
+        return objmesh.of_mesh(scene.obj)
     g = scene.object_geom
     return objmesh.of_geom(int(scene.model.geom_type[g]), scene.model.geom_size[g])
 

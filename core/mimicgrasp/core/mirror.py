@@ -24,10 +24,14 @@ _FLIP_WXYZ = np.array([1.0, 1.0, -1.0, -1.0])  # (w, x, y, z) of R -> of S R S
 def mirror_object(obj: ObjectSpec) -> ObjectSpec:
     """The object reflected through x = 0: its offset's x and its yaw change sign, and its
     orientation R becomes S R S, (x, y, z, w) -> (x, -y, -z, w). Every primitive is its own
-    mirror image in its own frame, so S R S of the shape is the reflected object exactly."""
+    mirror image in its own frame, so S R S of the shape is the reflected object exactly; a
+    mesh is not, so its hulls are reflected in its own frame too (``mirrored``)."""
     q = obj.orientation
     turned = None if q is None else (q[0], -q[1], -q[2], q[3])
-    return replace(obj, offset=(-obj.offset[0], obj.offset[1]), yaw=-obj.yaw, orientation=turned)
+    flip = not obj.mirrored if obj.mesh is not None else obj.mirrored
+    return replace(
+        obj, offset=(-obj.offset[0], obj.offset[1]), yaw=-obj.yaw, orientation=turned, mirrored=flip
+    )
 
 
 def mirror_trajectory(traj: Trajectory) -> Trajectory:

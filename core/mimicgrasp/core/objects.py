@@ -3,7 +3,9 @@
 - the paper's form: sphere, cube and cylinder with the size factor lambda (``scale``);
 - sized primitives, full extents in metres: ``box`` (``size`` x, y, z), ``sphere``
   (``radius``), ``cylinder`` and ``capsule`` (``radius``, ``height`` end to end, axis along
-  the object's own z), ``ellipsoid`` (``size`` x, y, z).
+  the object's own z), ``ellipsoid`` (``size`` x, y, z);
+- an uploaded mesh: ``shape="mesh"``, ``mesh`` its id (``meshes.py``), ``scale`` an optional
+  multiplier of its stored size; simulated as its convex hulls, drawn as itself.
 
 Every form takes an ``orientation`` (x, y, z, w), a unit quaternion in the world frame, and
 rests on the table with its lowest point on it. Sizes at lambda = 1, the characteristic size,
@@ -15,18 +17,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import mujoco
 import numpy as np
 
 from .errors import InvalidObjectError
 
+if TYPE_CHECKING:
+    from .meshes import MeshAsset
+
 Shape = Literal["sphere", "cube", "cylinder"]
 SHAPES: tuple[str, ...] = get_args(Shape)  # the paper's shapes, sized by lambda
 SizedShape = Literal["box", "sphere", "cylinder", "capsule", "ellipsoid"]
 SIZED_SHAPES: tuple[str, ...] = get_args(SizedShape)
 ALL_SHAPES: tuple[str, ...] = (*SHAPES, *(s for s in SIZED_SHAPES if s not in SHAPES))
+MESH = "mesh"  # the shape of the mesh form
 # The size fields each sized shape takes (all of them, and no other).
 SIZE_FIELDS: dict[str, tuple[str, ...]] = {
     "box": ("size",),
@@ -59,6 +65,10 @@ MAX_OFFSET_M = 0.10  # object position on the table, relative to the scene origi
 OBJECT_CONTYPE, OBJECT_CONAFFINITY = 2, 1
 TABLE_CONTYPE, TABLE_CONAFFINITY = 4, 3
 
+
+# A mesh's family (``size_factor``) by how much of its bounding box it fills: a box fills all
+# of it, a cylinder pi/4 (0.79), a sphere pi/6 (0.52); the thresholds lie between them.
+MESH_FAMILY_FILL = (("cube", 0.9), ("cylinder", 0.65), ("sphere", 0.0))
 
 # The paper's shape whose lambda a sized shape reports to the policy (``size_factor``).
 _FAMILY = {
@@ -105,12 +115,18 @@ class ObjectSpec:
     radius: float | None = None
     height: float | None = None
     orientation: tuple[float, float, float, float] | None = None
+    mesh: str | None = None  # the mesh form's id (shape "mesh")
+    mirrored: bool = False  # the mesh reflected through its own x = 0 (mirror.mirror_object)
 
     def __post_init__(self) -> None:
-        if self.shape not in ALL_SHAPES:
-            raise InvalidObjectError(f"shape must be one of {list(ALL_SHAPES)}, got {self.shape!r}")
+        if self.shape not in (*ALL_SHAPES, MESH):
+            raise InvalidObjectError(f"shape must be one of {[*ALL_SHAPES, MESH]}, got {self.shape!r}")
         given = [f for f, v in self._size_fields().items() if v is not None]
-        if not given:
+        if self.mesh is not None and self.shape == "sphere":  # the default shape: the mesh form
+            object.__setattr__(self, "shape", MESH)
+        if self.shape == MESH or self.mesh is not None:
+            self._check_mesh(given)
+        elif not given:
             if self.shape not in SHAPES:
                 need = " and ".join(SIZE_FIELDS[self.shape])
                 raise InvalidObjectError(f"shape {self.shape!r} needs {need} (metres), got none")
@@ -132,6 +148,39 @@ class ObjectSpec:
                     f"{UNIT_QUAT_TOLERANCE} of 1), got {list(self.orientation)!r} of length {norm:.9g}"
                 )
             object.__setattr__(self, "orientation", q)
+
+    def _check_mesh(self, given: list[str]) -> None:
+        if self.shape != MESH:
+            raise InvalidObjectError(
+                f"mesh names an uploaded mesh: give shape or mesh, not both (got shape {self.shape!r})"
+            )
+        if self.mesh is None:
+            raise InvalidObjectError("shape 'mesh' needs mesh, the id POST /objects answered")
+        if given:
+            raise InvalidObjectError(f"a mesh is sized by its upload and scale, not {', '.join(given)}")
+        if self.scale is None:
+            object.__setattr__(self, "scale", 1.0)
+        _check_number("scale", self.scale, SCALE_MIN, SCALE_MAX)
+        extents = np.asarray(self.asset.extents) * float(self.scale or 0.0)
+        if (extents < EXTENT_MIN_M - 1e-9).any() or (extents > EXTENT_MAX_M + 1e-9).any():
+            got = ", ".join(f"{e:.4g}" for e in extents)
+            raise InvalidObjectError(
+                f"scale {self.scale!r} makes the mesh's extents ({got}) m; each must be within "
+                f"[{EXTENT_MIN_M}, {EXTENT_MAX_M}] m"
+            )
+
+    @property
+    def asset(self) -> MeshAsset:
+        """The mesh form's canonical mesh and hulls (meshes.REGISTRY; UnknownMeshError)."""
+        from .meshes import resolve
+
+        return resolve(str(self.mesh))
+
+    def hull_points(self) -> list[np.ndarray]:
+        """The mesh form's hulls in the object's own frame, scaled (and reflected where
+        ``mirrored``): float [k, 3] m each."""
+        flip = np.array([-1.0 if self.mirrored else 1.0, 1.0, 1.0]) * float(self.scale or 0.0)
+        return [h * flip for h in self.asset.hulls]
 
     def _check_sized(self, given: list[str]) -> None:
         if self.shape not in SIZE_FIELDS:
@@ -172,7 +221,7 @@ class ObjectSpec:
     @property
     def paper_form(self) -> bool:
         """Whether this is the paper's form (shape and lambda)."""
-        return self.size_xyz is None and self.radius is None and self.height is None
+        return self.shape != MESH and self.size_xyz is None and self.radius is None and self.height is None
 
     @property
     def extents(self) -> tuple[float, float, float]:
@@ -184,6 +233,9 @@ class ObjectSpec:
                 return (2 * g[0], 2 * g[0], 2 * g[1])
             d = 2 * g[0]
             return (d, d, d)
+        if self.shape == MESH:
+            e = np.asarray(self.asset.extents) * float(self.scale or 0.0)
+            return (float(e[0]), float(e[1]), float(e[2]))
         if self.size_xyz is not None:
             return self.size_xyz
         d = 2.0 * float(self.radius or 0.0)
@@ -207,7 +259,17 @@ class ObjectSpec:
         characteristic size. The policy observes it; the wrist pinches below a value of it."""
         if self.paper_form:
             return float(self.scale or 0.0)
-        return self.size / SIZE_AT_UNIT_SCALE[_FAMILY[self.shape]]
+        return self.size / SIZE_AT_UNIT_SCALE[self.family]
+
+    @property
+    def family(self) -> str:
+        """The paper's shape whose lambda this object reports (docs/DESIGN.md "Object model");
+        a mesh's by how much of its bounding box it fills (``MESH_FAMILY_FILL``)."""
+        if self.shape != MESH:
+            return _FAMILY.get(self.shape, self.shape)
+        asset = self.asset
+        fill = asset.volume / float(np.prod(asset.extents))
+        return next(name for name, least in MESH_FAMILY_FILL if fill >= least)
 
     @property
     def half_height(self) -> float:
@@ -218,6 +280,8 @@ class ObjectSpec:
         r = np.zeros(9)
         mujoco.mju_quat2Mat(r, np.asarray(self.own_quat))
         up = r.reshape(3, 3)[2]  # the world z component of each of the shape's own axes
+        if self.shape == MESH:  # the lowest vertex of the hulls the physics collides with
+            return -min(float((h @ up).min()) for h in self.hull_points())
         g = self.geom_size
         if self.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
             return g[0]
@@ -232,7 +296,7 @@ class ObjectSpec:
 
     @property
     def geom_type(self) -> mujoco.mjtGeom:
-        return _GEOM_TYPE[self.shape]
+        return mujoco.mjtGeom.mjGEOM_MESH if self.shape == MESH else _GEOM_TYPE[self.shape]
 
     @property
     def geom_size(self) -> list[float]:
@@ -294,14 +358,28 @@ def _numbers(name: str, v: object, n: int, lo: float, hi: float) -> tuple[float,
     return tuple(float(x) for x in v)
 
 
-def add_object(world: mujoco.MjsBody, obj: ObjectSpec) -> mujoco.MjsBody:
-    """A free body named ``object`` with one geom ``object``, resting on the table."""
+def add_object(world: mujoco.MjsBody, obj: ObjectSpec, spec: mujoco.MjSpec | None = None) -> mujoco.MjsBody:
+    """A free body named ``object`` resting on the table: one geom ``object``, or for a mesh
+    one mesh geom per hull (``object``, ``object_1``, ...; their meshes in ``spec``),
+    contiguous ids under the body (scene.Scene.object_ngeom)."""
     body = world.add_body(name="object", pos=list(obj.rest_pos), quat=list(obj.rest_quat))
     body.add_freejoint(name="object")
+    if obj.shape == MESH:
+        if spec is None:
+            raise InvalidObjectError("a mesh object needs the MjSpec its hull meshes go into")
+        for k, hull in enumerate(obj.hull_points()):
+            name = "object" if k == 0 else f"object_{k}"
+            spec.add_mesh(name=f"{name}_hull", uservert=hull.astype(np.float64).reshape(-1).tolist())
+            _add_object_geom(body, obj, name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{name}_hull")
+        return body
+    _add_object_geom(body, obj, "object", type=obj.geom_type, size=obj.geom_size)
+    return body
+
+
+def _add_object_geom(body: mujoco.MjsBody, obj: ObjectSpec, name: str, **shape: Any) -> None:
     body.add_geom(
-        name="object",
-        type=obj.geom_type,
-        size=obj.geom_size,
+        name=name,
+        **shape,
         density=DENSITY_KG_M3,
         friction=list(FRICTION),
         condim=OBJECT_CONDIM,
@@ -311,7 +389,6 @@ def add_object(world: mujoco.MjsBody, obj: ObjectSpec) -> mujoco.MjsBody:
         conaffinity=OBJECT_CONAFFINITY if obj.solid else 0,
         rgba=[0.25, 0.55, 0.85, 1.0 if obj.solid else 0.3],
     )
-    return body
 
 
 def add_table(world: mujoco.MjsBody, solid: bool = True) -> None:

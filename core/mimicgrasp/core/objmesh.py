@@ -6,7 +6,12 @@ counter-clockwise seen from outside."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from .objects import ObjectSpec
 
 CYLINDER_SECTIONS = 48
 SPHERE_SUBDIVISIONS = 3
@@ -92,6 +97,19 @@ def ellipsoid(half: np.ndarray) -> Mesh:
     verts = np.asarray(mesh.vertices, dtype=np.float64) * np.asarray(half[:3])
     grad = verts / np.square(np.asarray(half[:3]))
     return verts, grad / np.linalg.norm(grad, axis=1, keepdims=True), np.asarray(mesh.faces)
+
+
+def of_mesh(obj: ObjectSpec) -> Mesh:
+    """The drawn mesh of an uploaded mesh object: its canonical surface scaled, in the body's
+    frame, normals area-weighted per vertex. Drawn unreflected: a left hand's trajectory is
+    mirrored back onto the user's own object (mirror.py)."""
+    import trimesh
+
+    asset = obj.asset
+    verts = np.asarray(asset.vertices, dtype=np.float64) * float(obj.scale or 1.0)
+    faces = np.asarray(asset.faces, dtype=np.int64)
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    return verts, np.asarray(mesh.vertex_normals, dtype=np.float64), faces
 
 
 def of_geom(geom_type: int, size: np.ndarray) -> Mesh:

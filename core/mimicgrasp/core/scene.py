@@ -37,7 +37,8 @@ class Scene:
     tip_mass: np.ndarray  # float [5], kg (eq. 14 weights)
     palm_body: int
     object_body: int
-    object_geom: int
+    object_geom: int  # the first of the object's geoms (one, or a mesh's hulls)
+    object_ngeom: int  # how many: ids object_geom .. object_geom + object_ngeom - 1
     object_qpos: int  # address of the object's free joint (pos 3, quat 4)
     table_geom: int
     hand_geoms: np.ndarray  # int [n]: every collider of the hand
@@ -65,7 +66,7 @@ def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
     world = spec.worldbody
     world.add_light(pos=[0.0, -0.3, 0.8], dir=[0.0, 0.3, -0.8])
     add_table(world, obj.solid)
-    add_object(world, obj)
+    add_object(world, obj, spec)
     mount = world.add_body(name="wrist", pos=list(wrist_start(obj, hand)), quat=list(PALM_DOWN_QUAT))
     for axis_name, axis in WRIST_AXES.items():
         mount.add_joint(name=f"wrist_{axis_name}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=list(axis))
@@ -104,11 +105,12 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
     geom_tip[tip_geom] = np.arange(len(tip_geom))
     geom_is_hand = np.zeros(m.ngeom + 1, dtype=bool)
     geom_is_hand[hand_geoms] = True
-    og, g1 = oid(mujoco.mjtObj.mjOBJ_GEOM, "object"), m.ngeom + 1
+    og, ong, g1 = int(m.body_geomadr[obj_body]), int(m.body_geomnum[obj_body]), m.ngeom + 1
     pair_tip = np.full((g1, g1), -1)
-    pair_tip[og, :], pair_tip[:, og] = geom_tip, geom_tip
     pair_hand_object = np.zeros((g1, g1), dtype=bool)
-    pair_hand_object[og, :], pair_hand_object[:, og] = geom_is_hand, geom_is_hand
+    for g in range(og, og + ong):
+        pair_tip[g, :], pair_tip[:, g] = geom_tip, geom_tip
+        pair_hand_object[g, :], pair_hand_object[:, g] = geom_is_hand, geom_is_hand
     tip_mass = np.array([m.body_mass[m.geom_bodyid[g]] for g in tip_geom])
     return Scene(
         hand=hand,
@@ -126,6 +128,7 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
         palm_body=palm,
         object_body=obj_body,
         object_geom=og,
+        object_ngeom=ong,
         object_qpos=int(m.jnt_qposadr[jid("object")]),
         table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table"),
         hand_geoms=hand_geoms,
