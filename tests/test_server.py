@@ -32,7 +32,9 @@ def test_wire_limits_are_the_cores() -> None:
     assert wire.SIZE_FIELDS == objects.SIZE_FIELDS
     assert (wire.EXTENT_MIN_M, wire.EXTENT_MAX_M) == (objects.EXTENT_MIN_M, objects.EXTENT_MAX_M)
     assert wire.UNIT_QUAT_TOLERANCE == objects.UNIT_QUAT_TOLERANCE
-    assert set(wire.ObjectRequest.model_fields["shape"].annotation.__args__) == set(objects.ALL_SHAPES)
+    shape = wire.ObjectRequest.model_fields["shape"].annotation.__args__[0]  # (Literal[...] | None)
+    assert set(shape.__args__) == set(objects.ALL_SHAPES)
+    assert wire.EXTENT_MIN_M == objects.EXTENT_MIN_M and objects.MESH not in objects.ALL_SHAPES
     assert (wire.SCALE_MIN, wire.SCALE_MAX) == (objects.SCALE_MIN, objects.SCALE_MAX)
     assert (wire.FINGER_SCALE_MIN, wire.FINGER_SCALE_MAX) == (
         hand_mod.FINGER_SCALE_MIN,

@@ -31,6 +31,13 @@ MAX_OFFSET_M = 0.10
 FPS_MIN, FPS_MAX, FPS_DEFAULT = 10, 120, 30
 SEED_MAX = 2**31 - 1
 POLICY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
+# Uploaded meshes (docs/API.md "Meshes"): the id POST /objects answers, the media types it
+# reads, and the up axes a file may have.
+MESH_ID_PATTERN = r"^[0-9a-f]{32}$"
+MESH_MEDIA_TYPES = ("model/gltf-binary", "model/obj", "model/stl")
+UP_AXES = ("y", "z")
+# The problem type of a grasp or GET /objects/{id} naming a mesh this replica does not hold.
+UNKNOWN_OBJECT_PROBLEM = "urn:mimicgrasp:problem:unknown-object"
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
@@ -71,15 +78,24 @@ class ObjectRequest(BaseModel):
     """The object, in one of its forms (docs/API.md "Objects"): the paper's ``shape`` sphere,
     cube or cylinder with ``scale`` (lambda); or a sized primitive: ``box`` or ``ellipsoid``
     with ``size``, ``sphere`` with ``radius``, ``cylinder`` or ``capsule`` with ``radius`` and
-    ``height``. Any form takes ``orientation``, ``position`` and ``yaw``; it rests on the table."""
+    ``height``; or an uploaded ``mesh`` (its id) with an optional ``scale`` multiplier. Any
+    form takes ``orientation``, ``position`` and ``yaw``; it rests on the table."""
 
     model_config = _STRICT
 
-    shape: Literal["sphere", "cube", "cylinder", "box", "capsule", "ellipsoid"] = Field(
-        description="Object primitive. sphere, cube, cylinder with scale: the paper's form."
+    shape: Literal["sphere", "cube", "cylinder", "box", "capsule", "ellipsoid"] | None = Field(
+        None,
+        description="Object primitive (or give mesh). sphere, cube, cylinder with scale: the paper's form.",
+    )
+    mesh: str | None = Field(
+        None,
+        pattern=MESH_ID_PATTERN,
+        description="An uploaded mesh: the id POST /objects answered (instead of shape).",
     )
     scale: Scale | None = Field(
-        None, description=f"The paper's lambda, in [{SCALE_MIN}, {SCALE_MAX}]; sphere, cube, cylinder only."
+        None,
+        description=f"The paper's lambda, in [{SCALE_MIN}, {SCALE_MAX}] (sphere, cube, cylinder); for a "
+        "mesh, a multiplier of its uploaded size (default 1).",
     )
     size: tuple[Extent, Extent, Extent] | None = Field(
         None, description=f"box, ellipsoid: full extents (x, y, z) in the object's own frame, {_EXTENTS}."
@@ -132,7 +148,13 @@ class ObjectRequest(BaseModel):
     @model_validator(mode="after")
     def _one_form(self) -> ObjectRequest:
         given = [f for f in ("size", "radius", "height") if getattr(self, f) is not None]
-        sized = SIZE_FIELDS.get(self.shape)
+        if (self.shape is None) == (self.mesh is None):
+            raise ValueError("give exactly one of shape (a primitive) or mesh (an uploaded mesh's id)")
+        if self.mesh is not None:
+            if given:
+                raise ValueError(f"a mesh is sized by its upload and scale, not {', '.join(given)}")
+            return self
+        sized = SIZE_FIELDS.get(self.shape or "")
         if not given:
             if self.scale is None:
                 forms = (["scale"] if self.shape in SHAPES else []) + ([" and ".join(sized)] if sized else [])
@@ -236,6 +258,24 @@ class GraspRequest(BaseModel):
         description="Clip root: the wrist moves through the world, or stays still and the object "
         "(and the table) move relative to the hand.",
     )
+
+
+class ObjectInfo(BaseModel):
+    """POST /objects and GET /objects/{id}: the canonical mesh the upload became."""
+
+    id: str = Field(description='The mesh\'s digest, the same on every replica; grasp it as {"mesh": id}.')
+    extents: tuple[float, float, float] = Field(description="Full extents (x, y, z), metres, Z up.")
+    vertices: int = Field(description="Vertices of the canonical (drawn) mesh.")
+    faces: int = Field(description="Triangles of the canonical (drawn) mesh.")
+    hulls: int = Field(description="Convex pieces the physics simulates (1: the mesh is convex).")
+    watertight: bool = Field(
+        description="The surface is closed (volume is then the mesh's, else its hull's)."
+    )
+    convex: bool
+    volume: float = Field(description="m^3.")
+    format: str = Field(description="glb, obj or stl: the format it was uploaded as.")
+    up: str = Field(description="The file's up axis that was turned to Z (y or z).")
+    size: float | None = Field(description="The longest extent asked for, metres; null: the file's units.")
 
 
 class PolicyRef(BaseModel):

@@ -18,9 +18,10 @@ import json
 import math
 import os
 import re
-import subprocess
+import subprocess  # decompose runs this package's own module  # nosec B404
 import sys
 import threading
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -54,22 +55,24 @@ class MeshLimits:
 
     max_bytes: int = 16 << 20
     max_faces: int = 200_000
-    decompose_s: float = 15.0
+    decompose_s: float = 30.0  # wall clock: twice the one-core target, for a loaded replica
     max_hulls: int = 16
 
 
-# CoACD's parameters (github.com/SarahWeiii/CoACD, its README "Parameters"): a coarser
-# manifold preprocessing (30 voxels a side instead of 50) and a shorter tree search (60
-# iterations, depth 2, instead of 150 and 3) keep a 20k-face non-convex mesh within the
-# decomposition's bound on one core (bench/meshes.py); hulls are decimated to 64 vertices,
-# plenty for a fingertip's contact and cheap for MuJoCo's convex collider.
+# CoACD's parameters (github.com/SarahWeiii/CoACD, its README "Parameters"), chosen for time:
+# every mesh is first remeshed as a manifold on a 20-voxel grid (its defaults: only when not
+# manifold, 50 voxels), so the cost no longer grows with the upload's faces; a concavity
+# threshold of 0.2 (default 0.05: a hand needs no finer pieces), 300 samples per part and a
+# short tree search (10 nodes, 20 iterations, depth 2; defaults 20, 150, 3). A 20k-face torus
+# takes about 4 s of one core (bench/meshes.py; the defaults took over 40 s for an 864-face
+# mug). Hulls are decimated to 64 vertices: plenty for a fingertip, cheap for MuJoCo.
 COACD_PARAMS: dict[str, Any] = {
-    "threshold": 0.05,
-    "preprocess_mode": "auto",
-    "preprocess_resolution": 30,
-    "resolution": 1000,
-    "mcts_nodes": 20,
-    "mcts_iterations": 60,
+    "threshold": 0.2,
+    "preprocess_mode": "on",
+    "preprocess_resolution": 20,
+    "resolution": 300,
+    "mcts_nodes": 10,
+    "mcts_iterations": 20,
     "mcts_max_depth": 2,
     "merge": True,
     "decimate": True,
@@ -145,7 +148,7 @@ class MeshAsset:
                 vertices=z["vertices"],
                 faces=z["faces"],
                 hulls=tuple(z[f"hull{k}"] for k in range(n)),
-                extents=tuple(meta["extents"]),  # type: ignore[arg-type]
+                extents=tuple(meta["extents"]),
                 watertight=bool(meta["watertight"]),
                 volume=float(meta["volume"]),
                 convex=bool(meta["convex"]),
@@ -192,22 +195,31 @@ def _read(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
     if fmt == "stl":
         _check_stl(data)
     try:
-        scene = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="scene")
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            # (A file's NaN or infinite vertices warn in trimesh; _check_raw refuses them.)
+            warnings.simplefilter("ignore", RuntimeWarning)
+            scene = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force="scene")
+            mesh = _one_mesh(scene, fmt)
+    except InvalidMeshError:
+        raise
     except IndexError as exc:
         raise InvalidMeshError(f"the {fmt.upper()}'s faces index past its vertex list ({exc})") from exc
     except Exception as exc:  # trimesh's readers raise anything on a malformed file
         raise InvalidMeshError(f"could not read the body as {fmt.upper()}: {exc}") from exc
-    meshes = [g for g in scene.geometry.values() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-    if not meshes:
-        what = "glTF holds no triangle mesh" if fmt == "glb" else f"{fmt.upper()} holds no triangles"
-        raise InvalidMeshError(f"the {what}; expected at least one closed surface")
-    try:
-        mesh = scene.to_mesh() if len(scene.geometry) > 1 or fmt == "glb" else meshes[0]
-    except Exception as exc:
-        raise InvalidMeshError(f"could not assemble the {fmt.upper()}'s meshes: {exc}") from exc
     v = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
     return v, f
+
+
+def _one_mesh(scene: Any, fmt: str) -> Any:
+    """The scene's triangle meshes as one, each in its node's place."""
+    import trimesh
+
+    found = [g for g in scene.geometry.values() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if not found:
+        what = "glTF holds no triangle mesh" if fmt == "glb" else f"{fmt.upper()} holds no triangles"
+        raise InvalidMeshError(f"the {what}; expected at least one closed surface")
+    return scene.to_mesh() if len(scene.geometry) > 1 or fmt == "glb" else found[0]
 
 
 def _check_stl(data: bytes) -> None:
@@ -293,7 +305,7 @@ def _orient(q: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, bool, float]:
     import trimesh
 
     mesh = trimesh.Trimesh(q * QUANTUM_M, f, process=False)
-    trimesh.repair.fix_normals(mesh, multibody=True)
+    trimesh.repair.fix_normals(mesh, multibody=True)  # type: ignore[no-untyped-call]
     faces = np.unique(_rotate_lowest_first(np.asarray(mesh.faces, dtype=np.int64)), axis=0)
     mesh = trimesh.Trimesh(q * QUANTUM_M, faces, process=False)
     watertight = bool(mesh.is_watertight)
@@ -307,7 +319,10 @@ def _hull(points: np.ndarray) -> Any:
     try:
         hull = trimesh.convex.convex_hull(points)
     except Exception as exc:  # qhull: coplanar or collinear points
-        raise InvalidMeshError(f"the mesh is flat (no volume): {str(exc).splitlines()[0][:120]}") from exc
+        raise InvalidMeshError(
+            f"the mesh has no volume: its {len(points)} points lie in one plane or line (qhull: "
+            f"{str(exc).split(chr(10))[0][:80]})"
+        ) from exc
     if not hull.volume > 0.0:
         raise InvalidMeshError("the mesh is flat: its convex hull has no volume")
     return hull
@@ -334,14 +349,20 @@ def _check_extents(extents: np.ndarray) -> None:
         )
 
 
+def valid_id(mesh_id: object) -> bool:
+    return isinstance(mesh_id, str) and _ID.match(mesh_id) is not None
+
+
 def load(
     data: bytes,
     media_type: str,
     size: float | None = None,
     up: str | None = None,
     limits: MeshLimits | None = None,
+    known: Callable[[str], MeshAsset | None] | None = None,
 ) -> MeshAsset:
-    """The canonical ``MeshAsset`` of an uploaded file; InvalidMeshError for any bad upload."""
+    """The canonical ``MeshAsset`` of an uploaded file; InvalidMeshError for any bad upload.
+    ``known``: the asset of an id already held (its hulls are then not computed again)."""
     limits = limits or MeshLimits()
     fmt = format_of(media_type)
     size, axis = check_parameters(size, up, fmt)
@@ -359,6 +380,9 @@ def load(
     faces, watertight, volume = _orient(q, faces)
     params = {"max_hulls": limits.max_hulls, "coacd": COACD_PARAMS}
     ident = mesh_id(q, faces, params)
+    held = known(ident) if known is not None else None
+    if held is not None:
+        return held
     convex = watertight and volume >= CONVEX_VOLUME_RATIO * float(hull.volume)
     if convex:
         hulls: tuple[np.ndarray, ...] = (np.asarray(hull.vertices, dtype=np.float64),)
@@ -389,7 +413,7 @@ def decompose(vertices: np.ndarray, faces: np.ndarray, limits: MeshLimits) -> tu
     np.savez(payload, vertices=vertices, faces=faces, max_hulls=np.array(limits.max_hulls))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     try:
-        done = subprocess.run(
+        done = subprocess.run(  # fixed argv, data on stdin  # nosec B603
             [sys.executable, "-m", "mimicgrasp.core.meshes"],
             input=payload.getvalue(),
             capture_output=True,
@@ -462,7 +486,7 @@ class MeshRegistry:
 
     def get(self, mesh_id: str) -> MeshAsset:
         """The asset of ``mesh_id``; UnknownMeshError if no source holds it."""
-        if not isinstance(mesh_id, str) or not _ID.match(mesh_id):
+        if not valid_id(mesh_id):
             raise InvalidMeshError(f"mesh must be an id of 32 lowercase hex digits, got {mesh_id!r}")
         with self._lock:
             found = self._assets.get(mesh_id)

@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from mimicgrasp.core import meshes
 from mimicgrasp.core.errors import MimicGraspError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.handmesh import hand_mesh
@@ -33,7 +34,8 @@ from mimicgrasp.core.parallel import one_blas_thread
 from . import errors
 from .errors import ServiceError
 from .hotpath import Front
-from .routes import grasp_router, router
+from .meshstore import MeshStore
+from .routes import grasp_router, objects_router, router
 from .service import PolicyRegistry
 from .settings import Settings
 from .state import STATIC, Metrics, State
@@ -51,6 +53,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state.registry = PolicyRegistry(settings.policies)
         if not state.registry.policies:
             log.error("no policy could be loaded from %s", settings.policies)
+        try:
+            state.meshes = MeshStore(settings.objects_dir, settings.objects_bytes)
+            meshes.REGISTRY.add_source(state.meshes.get)
+        except OSError as exc:  # grasps of primitives still serve; /objects answers 503
+            log.error("mesh store %s unavailable: %s", settings.objects_dir, exc)
         _drain_on_sigterm(state)
         # The standard hand's drawn mesh (core/handmesh.py, cached per hand) costs about 0.5 s
         # to build: build it before the server is ready, so the first GLB does not wait for it
@@ -58,6 +65,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await asyncio.to_thread(hand_mesh, HandSpec())
         yield
         state.draining = True
+        if state.meshes is not None:
+            meshes.REGISTRY.remove_source(state.meshes.get)
 
     app = FastAPI(
         title="MimicGrasp",
@@ -75,6 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(MimicGraspError, errors.domain_handler)
     app.add_exception_handler(StarletteHTTPException, errors.http_handler)
     app.include_router(grasp_router)
+    app.include_router(objects_router)
     app.include_router(router)
     _docs(app)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
@@ -116,7 +126,7 @@ def _docs(app: FastAPI) -> None:
         )
 
 
-ROUTES = ("/grasp", "/policies", "/healthz", "/readyz")
+ROUTES = ("/grasp", "/objects", "/policies", "/healthz", "/readyz")
 
 
 class ObserveMiddleware:

@@ -11,8 +11,14 @@ from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from mimicgrasp.core.errors import InvalidInputError, MimicGraspError, PolicyOutputError, SimulationDiverged
-from mimicgrasp.wire import describe_errors
+from mimicgrasp.core.errors import (
+    InvalidInputError,
+    MimicGraspError,
+    PolicyOutputError,
+    SimulationDiverged,
+    UnknownMeshError,
+)
+from mimicgrasp.wire import UNKNOWN_OBJECT_PROBLEM, describe_errors
 
 # The media types the service answers, named once.
 PROBLEM = "application/problem+json"
@@ -23,20 +29,34 @@ GLB = "model/gltf-binary"
 class ServiceError(Exception):
     """An error the service answers on purpose, with its status and message."""
 
-    def __init__(self, status: int, title: str, detail: str, headers: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        status: int,
+        title: str,
+        detail: str,
+        headers: dict[str, str] | None = None,
+        type: str = "about:blank",
+    ) -> None:
         super().__init__(detail)
         self.status, self.title, self.detail, self.headers = status, title, detail, headers or {}
+        self.type = type
 
 
 # Domain error -> (status, title). Order matters: the first matching class wins. Each is a
 # pure function of the request (same request and seed, same rollout), so a 500 from this
 # table carries ``x-should-retry: false``: a retry would fail the same way.
 STATUS_OF: tuple[tuple[type[Exception], int, str], ...] = (
+    (UnknownMeshError, 404, "Unknown object"),
     (InvalidInputError, 422, "Invalid input"),
     (SimulationDiverged, 500, "Simulation diverged"),
     (PolicyOutputError, 500, "Policy error"),
     (MimicGraspError, 500, "Simulation error"),
 )
+
+
+# The problem types other than about:blank (RFC 9457 4.2), by error: a client acts on them
+# (the SDK uploads a mesh again on UNKNOWN_OBJECT_PROBLEM, docs/API.md "Errors").
+TYPE_OF: dict[type[Exception], str] = {UnknownMeshError: UNKNOWN_OBJECT_PROBLEM}
 
 
 def problem(
@@ -47,7 +67,7 @@ def problem(
     instance: str | None = None,
     **extra: Any,
 ) -> Response:
-    body = {"type": "about:blank", "title": title, "status": status, "detail": detail}
+    body = {"type": extra.pop("type", "about:blank"), "title": title, "status": status, "detail": detail}
     if request is not None or instance is not None:
         body["instance"] = instance or request.url.path  # type: ignore[union-attr]
     body.update({k: v for k, v in extra.items() if k != "headers"})
@@ -66,7 +86,7 @@ async def validation_handler(request: Request, exc: Exception) -> Response:
 async def service_handler(request: Request, exc: Exception) -> Response:
     if not isinstance(exc, ServiceError):
         raise TypeError(f"expected ServiceError, got {type(exc).__name__}")
-    return problem(exc.status, exc.title, exc.detail, request, headers=exc.headers)
+    return problem(exc.status, exc.title, exc.detail, request, headers=exc.headers, type=exc.type)
 
 
 def _in_query(error: Any) -> bool:
@@ -78,7 +98,8 @@ async def domain_handler(request: Request, exc: Exception) -> Response:
     for cls, status, title in STATUS_OF:
         if isinstance(exc, cls):
             headers = {"x-should-retry": "false"} if status >= 500 else None
-            return problem(status, title, str(exc), request, headers=headers)
+            kind = TYPE_OF.get(cls, "about:blank")
+            return problem(status, title, str(exc), request, headers=headers, type=kind)
     return problem(500, "Internal error", "unexpected error", request)
 
 

@@ -5,24 +5,39 @@ document is FastAPI's own (schemathesis checks the server against it)."""
 from __future__ import annotations
 
 import time
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import anyio
 import orjson
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, PlainTextResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 
-from mimicgrasp.core.errors import RolloutTimeout
+from mimicgrasp.core import meshes
+from mimicgrasp.core.errors import InvalidMeshError, RolloutTimeout, UnknownMeshError
+from mimicgrasp.core.meshes import MeshAsset, MeshLimits
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
+from mimicgrasp.wire import (
+    EXTENT_MAX_M,
+    EXTENT_MIN_M,
+    MESH_ID_PATTERN,
+    MESH_MEDIA_TYPES,
+    UNKNOWN_OBJECT_PROBLEM,
+    GraspRequest,
+    GraspResponse,
+    ObjectInfo,
+    PolicyInfo,
+    PolicyList,
+    Problem,
+)
 
 from .cache import cache_key, canonical, etag_of, grasp_headers
 from .errors import GLB, PROBLEM, ServiceError
 from .forms import GraspQuery, repeated_parameters, to_request
 from .headers import choose, etag_matches, key_ok, value
+from .meshstore import MeshStore, upload
 from .service import PolicyRegistry, grasp_glb, grasp_json, simulate
 from .state import STATIC, Gate, State
 
@@ -64,7 +79,9 @@ _WHY = {
     304: "Not modified: If-None-Match matched the ETag.",
     400: "A repeated single-valued header, or a malformed Accept.",
     401: "Missing or wrong X-API-Key (only when the server has a key).",
-    404: "Unknown policy.",
+    404: "Unknown policy, or a mesh this replica does not hold (type "
+    + UNKNOWN_OBJECT_PROBLEM
+    + ": upload it again).",
     406: "Accept or format= asks for something other than JSON or GLB.",
     413: "Request body too large.",
     415: "The body is not JSON in UTF-8, or has a Content-Encoding.",
@@ -122,6 +139,8 @@ async def grasp(request: Request, state: State, policy: OnnxPolicy, req: GraspRe
     """One grasp: from the cache, from the rollout already running for the same key, or
     from a new rollout (admitted by the gate: past it, 503)."""
     req = canonical(req)
+    if req.object.mesh is not None:
+        require_mesh(state, req.object.mesh)
     key = cache_key(req, policy.info.sha256, mime)
     headers = {k.decode(): v.decode() for k, v in grasp_headers(key, None)}
     if etag_matches(value(request.scope["headers"], b"if-none-match"), etag_of(key)):
@@ -180,6 +199,158 @@ def _compute(gate: Gate, req: GraspRequest, policy: OnnxPolicy, mime: str, deadl
         return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
     finally:
         gate.running -= 1
+
+
+# -- uploaded meshes (docs/API.md "Meshes") ----------------------------------------------------
+
+objects_router = APIRouter(tags=["objects"], dependencies=[Depends(require_key), Depends(single_query)])
+
+
+def mesh_store(state: StateDep) -> MeshStore:
+    if state.meshes is None:
+        raise ServiceError(
+            503,
+            "Mesh store unavailable",
+            f"the mesh store at {state.settings.objects_dir} could not be opened",
+        )
+    return state.meshes
+
+
+StoreDep = Annotated[MeshStore, Depends(mesh_store)]
+
+
+def require_mesh(state: State, ident: str) -> None:
+    """A mesh this replica holds (now its most recently used); else 404 of its own type."""
+    if state.meshes is None or not state.meshes.use(ident):
+        raise ServiceError(
+            404,
+            "Unknown object",
+            f"mesh {ident!r} is not held by this server; upload it with POST /objects "
+            "(the same file gives the same id)",
+            type=UNKNOWN_OBJECT_PROBLEM,
+        )
+
+
+_MESH_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "The mesh file itself: binary glTF, OBJ, or STL (binary or ASCII).",
+        "content": {mt: {"schema": {"type": "string", "format": "binary"}} for mt in MESH_MEDIA_TYPES},
+    }
+}
+_OBJECT_WHY = {
+    404: "No mesh of this id is held here (type " + UNKNOWN_OBJECT_PROBLEM + ").",
+    413: "The body is larger than the mesh limit (MIMICGRASP_MESH_MAX_BYTES).",
+    415: f"Content-Type is not one of {', '.join(MESH_MEDIA_TYPES)}, or the body has a Content-Encoding.",
+    422: "size or up out of range, or the file is not a usable mesh; the detail says what is wrong.",
+}
+
+
+def _object_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    out = _responses(*codes)
+    for code, why in _OBJECT_WHY.items():
+        if code in out:
+            out[code]["description"] = why
+    return out
+
+
+SizeQuery = Annotated[
+    float | None,
+    Query(
+        ge=EXTENT_MIN_M,
+        le=EXTENT_MAX_M,
+        allow_inf_nan=False,
+        description="The longest extent after scaling, metres; omitted: the file's own units, as metres.",
+    ),
+]
+UpQuery = Annotated[
+    Literal["y", "z"] | None,
+    Query(description="The file's up axis, turned to Z; omitted: y for glTF and OBJ, z for STL."),
+]
+IdPath = Annotated[str, Path(pattern=MESH_ID_PATTERN, description="The id POST /objects answered.")]
+
+
+@objects_router.post(
+    "/objects",
+    status_code=201,
+    response_model=ObjectInfo,
+    responses={
+        200: {"model": ObjectInfo, "description": "Already held: the same canonical mesh and parameters."},
+        **_object_responses(400, 401, 413, 415, 422, 503),
+    },
+    openapi_extra=_MESH_BODY,
+)
+async def post_object(
+    request: Request, state: StateDep, store: StoreDep, size: SizeQuery = None, up: UpQuery = None
+) -> Response:
+    """Upload a mesh: canonicalised, checked and decomposed into convex hulls; grasp it by
+    its id (``{"object": {"mesh": id}}``). 201 when new, 200 when already held."""
+    headers = request.headers
+    if (headers.get("content-encoding") or "identity").strip().lower() != "identity":
+        raise ServiceError(415, "Unsupported media type", "send the mesh uncompressed (no Content-Encoding)")
+    try:
+        media_type = next(
+            k for k, v in meshes.MEDIA_TYPES.items() if v == meshes.format_of(headers.get("content-type"))
+        )
+    except InvalidMeshError as exc:
+        raise ServiceError(415, "Unsupported media type", str(exc)) from exc
+    data = await _bounded_body(request, state.settings.mesh_max_bytes)
+    if state.draining or not state.gate.try_enter():
+        raise ServiceError(
+            503,
+            "Overloaded",
+            "too many requests in flight; retry later",
+            {"Retry-After": str(state.settings.retry_after_s)},
+        )
+    s = state.settings
+    limits = MeshLimits(s.mesh_max_bytes, s.mesh_max_faces, s.mesh_decompose_s, s.mesh_max_hulls)
+    try:
+        asset, created = await anyio.to_thread.run_sync(
+            upload, store, data, media_type, size, up, limits, limiter=state.gate.limiter
+        )
+    finally:
+        state.gate.leave()
+    return _object_response(asset, 201 if created else 200)
+
+
+@objects_router.get(
+    "/objects/{mesh_id}", response_model=ObjectInfo, responses=_object_responses(400, 401, 404, 422)
+)
+async def get_object(mesh_id: IdPath, state: StateDep, store: StoreDep) -> Response:
+    """The mesh an upload became, as POST /objects answered it."""
+    require_mesh(state, mesh_id)
+    try:
+        asset = await anyio.to_thread.run_sync(meshes.REGISTRY.get, mesh_id)
+    except UnknownMeshError:  # its file went since the check
+        raise ServiceError(
+            404, "Unknown object", f"mesh {mesh_id!r} is not held", type=UNKNOWN_OBJECT_PROBLEM
+        ) from None
+    return _object_response(asset, 200)
+
+
+def _object_response(asset: MeshAsset, status: int) -> Response:
+    return Response(
+        orjson.dumps(asset.info()),
+        status_code=status,
+        media_type="application/json",
+        headers={"Location": f"/objects/{asset.id}"},
+    )
+
+
+async def _bounded_body(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise ServiceError(
+            413, "Body too large", f"a mesh upload must be at most {limit} bytes, got {declared}"
+        )
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ServiceError(413, "Body too large", f"a mesh upload must be at most {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
 @router.get("/", include_in_schema=False)

@@ -17,7 +17,7 @@ from mimicgrasp.core.errors import PolicyOutputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from mimicgrasp.core.mirror import rollout_side
-from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.objects import MESH, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError, digest_path, read_regular
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import RolloutResult
@@ -110,8 +110,10 @@ def object_spec(o: ObjectRequest) -> ObjectSpec:
     """The core's object for the wire's (the one mapping: the wire's ``size`` is the core's
     ``size_xyz``)."""
     x, y = o.position
+    if o.mesh is not None:
+        return ObjectSpec(MESH, o.scale, offset=(x, y), yaw=o.yaw, orientation=o.orientation, mesh=o.mesh)
     return ObjectSpec(
-        o.shape,
+        o.shape or "sphere",
         o.scale,
         offset=(x, y),
         yaw=o.yaw,

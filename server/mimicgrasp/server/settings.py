@@ -11,6 +11,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from mimicgrasp.core.parallel import available_cores
 
 REPO_POLICIES = Path(__file__).resolve().parents[3] / "policies"
+# Where uploaded meshes are kept unless MIMICGRASP_OBJECTS_DIR says (docs/DEPLOY.md "Mesh store").
+DEFAULT_OBJECTS_DIR = Path.home() / ".cache" / "mimicgrasp" / "objects"
 
 
 class Settings(BaseSettings):
@@ -31,6 +33,21 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(30.0, gt=0, description="per-request time limit")
     max_body_bytes: int = Field(16_384, ge=256, description="largest request body accepted")
     cache_bytes: int = Field(64 << 20, ge=0, description="bytes of responses kept in the cache (0: no cache)")
+    # Uploaded meshes (docs/API.md "Meshes", docs/DEPLOY.md "Mesh store").
+    objects_dir: Path = Field(
+        DEFAULT_OBJECTS_DIR, description="folder of uploaded meshes (content-addressed; keep it on a volume)"
+    )
+    objects_bytes: int = Field(
+        512 << 20,
+        ge=1 << 20,
+        description="bytes of stored meshes at most; past it the least recently used go",
+    )
+    mesh_max_bytes: int = Field(16 << 20, ge=1024, description="largest mesh upload (413 past it)")
+    mesh_max_faces: int = Field(200_000, ge=4, description="most triangles an uploaded mesh may have")
+    mesh_decompose_s: float = Field(
+        30.0, gt=0, description="time limit (wall clock) of a non-convex mesh's convex decomposition"
+    )
+    mesh_max_hulls: int = Field(16, ge=1, le=64, description="most convex pieces a mesh is simulated as")
     api_key: str | None = Field(None, description="if set, requests need X-API-Key (constant-time compare)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     access_log: bool = Field(

@@ -13,6 +13,7 @@ from prometheus_client.registry import Collector
 
 from . import protocol
 from .cache import ResponseCache, SingleFlight
+from .meshstore import MeshStore
 from .service import PolicyRegistry
 from .settings import Settings
 
@@ -90,6 +91,7 @@ class State:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.registry: PolicyRegistry | None = None
+        self.meshes: MeshStore | None = None  # opened in the lifespan (its folder)
         self.cache = ResponseCache(settings.cache_bytes)
         self.flight = SingleFlight()
         self.gate = Gate(settings.max_concurrency, settings.max_queue)
