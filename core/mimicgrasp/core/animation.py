@@ -7,8 +7,8 @@ in ``_wxyz_to_xyzw``. Frames: world Z up (the simulation's), metres.
 ``side="left"``: the trajectory is already the mirrored one (mirror.py); the hand's own
 rotations (joint and wrist) are the right hand's reflected through x = 0, ``mirror_quat``.
 ``root="wrist"``: the wrist stays at the origin (wrist_pos 0) and the object and the table move
-relative to it; the wrist's orientation is fixed (wrist.PALM_DOWN_QUAT), so that is a
-translation by minus the wrist's path (docs/API.md "Hand-local clips").
+relative to it; the wrist's orientation is fixed (its approach's, wrist.PALM_DOWN_QUAT from
+above), so that is a translation by minus the wrist's path (docs/API.md "Hand-local clips").
 """
 
 from __future__ import annotations
@@ -102,8 +102,11 @@ def from_trajectory(
     fps: int,
     side: Literal["right", "left"] = "right",
     root: Literal["world", "wrist"] = "world",
+    wrist_quat: tuple[float, ...] = PALM_DOWN_QUAT,
 ) -> Animation:
-    """Resample a control-rate trajectory to ``fps`` (linear; slerp for rotations)."""
+    """Resample a control-rate trajectory to ``fps`` (linear; slerp for rotations).
+    ``wrist_quat``: (w, x, y, z), the simulated (right) hand's fixed orientation, its
+    approach's (approach.Approach.quat; palm down from above)."""
     src = traj.time
     t = resample_times(float(src[-1]), fps)
     idx = np.clip(np.searchsorted(src, t, side="right") - 1, 0, len(src) - 2)
@@ -116,7 +119,7 @@ def from_trajectory(
     dof = lin(traj.dof)
     euler = euler_from_dof(dof)
     oq = continuous(_wxyz_to_xyzw(traj.object_quat))
-    wrist_q = np.tile(_wxyz_to_xyzw(np.array(PALM_DOWN_QUAT)), (len(t), 1))
+    wrist_q = np.tile(_wxyz_to_xyzw(np.array(wrist_quat)), (len(t), 1))
     joint_q = continuous(joint_quats(euler))
     if side == "left":
         wrist_q, joint_q = mirror_quat(wrist_q), mirror_quat(joint_q)

@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from . import observation as obs_mod
+from .approach import Approach
 from .config import MAX_QVEL, SUBSTEPS
 from .errors import InvalidInputError, SimulationDiverged, SimulationFailed
 from .hand import MAX_DOF_SPEED, HandSpec, to_hand_frame
@@ -356,15 +357,17 @@ def reset(
     reference: Reference | None = None,
     setting: str | RewardSetting = "ours",
     init_noise: float = INIT_NOISE_RAD,
+    approach: Approach | None = None,
 ) -> tuple[EnvState, np.ndarray]:
-    """Start an episode: the hand above the object in the reference's first pose."""
+    """Start an episode: the hand at its approach's start (``approach`` None: above the
+    object, today's) in the reference's first pose."""
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
     if isinstance(setting, str):
         if setting not in SETTINGS:
             raise InvalidInputError(f"reward setting must be one of {list(SETTINGS)}, got {setting!r}")
         setting = SETTINGS[setting]
-    scene = build_scene(hand, obj)
+    scene = build_scene(hand, obj) if approach is None else build_scene(hand, obj, approach)
     d = mujoco.MjData(scene.model)
     q0 = np.clip(ref.dof[0] + rng.uniform(-init_noise, init_noise, N_DOFS), DOF_LOWER, DOF_UPPER)
     d.qpos[scene.dof_qpos] = q0
@@ -372,7 +375,12 @@ def reset(
     mujoco.mj_forward(scene.model, d)
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
-    state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
+    a = scene.approach
+    state.wrist = (
+        wrist_offsets(ref.timeline, ref.n_steps)
+        if a.legacy
+        else wrist_offsets(ref.timeline, ref.n_steps, a.direction, a.distance)
+    )
     if not NUMPY_REFERENCE:
         if not Kernel.fits(scene):
             raise RuntimeError("the scene's servos are not laid out as the compiled step writes them")

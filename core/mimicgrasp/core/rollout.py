@@ -13,6 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from . import env
+from .approach import Approach
 from .config import CONTROL_DT_S
 from .errors import InvalidInputError, PolicyOutputError, RolloutTimeout
 from .hand import HandSpec
@@ -38,7 +39,8 @@ class Trajectory:
     """One row per control step 0..n (row 0 is the initial state).
 
     time: float [n+1] s. dof: float [n+1, 20] rad. palm_pos: float [n+1, 3] m world (the
-    palm's orientation is fixed: wrist.PALM_DOWN_QUAT). object_pos: float [n+1, 3] m world.
+    palm's orientation is fixed: its approach's ``quat``, wrist.PALM_DOWN_QUAT from above).
+    object_pos: float [n+1, 3] m world.
     object_quat: float [n+1, 4] (w, x, y, z). touching: bool [n+1, 5]. centroid_distance,
     penetration: float [n+1] m. terms: reward term -> float [n] (steps 1..n).
     obs: float [n+1, OBS_SIZE] when recorded, else None.
@@ -64,6 +66,7 @@ class RolloutResult:
     seed: int
     trajectory: Trajectory
     metrics: GraspMetrics
+    approach: Approach | None = None  # the wrist's; None: today's from above
 
     @property
     def episode_return(self) -> float:
@@ -138,8 +141,10 @@ def rollout(
     init_noise: float = env.INIT_NOISE_RAD,
     reward: bool = True,
     deadline: float | None = None,
+    approach: Approach | None = None,
 ) -> RolloutResult:
     """Run ``policy`` closed-loop for one episode; raise SimulationDiverged if physics breaks.
+    ``approach`` (approach.plan): the wrist's; None is today's from above, bit for bit.
 
     ``reward=False`` leaves the reward out (``trajectory.terms`` is empty): the motion and
     every metric are the same, bit for bit. ``deadline`` (``time.monotonic()`` seconds): past
@@ -147,7 +152,7 @@ def rollout(
     stops the work, not only the wait for it."""
     hand = hand or HandSpec()
     ref = reference or load_default_reference()
-    state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise)
+    state, obs = env.reset(np.random.default_rng(seed), obj, hand, ref, setting, init_noise, approach)
     rec = EpisodeRecorder(ref.n_steps, record_obs)
     rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
     policy.reset()
@@ -166,7 +171,7 @@ def rollout(
         obs = res.obs
         rec.add_step(state, res)
     traj = rec.trajectory()
-    return RolloutResult(obj, hand, ref, seed, traj, episode_metrics(traj, obj, ref))
+    return RolloutResult(obj, hand, ref, seed, traj, episode_metrics(traj, obj, ref), state.scene.approach)
 
 
 @dataclass(frozen=True)
@@ -180,6 +185,7 @@ class RolloutJob:
     setting: str = "ours"
     record_obs: bool = False
     reward: bool = True
+    approach: Approach | None = None
 
 
 def rollout_many(
@@ -215,12 +221,27 @@ def rollout_many(
             record_obs=job.record_obs,
             reward=job.reward,
             deadline=deadline,
+            approach=job.approach,
         )
 
     if threads == 1 or len(jobs) <= 1:
         return [run(j) for j in jobs]
     with ThreadPoolExecutor(min(threads, len(jobs)), thread_name_prefix="rollout") as pool:
         return list(pool.map(run, jobs))
+
+
+def candidate_rank(res: RolloutResult) -> tuple[bool, float, float]:
+    """The order of candidates (docs/DESIGN.md "Approaches"): held first, then higher Sim,
+    then less penetration; ``sorted`` keeps the planner's order among equals."""
+    m = res.metrics
+    return (not m.hold_success, -m.sim, m.max_penetration_mm)
+
+
+def best_candidate(results: Sequence[RolloutResult]) -> int:
+    """The index of the best of ``results`` by ``candidate_rank`` (the first among equals)."""
+    if not results:
+        raise InvalidInputError("no candidates to choose from")
+    return min(range(len(results)), key=lambda k: candidate_rank(results[k]))
 
 
 def episode_metrics(traj: Trajectory, obj: ObjectSpec, ref: Reference) -> GraspMetrics:

@@ -12,11 +12,12 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from .approach import Approach, top
 from .config import SOLVER, TIMESTEP_S
 from .hand import HandSpec, add_finger_actuators, add_hand
 from .joints import DOF_NAMES, FINGERS, JOINT_NAMES
 from .objects import ObjectSpec, add_object, add_table
-from .wrist import PALM_DOWN_QUAT, WRIST_AXES, WRIST_DAMPRATIO, WRIST_KP, wrist_start
+from .wrist import WRIST_AXES, WRIST_DAMPRATIO, WRIST_KP
 
 SCENE_CACHE_SIZE = 512
 
@@ -49,9 +50,10 @@ class Scene:
     tip_mass_sum: float
     pair_stride: np.ndarray  # int [2]: (ngeom + 1, 1), contact geom pair -> pair index
     tip_geom_ids: tuple[int, ...]  # tip_geom as Python ints (mj_geomDistance's arguments)
+    approach: Approach  # the wrist's (approach.py); today's from above unless one was given
 
 
-def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
+def build_spec(hand: HandSpec, obj: ObjectSpec, approach: Approach | None = None) -> mujoco.MjSpec:
     spec = mujoco.MjSpec()
     spec.modelname = "mimicgrasp"
     spec.compiler.degree = False  # every angle in this code base is in radians
@@ -66,9 +68,13 @@ def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
     world.add_light(pos=[0.0, -0.3, 0.8], dir=[0.0, 0.3, -0.8])
     add_table(world, obj.solid)
     add_object(world, obj)
-    mount = world.add_body(name="wrist", pos=list(wrist_start(obj, hand)), quat=list(PALM_DOWN_QUAT))
-    for axis_name, axis in WRIST_AXES.items():
-        mount.add_joint(name=f"wrist_{axis_name}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=list(axis))
+    # The mount turned by the approach, its slides world-aligned (docs/DESIGN.md "Approaches").
+    a = approach or top(obj, hand)
+    mount = world.add_body(name="wrist", pos=list(a.start), quat=list(a.quat))
+    to_mount = a.rotation.T  # a world axis in the mount's frame
+    for k, (axis_name, axis) in enumerate(WRIST_AXES.items()):
+        local = list(axis) if a.legacy else to_mount[:, k].tolist()
+        mount.add_joint(name=f"wrist_{axis_name}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=local)
     palm = add_hand(mount, hand)
     palm.pos = [0.0, 0.0, 0.0]
     for axis_name in WRIST_AXES:
@@ -80,12 +86,13 @@ def build_spec(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjSpec:
 
 
 @functools.lru_cache(maxsize=SCENE_CACHE_SIZE)
-def build_scene(hand: HandSpec, obj: ObjectSpec) -> Scene:
-    model = build_spec(hand, obj).compile()
-    return _index(hand, obj, model)
+def build_scene(hand: HandSpec, obj: ObjectSpec, approach: Approach | None = None) -> Scene:
+    """``approach`` None: today's from above (``approach.top``)."""
+    model = build_spec(hand, obj, approach).compile()
+    return _index(hand, obj, model, approach)
 
 
-def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
+def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel, approach: Approach | None = None) -> Scene:
     def jid(name: str) -> int:
         return int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name))
 
@@ -134,4 +141,5 @@ def _index(hand: HandSpec, obj: ObjectSpec, m: mujoco.MjModel) -> Scene:
         tip_mass_sum=float(tip_mass.sum()),
         pair_stride=np.array([g1, 1], dtype=np.int32),
         tip_geom_ids=tuple(int(g) for g in tip_geom),
+        approach=approach or top(obj, hand),
     )

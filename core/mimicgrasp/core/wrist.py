@@ -2,8 +2,11 @@
 hold in the air. It adapts to the object's size and position (docs/DESIGN.md "Wrist").
 
 The wrist is a mount body with three world-aligned slide joints driven by stiff position
-servos; the palm hangs under it, palm down (hand Z, palmar, = world -Z; hand Y, distal,
-= world +Y; hand X, radial, = world -X: a right hand seen from above has its thumb on -X).
+servos. From above (today's approach, kept bit for bit) the palm hangs under it, palm down
+(hand Z, palmar, = world -Z; hand Y, distal, = world +Y; hand X, radial, = world -X: a right
+hand seen from above has its thumb on -X).
+Other approaches (from the side, turned about the vertical) are approach.py's: the mount
+turned, its slides still world-aligned (docs/DESIGN.md "Approaches").
 """
 
 from __future__ import annotations
@@ -127,9 +130,32 @@ def wrist_offset(phase: float, timeline: Timeline) -> np.ndarray:
     return np.array([0.0, 0.0, up - down])
 
 
+def wrist_offset_along(
+    phase: float, timeline: Timeline, direction: tuple[float, ...], distance: float
+) -> np.ndarray:
+    """float64 [3], world m: the slide targets of an approach along the unit ``direction``
+    (world, start to grasp) over ``distance``, then the lift up (docs/DESIGN.md "Approaches")."""
+    down = min_jerk(phase / timeline.approach_end) * distance
+    lift_span = timeline.lift_end - timeline.lift_start
+    up = min_jerk((phase - timeline.lift_start) / lift_span) * LIFT_HEIGHT_M
+    return np.array(direction) * down + np.array([0.0, 0.0, up])
+
+
 @functools.lru_cache(maxsize=64)
-def wrist_offsets(timeline: Timeline, n_steps: int) -> np.ndarray:
-    """float64 [n_steps + 1, 3], read-only: ``wrist_offset`` at every control step's phase."""
-    out = np.array([wrist_offset(k / n_steps, timeline) for k in range(n_steps + 1)])
+def wrist_offsets(
+    timeline: Timeline,
+    n_steps: int,
+    direction: tuple[float, ...] | None = None,
+    distance: float = APPROACH_HEIGHT_M,
+) -> np.ndarray:
+    """float64 [n_steps + 1, 3], read-only: the slide targets at every control step's phase;
+    ``direction`` None: today's approach from above (``wrist_offset``), else
+    ``wrist_offset_along`` (the slides are world-aligned either way)."""
+    if direction is None:
+        out = np.array([wrist_offset(k / n_steps, timeline) for k in range(n_steps + 1)])
+    else:
+        out = np.array(
+            [wrist_offset_along(k / n_steps, timeline, direction, distance) for k in range(n_steps + 1)]
+        )
     out.setflags(write=False)
     return out

@@ -1,0 +1,379 @@
+"""Approaches that reach the object: candidate wrist poses from the object's geometry, the
+hand's reach and the table, ranked by a geometric score (docs/DESIGN.md "Approaches").
+
+An ``Approach`` is the mount's orientation (the palm facing the object), the palm origin at
+the grasp pose, the approach direction (the start is the grasp pose backed off along it by
+``wrist.APPROACH_HEIGHT_M``) and the pre-shape; the lift is always world +Z. The mount's
+slide joints stay world-aligned whatever its orientation (``scene.build_spec``), so the
+scripted path is a world displacement: along the approach direction, then up.
+
+Frames: the hand frame is hand.py's (X radial, Y distal, Z palmar); the mount's rotation
+maps it to the world. ``top``: hand Z = world -Z, turned about the vertical by ``roll`` (0:
+today's palm-down pose, hand X = world -X). ``side``: hand Z horizontal, pointing from the
+hand's start at ``azimuth`` (the direction from the object's centre to the start, about world
+Z from +X) toward the object; ``roll`` the angle of hand X from world +Z (0: thumb up).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Literal, get_args
+
+import mujoco
+import numpy as np
+
+from .hand import PALM_HALF, HandSpec, add_hand
+from .joints import DOF_NAMES
+from .objects import SIZE_AT_UNIT_SCALE, ObjectSpec
+from .reference import load_default_reference
+from .wrist import (
+    APPROACH_HEIGHT_M,
+    GRASP_BACKOFF_RADII,
+    GRASP_X_M,
+    MCP_LINE_Y_M,
+    PALM_CLEARANCE_M,
+    PALM_DOWN_QUAT,
+    PINCH_BELOW_SCALE,
+    WRAP_RADIUS_M,
+    finger_reach,
+    pinch_point,
+    wrap_centre_depth,
+    wrist_grasp_pos,
+)
+
+ApproachKind = Literal["auto", "top", "side"]
+APPROACH_KINDS: tuple[str, ...] = get_args(ApproachKind)
+CANDIDATES_MIN, CANDIDATES_MAX = 1, 8
+
+N_AZIMUTHS = 8  # side approaches every 45 degrees for an object round about the vertical
+FIRST_AZIMUTH = -math.pi / 2  # the hand coming from -Y, the side the reference hand reaches from
+# A principal axis steers the roll when its projection on the palm's plane is at least this
+# long (it lies within 60 degrees of that plane).
+AXIS_MIN_PROJECTION = 0.5
+# Score weights (dimensionless; lower is better; docs/DESIGN.md "Approaches").
+W_ACROSS = 1.0  # the object's longest extent should lie across the palm (hand X)
+W_DEPTH = 1.0  # its extent along the approach past the wrap's span is out of the fingers' reach
+W_FIT = 0.25  # its width along the fingers against the pre-shape's design width
+W_ALIGN = 1.0  # the palm and hand X along the object's principal axes (square to a face)
+SIDE_COST = 0.05  # the shipped policies learnt from above; a side grasp holds by friction
+# A side approach rises until the reference's motion keeps every hand geom this far above
+# the table, but the palm's centre line may rise at most to this far below the object's top.
+SIDE_MIN_GRIP_M = 0.005
+TABLE_PROBE_STRIDE = 10  # reference frames probed for the table: every 10th and the last
+_SNAP = 1e-9
+
+
+@dataclass(frozen=True)
+class Approach:
+    """One approach (module doc). ``quat``: (w, x, y, z), hand frame to world. ``grasp_pos``:
+    world m, the palm origin at the grasp pose. ``direction``: unit, world, start to grasp.
+    ``azimuth``, ``roll``: rad (module doc); a top approach's azimuth is 0. ``score``: the
+    geometric cost it was ranked by (lower is better)."""
+
+    kind: Literal["top", "side"]
+    preshape: Literal["pinch", "wrap"]
+    quat: tuple[float, ...]
+    grasp_pos: tuple[float, ...]
+    direction: tuple[float, ...]
+    azimuth: float = 0.0
+    roll: float = 0.0
+    score: float = 0.0
+    distance: float = APPROACH_HEIGHT_M
+
+    @property
+    def legacy(self) -> bool:
+        """Today's scripted approach (palm down, world-aligned): scenes and wrist paths take
+        its exact historical code path."""
+        return self.kind == "top" and self.quat == PALM_DOWN_QUAT and self.direction == (0.0, 0.0, -1.0)
+
+    @property
+    def start(self) -> np.ndarray:
+        """float64 [3], world m: the palm origin at phase 0."""
+        if self.legacy:
+            return np.array(self.grasp_pos) + np.array([0.0, 0.0, self.distance])
+        return np.array(self.grasp_pos) - self.distance * np.array(self.direction)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """float64 [3, 3]: columns hand X, Y, Z in the world."""
+        r = np.zeros(9)
+        mujoco.mju_quat2Mat(r, np.array(self.quat))
+        return r.reshape(3, 3)
+
+    def as_dict(self) -> dict[str, object]:
+        """The wire's form (docs/API.md "Approaches"): quaternion as (x, y, z, w)."""
+        w, x, y, z = self.quat
+        return {
+            "kind": self.kind,
+            "preshape": self.preshape,
+            "azimuth": round(self.azimuth, 6),
+            "roll": round(self.roll, 6),
+            "direction": [round(v, 6) + 0.0 for v in self.direction],
+            "grasp_pos": [round(v, 6) + 0.0 for v in self.grasp_pos],
+            "wrist_quat": [round(v, 6) + 0.0 for v in (x, y, z, w)],
+            "score": round(self.score, 6),
+        }
+
+
+def top(obj: ObjectSpec, hand: HandSpec) -> Approach:
+    """Today's approach from above, palm down and world-aligned (wrist.py), bit for bit."""
+    pre: Literal["pinch", "wrap"] = "pinch" if obj.size_factor < PINCH_BELOW_SCALE else "wrap"
+    pos = wrist_grasp_pos(obj, hand)
+    return Approach("top", pre, PALM_DOWN_QUAT, _floats(pos), (0.0, 0.0, -1.0))
+
+
+def plan(obj: ObjectSpec, hand: HandSpec, kind: str = "auto") -> tuple[Approach, ...]:
+    """Every distinct reachable approach of ``kind`` ("auto": top and side), best first by
+    (score, top before side, smaller |roll|, azimuth nearest ``FIRST_AZIMUTH``). May be empty
+    for ``side`` (no side approach clears the table); never for ``top`` or ``auto``."""
+    if kind not in APPROACH_KINDS:
+        raise ValueError(f"approach must be one of {list(APPROACH_KINDS)}, got {kind!r}")
+    return _plan(obj, hand, kind)
+
+
+@functools.lru_cache(maxsize=256)
+def _plan(obj: ObjectSpec, hand: HandSpec, kind: str) -> tuple[Approach, ...]:
+    found: list[Approach] = []
+    if kind in ("auto", "top"):
+        found += _top_candidates(obj, hand)
+    if kind in ("auto", "side"):
+        found += _side_candidates(obj, hand)
+    found.sort(key=_rank)
+    out: list[Approach] = []
+    seen: set[tuple[object, ...]] = set()
+    for a in found:
+        sig = _signature(obj, a)
+        if sig not in seen:
+            seen.add(sig)
+            out.append(a)
+    return tuple(out)
+
+
+def _rank(a: Approach) -> tuple[float, int, float, float]:
+    turn = abs(math.remainder(a.azimuth - FIRST_AZIMUTH, 2 * math.pi)) if a.kind == "side" else 0.0
+    return (round(a.score, 9), 0 if a.kind == "top" else 1, round(abs(a.roll), 9), round(turn, 9))
+
+
+def _signature(obj: ObjectSpec, a: Approach) -> tuple[object, ...]:
+    """What the hand meets, in its own frame: the table's normal, the object's centre and its
+    widths along the hand's axes; two approaches alike in these are one physically (every
+    primitive is symmetric through its centre and about its own axes)."""
+    r = a.rotation
+    up = r.T @ np.array([0.0, 0.0, 1.0])
+    centre = r.T @ (obj.rest_pos - np.array(a.grasp_pos))
+    widths = [_support(obj, r[:, i]) for i in range(3)]
+    vals = np.concatenate([up, centre, widths])
+    return (a.kind, a.preshape, *(round(float(v), 6) + 0.0 for v in vals))
+
+
+def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
+    down = np.array([0.0, 0.0, -1.0])
+    rolls = {0.0}
+    for axis in _principal_axes(obj):
+        h = np.array([axis[0], axis[1], 0.0])
+        n = float(np.linalg.norm(h))
+        if n >= AXIS_MIN_PROJECTION:
+            # hand X = -(cos roll, sin roll, 0) along the axis, the sign nearest today's
+            roll = math.atan2(-h[1], -h[0])
+            roll = math.remainder(roll, math.pi)
+            rolls.add(0.0 if abs(roll) < _SNAP else roll)
+    out = []
+    for roll in sorted(rolls):
+        x_h = np.array([-math.cos(roll), -math.sin(roll), 0.0])
+        a = (
+            top(obj, hand)
+            if roll == 0.0
+            else _general(obj, hand, "top", x_h, down, 0.0, roll, raise_for_table=False)
+        )
+        if a is not None:
+            out.append(_scored(obj, hand, a))
+    return out
+
+
+def _side_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
+    # Square to the object's horizontal principal axes (the palm facing a face or the side
+    # of a lying axis); an object round about the vertical looks the same from every side.
+    azimuths: set[float] = set()
+    for axis in _principal_axes(obj):
+        if math.hypot(axis[0], axis[1]) >= AXIS_MIN_PROJECTION:
+            base = math.atan2(axis[1], axis[0])
+            azimuths |= {math.remainder(base + k * math.pi / 2, 2 * math.pi) for k in range(4)}
+    if not azimuths:
+        step = 2 * math.pi / N_AZIMUTHS
+        azimuths = {math.remainder(FIRST_AZIMUTH + k * step, 2 * math.pi) for k in range(N_AZIMUTHS)}
+    up = np.array([0.0, 0.0, 1.0])
+    out = []
+    for az in sorted({round(v, 12) for v in azimuths}):
+        z_h = -np.array([math.cos(az), math.sin(az), 0.0])
+        rolls: list[np.ndarray] = [up]
+        for axis in _principal_axes(obj):
+            p = axis - (axis @ z_h) * z_h
+            n = float(np.linalg.norm(p))
+            if n >= AXIS_MIN_PROJECTION:
+                p = p / n
+                if p[2] < -_SNAP or (abs(p[2]) <= _SNAP and np.cross(z_h, p)[2] < 0):
+                    p = -p  # thumb up, or fingers up when the axis is horizontal
+                rolls.append(p)
+        for x_h in rolls:
+            roll = math.atan2(float(np.cross(up, x_h) @ z_h), float(x_h @ up))
+            a = _general(
+                obj, hand, "side", x_h, z_h, az, 0.0 if abs(roll) < _SNAP else roll, raise_for_table=True
+            )
+            if a is not None:
+                out.append(_scored(obj, hand, a))
+    return out
+
+
+def _general(
+    obj: ObjectSpec,
+    hand: HandSpec,
+    kind: Literal["top", "side"],
+    x_h: np.ndarray,
+    z_h: np.ndarray,
+    azimuth: float,
+    roll: float,
+    *,
+    raise_for_table: bool,
+) -> Approach | None:
+    """The approach with hand X ``x_h`` and hand Z (the approach direction) ``z_h``, the
+    object placed in the hand as wrist.grasp_centre places it from above; None where the
+    hand cannot clear the table."""
+    x_h = x_h / np.linalg.norm(x_h)
+    r = np.column_stack([x_h, np.cross(z_h, x_h), z_h])
+    half_along = _support(obj, z_h)
+    pre = _preshape(obj, 2.0 * _support(obj, r[:, 1]))
+    if pre == "pinch":
+        px, py, pz, lowest = pinch_point(hand)
+        centre_h = np.array([px, py, max(pz, lowest + PALM_CLEARANCE_M - half_along)])
+    else:
+        depth = max(half_along + PALM_CLEARANCE_M, wrap_centre_depth(hand))
+        centre_h = np.array(
+            [GRASP_X_M, MCP_LINE_Y_M - GRASP_BACKOFF_RADII * obj.size / 2.0, depth + PALM_HALF[2]]
+        )
+    palm = obj.rest_pos - r @ centre_h
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, r.ravel())
+    quat = _floats(q)
+    if raise_for_table:
+        lift = PALM_CLEARANCE_M - lowest_hand_point(hand, quat, _floats(palm))
+        if lift > 0.0:
+            if lift > max(0.0, obj.half_height - SIDE_MIN_GRIP_M):
+                return None
+            palm = palm + np.array([0.0, 0.0, lift])
+    return Approach(kind, pre, quat, _floats(palm), _floats(z_h), azimuth, roll)
+
+
+def _scored(obj: ObjectSpec, hand: HandSpec, a: Approach) -> Approach:
+    """``a`` with its score (docs/DESIGN.md "Approaches")."""
+    r = a.rotation
+    e_x, e_y, e_z = (2.0 * _support(obj, r[:, i]) for i in range(3))
+    span = 2.0 * WRAP_RADIUS_M * finger_reach(hand)  # the wrap's design width, 7.5 cm
+    across = max(0.0, max(e_y, e_z) - e_x) / max(e_x, e_y, e_z)
+    align = _misalignment(obj, r)
+    depth = max(0.0, e_z - span) / span
+    design = span if a.preshape == "wrap" else PINCH_BELOW_SCALE * SIZE_AT_UNIT_SCALE["sphere"]
+    fit = abs(math.log(e_y / design))
+    score = W_ACROSS * across + W_DEPTH * depth + W_FIT * fit + W_ALIGN * align
+    score += SIDE_COST if a.kind == "side" else 0.0
+    return Approach(
+        a.kind, a.preshape, a.quat, a.grasp_pos, a.direction, a.azimuth, a.roll, score, a.distance
+    )
+
+
+def _misalignment(obj: ObjectSpec, r: np.ndarray) -> float:
+    """0 when the hand's X (across the palm) and Z (the approach) each lie along a principal
+    axis of a box or ellipsoid, or a cylinder's or capsule's axis lies along one of them;
+    up to 1 per axis (1 - |cos|) otherwise; 0 for a sphere."""
+    axes = _principal_axes(obj)
+    if not axes:
+        return 0.0
+    cos = np.abs(np.array(axes) @ r[:, [0, 2]])  # [axes, (hand X, hand Z)]
+    if len(axes) == 1:
+        return float(1.0 - cos.max())
+    return float(np.sum(1.0 - cos.max(axis=0)))
+
+
+def _preshape(obj: ObjectSpec, closing_width: float) -> Literal["pinch", "wrap"]:
+    """Pinch below ``PINCH_BELOW_SCALE`` of the size factor of the width the fingers close
+    across (the object's extent along hand Y): ``size_factor`` scaled by that width over the
+    characteristic size, which for the paper's forms from above is ``size_factor`` itself."""
+    ratio = closing_width / obj.size
+    factor = obj.size_factor if abs(ratio - 1.0) < _SNAP else obj.size_factor * ratio
+    return "pinch" if factor < PINCH_BELOW_SCALE else "wrap"
+
+
+def _own_axes(obj: ObjectSpec) -> np.ndarray:
+    """float [3, 3]: columns the object's own x, y, z axes in the world at rest."""
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(obj.rest_quat, dtype=np.float64))
+    return r.reshape(3, 3)
+
+
+def _principal_axes(obj: ObjectSpec) -> list[np.ndarray]:
+    """The axes the roll may follow: a box's and an ellipsoid's three, a cylinder's or
+    capsule's own z (its others are arbitrary), none for a sphere."""
+    axes = _own_axes(obj)
+    if obj.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return []
+    if obj.geom_type in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+        return [axes[:, 2]]
+    return [axes[:, i] for i in range(3)]
+
+
+def _support(obj: ObjectSpec, n: np.ndarray) -> float:
+    """m: the object's half extent along the unit world direction ``n`` (its support
+    function; every primitive is symmetric through its centre), as objects.half_height."""
+    u = _own_axes(obj).T @ n
+    g = obj.geom_size
+    t = obj.geom_type
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return float(g[0])
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        return float(np.sum(np.abs(u) * g))
+    if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        return float(np.linalg.norm(u * np.array(g)))
+    axial = abs(float(u[2])) * g[1]
+    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        return axial + g[0]
+    return axial + g[0] * math.sqrt(max(0.0, 1.0 - float(u[2]) ** 2))
+
+
+@functools.lru_cache(maxsize=16)
+def _probe(hand: HandSpec) -> tuple[mujoco.MjModel, tuple[int, ...], np.ndarray, int]:
+    """The hand alone on a free mount above the table plane: the model, its hand geoms, the
+    qpos addresses of the finger DoFs and the table geom."""
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.01])
+    mount = spec.worldbody.add_body(name="mount")
+    mount.add_freejoint(name="mount")
+    palm = add_hand(mount, hand)
+    palm.pos = [0.0, 0.0, 0.0]
+    m = spec.compile()
+    table = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table"))
+    geoms = tuple(g for g in range(m.ngeom) if g != table)
+    adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in DOF_NAMES])
+    return m, geoms, adr, table
+
+
+def lowest_hand_point(hand: HandSpec, quat: tuple[float, ...], palm: tuple[float, ...]) -> float:
+    """m: the lowest point of any hand geom above the table top (negative: below it) with the
+    palm origin at ``palm`` turned by ``quat``, over the default reference's poses (every
+    ``TABLE_PROBE_STRIDE``-th frame and the last), by forward kinematics of the hand alone."""
+    m, geoms, adr, table = _probe(hand)
+    d = mujoco.MjData(m)
+    d.qpos[:3], d.qpos[3:7] = palm, quat
+    dof = load_default_reference().dof
+    frames = sorted({*range(0, dof.shape[0], TABLE_PROBE_STRIDE), dof.shape[0] - 1})
+    lowest = math.inf
+    for k in frames:
+        d.qpos[adr] = dof[k]
+        mujoco.mj_kinematics(m, d)
+        for g in geoms:
+            lowest = min(lowest, mujoco.mj_geomDistance(m, d, g, table, 1.0, None))
+    return lowest
+
+
+def _floats(v: object) -> tuple[float, ...]:
+    return tuple(float(x) for x in np.asarray(v, dtype=np.float64))
