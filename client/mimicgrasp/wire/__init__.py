@@ -30,6 +30,8 @@ FINGER_SCALE_MIN, FINGER_SCALE_MAX = 0.6, 1.5
 MAX_OFFSET_M = 0.10
 FPS_MIN, FPS_MAX, FPS_DEFAULT = 10, 120, 30
 SEED_MAX = 2**31 - 1
+APPROACHES = ("auto", "top", "side")  # docs/API.md "Approaches"
+CANDIDATES_MIN, CANDIDATES_MAX = 1, 8
 POLICY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 
@@ -236,6 +238,18 @@ class GraspRequest(BaseModel):
         description="Clip root: the wrist moves through the world, or stays still and the object "
         "(and the table) move relative to the hand.",
     )
+    approach: Literal["auto", "top", "side"] = Field(
+        "auto",
+        description="How the wrist reaches the object: from above, from the side, or the planner's "
+        'choice (auto: from above for the paper\'s forms). docs/API.md "Approaches".',
+    )
+    candidates: Integral = Field(
+        1,
+        ge=CANDIDATES_MIN,
+        le=CANDIDATES_MAX,
+        description=f"Approaches to simulate, {CANDIDATES_MIN} to {CANDIDATES_MAX}: the planner's best "
+        "K (fewer where fewer differ); the answer is the best by hold, then Sim, then penetration.",
+    )
 
 
 class PolicyRef(BaseModel):
@@ -291,6 +305,24 @@ class Metrics(BaseModel):
     )
 
 
+class ApproachInfo(BaseModel):
+    """The approach a grasp used (docs/API.md "Approaches"), in the request's hand's frame."""
+
+    kind: Literal["top", "side"]
+    preshape: Literal["pinch", "wrap"] = Field(description="The fingers' pre-shape, from the closing width.")
+    azimuth: float = Field(description="rad about world Z from +X: where the hand comes from (top: 0).")
+    roll: float = Field(description="rad: top, the turn about the vertical; side, hand X from world +Z.")
+    direction: list[float] = Field(description="Unit world vector, the approach's start to the grasp pose.")
+    grasp_pos: list[float] = Field(description="m, world: the wrist (palm origin) at the grasp pose.")
+    wrist_quat: list[float] = Field(description="(x, y, z, w), world: the wrist's fixed orientation.")
+    score: float = Field(description="The planner's geometric cost (lower ranks first).")
+
+
+class Candidate(BaseModel):
+    approach: ApproachInfo
+    metrics: Metrics
+
+
 class Conventions(BaseModel):
     units: str = "metres, radians, seconds"
     world_frame: str = "right-handed, Z up, the table top is z = 0 (the GLB converts to glTF's Y up)"
@@ -309,6 +341,11 @@ class GraspResponse(BaseModel):
     dof_names: list[str]
     frames: Frames
     metrics: Metrics
+    approach: ApproachInfo | None = Field(None, description="The approach of this answer (the chosen one).")
+    candidates: list[Candidate] = Field(
+        default_factory=list,
+        description="Every approach simulated, in the planner's order, with its metrics.",
+    )
     reference: ReferenceFrames | None = None
 
 

@@ -108,8 +108,8 @@ class Approach:
         return {
             "kind": self.kind,
             "preshape": self.preshape,
-            "azimuth": round(self.azimuth, 6),
-            "roll": round(self.roll, 6),
+            "azimuth": round(self.azimuth, 6) + 0.0,
+            "roll": round(self.roll, 6) + 0.0,
             "direction": [round(v, 6) + 0.0 for v in self.direction],
             "grasp_pos": [round(v, 6) + 0.0 for v in self.grasp_pos],
             "wrist_quat": [round(v, 6) + 0.0 for v in (x, y, z, w)],

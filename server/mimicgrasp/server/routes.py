@@ -4,6 +4,7 @@ document is FastAPI's own (schemathesis checks the server against it)."""
 
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import Annotated, Any
 
@@ -17,13 +18,14 @@ from pydantic import BaseModel
 
 from mimicgrasp.core.errors import RolloutTimeout
 from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import RolloutResult, best_candidate
 from mimicgrasp.wire import GraspRequest, GraspResponse, PolicyInfo, PolicyList, Problem
 
 from .cache import cache_key, canonical, etag_of, grasp_headers
 from .errors import GLB, PROBLEM, ServiceError
 from .forms import GraspQuery, repeated_parameters, to_request
 from .headers import choose, etag_matches, key_ok, value
-from .service import PolicyRegistry, grasp_glb, grasp_json, simulate
+from .service import PolicyRegistry, approaches, grasp_glb, grasp_json, simulate
 from .state import STATIC, Gate, State
 
 
@@ -158,11 +160,27 @@ async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: st
     # The deadline stops a running rollout (the thread checks it); fail_after stops the wait
     # for a rollout slot. Either way the answer is 503 and the slot is free again.
     deadline = time.monotonic() + limit
+    gate = state.gate
+
+    async def run(fn: Any, *args: Any) -> Any:  # one slot of the limiter each
+        return await anyio.to_thread.run_sync(_counted, gate, fn, *args, limiter=gate.limiter)
+
     try:
         with anyio.fail_after(limit):
-            return await anyio.to_thread.run_sync(
-                _compute, state.gate, req, policy, mime, deadline, limiter=state.gate.limiter
+            if req.candidates == 1:  # one thread for the whole grasp, as ever
+                body: bytes = await run(_one, req, policy, mime, deadline)
+                return body
+            # K candidates (docs/API.md "Approaches"): each its own rollout in its own slot of
+            # the limiter, so together they never exceed max_concurrency; then the best.
+            found = await run(approaches, req)
+            done = await asyncio.gather(
+                *(run(simulate, req, policy, deadline, a) for a in found), return_exceptions=True
             )
+            failed = next((r for r in done if isinstance(r, BaseException)), None)
+            if failed is not None:
+                raise failed
+            body = await run(_answer, req, policy, mime, list(done))
+            return body
     except (TimeoutError, RolloutTimeout) as exc:
         raise ServiceError(
             503,
@@ -172,14 +190,23 @@ async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: st
         ) from exc
 
 
-def _compute(gate: Gate, req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> bytes:
+def _counted(gate: Gate, fn: Any, *args: Any) -> Any:
     gate.running += 1  # under the limiter: never above max_concurrency
     gate.peak_running = max(gate.peak_running, gate.running)
     try:
-        res = simulate(req, policy, deadline)
-        return grasp_glb(req, policy, res) if mime == GLB else grasp_json(req, policy, res)
+        return fn(*args)
     finally:
         gate.running -= 1
+
+
+def _one(req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> bytes:
+    return _answer(req, policy, mime, [simulate(req, policy, deadline)])
+
+
+def _answer(req: GraspRequest, policy: OnnxPolicy, mime: str, results: list[RolloutResult]) -> bytes:
+    """The best of the candidates' results (core.rollout.best_candidate), serialised."""
+    res = results[best_candidate(results)]
+    return grasp_glb(req, policy, res, results) if mime == GLB else grasp_json(req, policy, res, results)
 
 
 @router.get("/", include_in_schema=False)

@@ -4,19 +4,21 @@ responses serialised once (cached by ``cache.py``)."""
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import orjson
 
 from mimicgrasp.core import animation, gltf
-from mimicgrasp.core.errors import PolicyOutputError
+from mimicgrasp.core.approach import Approach, plan, top
+from mimicgrasp.core.errors import InvalidInputError, PolicyOutputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
-from mimicgrasp.core.mirror import rollout_side
+from mimicgrasp.core.mirror import mirror_object, rollout_side
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy, PolicyLoadError, digest_path, read_regular
 from mimicgrasp.core.reference import load_default_reference
@@ -97,13 +99,55 @@ class PolicyRegistry:
         return found.policy
 
 
-def simulate(req: GraspRequest, policy: OnnxPolicy, deadline: float | None = None) -> RolloutResult:
+def approaches(req: GraspRequest) -> tuple[Approach, ...]:
+    """The request's ``candidates`` best approaches of its kind (docs/API.md "Approaches"),
+    planned for the object the right hand simulates (a left hand's is the mirrored one);
+    fewer where the planner finds fewer distinct ones. InvalidInputError (422) where none."""
     obj = object_spec(req.object)
+    sim_obj = obj if req.hand.side == "right" else mirror_object(obj)
+    found = plan(sim_obj, HandSpec.from_scale(req.hand.finger_scale), req.approach)
+    if not found:
+        raise InvalidInputError(
+            f"approach: no {req.approach!r} approach reaches this object (the hand would go through "
+            "the table, docs/API.md \"Approaches\"); expected 'top' or 'auto' for it"
+        )
+    return found[: req.candidates]
+
+
+def simulate(
+    req: GraspRequest, policy: OnnxPolicy, deadline: float | None = None, approach: Approach | None = None
+) -> RolloutResult:
+    """One rollout of ``req`` with ``approach`` (None: the planner's best for it)."""
+    obj = object_spec(req.object)
+    a = approach or approaches(req)[0]
     try:
         hand = HandSpec.from_scale(req.hand.finger_scale)
-        return rollout_side(policy, obj, hand, req.hand.side, seed=req.seed, reward=False, deadline=deadline)
+        return rollout_side(
+            policy, obj, hand, req.hand.side, seed=req.seed, reward=False, deadline=deadline, approach=a
+        )
     except PolicyOutputError as exc:
         raise PolicyOutputError(f"policy {policy.info.name!r}: {exc}") from exc
+
+
+def approach_body(res: RolloutResult, side: str) -> dict[str, object]:
+    """The approach ``res`` used, in the request's hand's frame: a left hand's is the mirror
+    image of the right hand's that was simulated (x -> -x, rotations reversed)."""
+    a = res.approach or top(res.obj, res.hand)
+    if side == "left":
+        w, x, y, z = a.quat
+        a = replace(
+            a,
+            quat=(w, x, -y, -z),
+            grasp_pos=(-a.grasp_pos[0], *a.grasp_pos[1:]),
+            direction=(-a.direction[0], *a.direction[1:]),
+            azimuth=math.remainder(math.pi - a.azimuth, 2 * math.pi) if a.kind == "side" else a.azimuth,
+            roll=-a.roll,
+        )
+    return a.as_dict()
+
+
+def candidates_body(results: list[RolloutResult], side: str) -> list[dict[str, object]]:
+    return [{"approach": approach_body(r, side), "metrics": metrics_body(r)} for r in results]
 
 
 def object_spec(o: ObjectRequest) -> ObjectSpec:
@@ -147,19 +191,33 @@ def policy_body(policy: OnnxPolicy) -> dict[str, str]:
     return {"name": policy.info.name, "version": policy.info.version, "sha256": policy.info.sha256}
 
 
-def grasp_glb(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
-    anim = animation.from_trajectory(res.trajectory, req.fps, req.hand.side, req.root)
+def _animation(req: GraspRequest, res: RolloutResult) -> animation.Animation:
+    quat = (res.approach or top(res.obj, res.hand)).quat
+    return animation.from_trajectory(res.trajectory, req.fps, req.hand.side, req.root, quat)
+
+
+def grasp_glb(
+    req: GraspRequest, policy: OnnxPolicy, res: RolloutResult, others: list[RolloutResult] | None = None
+) -> bytes:
+    """The GLB of ``res`` (the chosen candidate; ``others``: every candidate run, for the
+    extras' list)."""
+    anim = _animation(req, res)
     extras = {
         "policy": policy_body(policy),
         "request": req.model_dump(mode="json"),
         "metrics": metrics_body(res),
+        "approach": approach_body(res, req.hand.side),
+        "candidates": candidates_body(others or [res], req.hand.side),
     }
-    scene = build_scene(res.hand, res.obj)
+    scene = build_scene(res.hand, res.obj)  # (its object and hand: the same for any approach)
     return gltf.write_glb(scene, anim, req.skeleton, extras, side=req.hand.side, root=req.root)
 
 
-def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> bytes:
-    anim = animation.from_trajectory(res.trajectory, req.fps, req.hand.side, req.root)
+def grasp_json(
+    req: GraspRequest, policy: OnnxPolicy, res: RolloutResult, others: list[RolloutResult] | None = None
+) -> bytes:
+    """The JSON answer of ``res`` (the chosen candidate; ``others``: every candidate run)."""
+    anim = _animation(req, res)
     body: dict[str, object] = {
         "policy": policy_body(policy),
         "seed": req.seed,
@@ -178,6 +236,8 @@ def grasp_json(req: GraspRequest, policy: OnnxPolicy, res: RolloutResult) -> byt
             "object_quat": _r(anim.object_quat),
         },
         "metrics": metrics_body(res),
+        "approach": approach_body(res, req.hand.side),
+        "candidates": candidates_body(others or [res], req.hand.side),
     }
     body["conventions"] = Conventions().model_dump()
     if req.include_reference:
