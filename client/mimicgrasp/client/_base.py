@@ -112,6 +112,8 @@ class BaseClient:
         side: str = "right",
         root: str = "world",
         include_reference: bool = False,
+        approach: str = "auto",
+        candidates: int = 1,
     ) -> GraspRequest:
         """Every field of the request (docs/API.md "POST /grasp"), validated locally: a cheap
         mistake fails here, with the server's own message. The object: the paper's form
@@ -120,7 +122,8 @@ class BaseClient:
         radius=, height=)``, ``("ellipsoid", size=)``, in metres, with an optional ``orientation``
         (x, y, z, w); or an ``ObjectRequest`` as ``shape``. ``position`` is the object's centre
         (x, y) on the table in metres, ``yaw`` its rotation about up in radians; ``side`` the
-        hand ("right" or "left"), ``root`` "world" or "wrist" (a hand-local clip)."""
+        hand ("right" or "left"), ``root`` "world" or "wrist" (a hand-local clip); ``approach``
+        "auto", "top" or "side" and ``candidates`` 1 to 8 (docs/API.md "Approaches")."""
         form = {"scale": scale, "size": size, "radius": radius, "height": height, "orientation": orientation}
         if isinstance(shape, ObjectRequest):
             given = [k for k, v in form.items() if v is not None]
@@ -140,6 +143,8 @@ class BaseClient:
             "skeleton": skeleton,
             "root": root,
             "include_reference": include_reference,
+            "approach": approach,
+            "candidates": candidates,
         }
         try:
             return GraspRequest.model_validate(data)

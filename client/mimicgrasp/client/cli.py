@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mimicgrasp.wire import GraspRequest
+from mimicgrasp.wire import APPROACHES, GraspRequest
 
 from ._sync import GraspClient
 from .errors import MimicGraspClientError
@@ -61,6 +61,8 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
         "skeleton": a.skeleton,
         "side": a.side,
         "root": a.root,
+        "approach": a.approach,
+        "candidates": a.candidates,
     }
     out = Path(a.output)
     if out.suffix.lower() == ".glb":
@@ -295,6 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     g.add_argument("--side", default="right", choices=("right", "left"), help="which hand")
     g.add_argument("--root", default="world", choices=("world", "wrist"), help="wrist: a hand-local clip")
+    g.add_argument("--approach", default="auto", choices=APPROACHES, help="how the wrist reaches the object")
+    g.add_argument(
+        "--candidates", type=int, default=1, help="approaches to try, 1 to 8; the best is answered"
+    )
     g.add_argument("-o", "--output", required=True, help="output file, .glb or .json")
     b = sub.add_parser(
         "batch",
