@@ -170,15 +170,15 @@ def _signature(obj: ObjectSpec, a: Approach) -> tuple[object, ...]:
 
 def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
     down = np.array([0.0, 0.0, -1.0])
-    rolls = {0.0}
+    # Rolls along the object's horizontal principal axes (hand X along one), the sign nearest
+    # today's; none (a sphere, an upright cylinder): today's roll 0.
+    rolls: set[float] = set()
     for axis in _principal_axes(obj):
         h = np.array([axis[0], axis[1], 0.0])
-        n = float(np.linalg.norm(h))
-        if n >= AXIS_MIN_PROJECTION:
-            # hand X = -(cos roll, sin roll, 0) along the axis, the sign nearest today's
-            roll = math.atan2(-h[1], -h[0])
-            roll = math.remainder(roll, math.pi)
+        if float(np.linalg.norm(h)) >= AXIS_MIN_PROJECTION:
+            roll = math.remainder(math.atan2(-h[1], -h[0]), math.pi)  # hand X = -(cos, sin, 0)
             rolls.add(0.0 if abs(roll) < _SNAP else roll)
+    rolls = rolls or {0.0}
     out = []
     for roll in sorted(rolls):
         x_h = np.array([-math.cos(roll), -math.sin(roll), 0.0])
@@ -285,14 +285,15 @@ def _scored(obj: ObjectSpec, hand: HandSpec, a: Approach) -> Approach:
 def _misalignment(obj: ObjectSpec, r: np.ndarray) -> float:
     """0 when the hand's X (across the palm) and Z (the approach) each lie along a principal
     axis of a box or ellipsoid, or a cylinder's or capsule's axis lies along one of them;
-    up to 1 per axis (1 - |cos|) otherwise; 0 for a sphere."""
+    else the angle off, over 90 degrees, per hand axis; 0 for a sphere."""
     axes = _principal_axes(obj)
     if not axes:
         return 0.0
     cos = np.abs(np.array(axes) @ r[:, [0, 2]])  # [axes, (hand X, hand Z)]
+    angle = np.arccos(np.clip(cos, 0.0, 1.0)) / (math.pi / 2)  # 0 along, 1 square to it
     if len(axes) == 1:
-        return float(1.0 - cos.max())
-    return float(np.sum(1.0 - cos.max(axis=0)))
+        return float(angle.min())
+    return float(np.sum(angle.min(axis=0)))
 
 
 def _preshape(obj: ObjectSpec, closing_width: float) -> Literal["pinch", "wrap"]:

@@ -1,0 +1,281 @@
+"""Approaches that reach the object (docs/DESIGN.md "Approaches", docs/API.md "Approaches"):
+the planner's choices, the table, today's approach bit for bit, K candidates on the server."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import mujoco
+import numpy as np
+import orjson
+import pytest
+from fastapi.testclient import TestClient
+
+from mimicgrasp import wire
+from mimicgrasp.core import approach as ap
+from mimicgrasp.core import env
+from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
+from mimicgrasp.core.objects import SHAPES, ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.rollout import candidate_rank, rollout
+from mimicgrasp.core.scene import build_scene
+from mimicgrasp.core.wrist import PALM_DOWN_QUAT, WRIST_AXES, wrist_offsets, wrist_start
+from mimicgrasp.server.app import create_app
+from mimicgrasp.server.settings import Settings
+
+from .test_server_uvicorn import running_server
+
+HAND = HandSpec()
+S2 = math.sqrt(0.5)
+STANDING_CAN = ObjectSpec("cylinder", radius=0.033, height=0.12)
+STANDING_BOX = ObjectSpec("box", size_xyz=(0.05, 0.05, 0.12))
+SMALL_BALL = ObjectSpec("sphere", radius=0.03)
+DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policies" / "default.onnx"
+
+
+def test_the_wire_offers_the_cores_approaches() -> None:
+    assert wire.APPROACHES == ap.APPROACH_KINDS
+    assert (wire.CANDIDATES_MIN, wire.CANDIDATES_MAX) == (ap.CANDIDATES_MIN, ap.CANDIDATES_MAX)
+
+
+@pytest.mark.parametrize("obj", [STANDING_CAN, STANDING_BOX], ids=["can", "box"])
+def test_a_standing_bottle_is_taken_from_the_side(obj: ObjectSpec) -> None:
+    best = ap.plan(obj, HAND)[0]
+    assert best.kind == "side" and best.preshape == "wrap"
+    r = best.rotation
+    assert abs(r[2, 2]) < 1e-9  # the palm faces horizontally
+    assert r[:, 0] @ np.array([0.0, 0.0, 1.0]) == pytest.approx(1.0)  # across the palm: the axis
+    # The top approach is still offered, ranked below.
+    assert [a.kind for a in ap.plan(obj, HAND)].count("top") >= 1
+    assert ap.plan(obj, HAND, "top")[0].legacy
+
+
+def test_a_small_ball_is_taken_from_above() -> None:
+    best = ap.plan(SMALL_BALL, HAND)[0]
+    assert best.kind == "top" and best.legacy
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6, -1.1])
+def test_the_roll_follows_a_lying_capsule(yaw: float) -> None:
+    """A capsule lying along world Y, turned about up by ``yaw``: the fingers wrap around its
+    axis, which lies across the palm (hand X)."""
+    obj = ObjectSpec("capsule", radius=0.02, height=0.11, orientation=(S2, 0.0, 0.0, S2), yaw=yaw)
+    axis = ap._own_axes(obj)[:, 2]
+    assert abs(axis[2]) < 1e-9
+    best = ap.plan(obj, HAND)[0]
+    assert best.kind == "top"
+    assert abs(best.rotation[:, 0] @ axis) == pytest.approx(1.0, abs=1e-9)
+    assert -math.pi / 2 < best.roll <= math.pi / 2
+
+
+def test_the_paper_forms_keep_todays_approach() -> None:
+    """From above, palm down, world-aligned, for every paper cell, hand and size: auto's first
+    choice and top's."""
+    for shape in SHAPES:
+        for scale in (0.25, 0.3, 0.474, 0.475, 0.75, 1.0, 1.2, 1.5):
+            for hand in HAND_PRESETS.values():
+                obj = ObjectSpec(shape, scale)
+                for kind in ("auto", "top"):
+                    a = ap.plan(obj, hand, kind)[0]
+                    assert a.legacy and a.quat == PALM_DOWN_QUAT, (shape, scale, kind)
+                    np.testing.assert_array_equal(a.start, wrist_start(obj, hand))
+
+
+def _todays_model(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjModel:
+    """The scene as it was built before approaches: the mount at wrist_start, palm down, its
+    slides along WRIST_AXES."""
+    from mimicgrasp.core import scene
+
+    spec = scene.build_spec(hand, obj)
+    mount = spec.body("wrist")
+    mount.pos, mount.quat = list(wrist_start(obj, hand)), list(PALM_DOWN_QUAT)
+    for name, axis in WRIST_AXES.items():
+        spec.joint(f"wrist_{name}").axis = list(axis)
+    return spec.compile()
+
+
+@pytest.mark.parametrize(("shape", "scale"), [("sphere", 0.3), ("cube", 0.75), ("cylinder", 1.2)])
+def test_top_on_the_paper_cells_is_todays_rollout_bit_for_bit(shape: str, scale: float) -> None:
+    obj = ObjectSpec(shape, scale)
+    top = ap.plan(obj, HAND, "top")[0]
+    sc = build_scene(HAND, obj, top)
+    old = _todays_model(HAND, obj)
+    for field in ("body_pos", "body_quat", "jnt_axis", "qpos0"):
+        np.testing.assert_array_equal(getattr(sc.model, field), getattr(old, field))
+    ref_offsets = wrist_offsets(env.load_default_reference().timeline, env.load_default_reference().n_steps)
+    pol = OnnxPolicy(DEFAULT_POLICY)
+    a = rollout(pol, obj, HAND, seed=5, approach=top)
+    b = rollout(pol, obj, HAND, seed=5)
+    assert env.reset(np.random.default_rng(0), obj, HAND, approach=top)[0].wrist is ref_offsets
+    for name in ("dof", "palm_pos", "object_pos", "object_quat", "penetration"):
+        assert getattr(a.trajectory, name).tobytes() == getattr(b.trajectory, name).tobytes()
+    assert a.metrics == b.metrics
+
+
+def _lowest_over_rollout(obj: ObjectSpec, a: ap.Approach) -> tuple[float, float]:
+    """m: the lowest point of any hand geom above the table top over a real closed-loop
+    rollout of the shipped default policy, and the object's lift (mm)."""
+    pol = OnnxPolicy(DEFAULT_POLICY)
+    state, obs = env.reset(np.random.default_rng(0), obj, HAND, approach=a)
+    sc, d = state.scene, state.data
+    lowest = math.inf
+    pol.reset()
+    while not state.done:
+        obs = env.step(state, pol.act(obs), reward=False).obs
+        for g in sc.hand_geoms:
+            lowest = min(lowest, mujoco.mj_geomDistance(sc.model, d, int(g), sc.table_geom, 1.0, None))
+    return lowest, float(d.xpos[sc.object_body][2] - obj.half_height) * 1000.0
+
+
+CONTACT_TOLERANCE_M = 0.002  # a hand geom resting on the table sinks this far at most
+
+GRID = {
+    "can": STANDING_CAN,
+    "box": STANDING_BOX,
+    "flat box": ObjectSpec("box", size_xyz=(0.12, 0.07, 0.04)),
+    "lying rod": ObjectSpec("cylinder", radius=0.02, height=0.18, orientation=(S2, 0.0, 0.0, S2)),
+    "capsule": ObjectSpec("capsule", radius=0.02, height=0.11),
+    "ellipsoid": ObjectSpec("ellipsoid", size_xyz=(0.09, 0.06, 0.05)),
+}
+
+
+@pytest.mark.parametrize("name", list(GRID))
+def test_no_candidate_puts_the_hand_into_the_table(name: str) -> None:
+    obj = GRID[name]
+    for a in ap.plan(obj, HAND):
+        if a.kind == "side":  # planned clear of the table over the reference's motion
+            assert ap.lowest_hand_point(HAND, a.quat, a.grasp_pos) >= ap.PALM_CLEARANCE_M - 1e-9
+        lowest, _ = _lowest_over_rollout(obj, a)
+        assert lowest >= -CONTACT_TOLERANCE_M, (name, a.kind, a.azimuth, a.roll, lowest)
+
+
+def test_a_side_candidate_too_low_for_the_hand_is_dropped() -> None:
+    """A 6 cm ball from the side would put the hand's lower edge into the table, farther
+    than the grip allows the wrist to rise: no side approach."""
+    assert ap.plan(SMALL_BALL, HAND, "side") == ()
+    z_h = np.array([0.0, 1.0, 0.0])
+    a = ap._general(
+        SMALL_BALL, HAND, "side", np.array([0.0, 0.0, 1.0]), z_h, -math.pi / 2, 0.0, raise_for_table=False
+    )
+    assert a is not None and ap.lowest_hand_point(HAND, a.quat, a.grasp_pos) < 0.0
+
+
+# -- the server ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def app_client() -> Iterator[TestClient]:
+    # The shipped default policy (real holds and failures); no cache: every answer computed.
+    app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0, max_concurrency=2))
+    with TestClient(app) as c:
+        yield c
+
+
+def _rank(m: dict[str, object]) -> tuple[bool, float, float]:
+    return (not m["hold_success"], -float(m["sim"]), float(m["max_penetration_mm"]))  # type: ignore[arg-type]
+
+
+def test_k_candidates_answer_the_best_of_k(app_client: TestClient) -> None:
+    body = {"object": {"shape": "box", "size": [0.05, 0.05, 0.12]}, "candidates": 3, "seed": 2}
+    r = app_client.post("/grasp", json=body)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    cands = out["candidates"]
+    planned = ap.plan(STANDING_BOX, HAND)
+    assert len(cands) == min(3, len(planned)) == 3
+    assert [c["approach"]["kind"] for c in cands] == [a.kind for a in planned[:3]]
+    best = min(range(len(cands)), key=lambda k: _rank(cands[k]["metrics"]))
+    assert out["metrics"] == cands[best]["metrics"]
+    assert out["approach"] == cands[best]["approach"]
+    # The frames are the chosen candidate's: the wrist turned as its approach says.
+    assert out["frames"]["wrist_quat"][0] == pytest.approx(out["approach"]["wrist_quat"], abs=1e-6)
+    # The core's order is the same.
+    assert candidate_rank.__doc__ and "held first" in candidate_rank.__doc__
+
+
+def test_the_json_says_which_approach(app_client: TestClient) -> None:
+    r = app_client.post("/grasp", json={"object": {"shape": "cylinder", "radius": 0.033, "height": 0.12}})
+    a = r.json()["approach"]
+    assert a["kind"] == "side" and a["preshape"] == "wrap"
+    assert a["direction"][2] == 0.0 and math.hypot(*a["direction"][:2]) == pytest.approx(1.0)
+    assert a["azimuth"] == pytest.approx(math.atan2(-a["direction"][1], -a["direction"][0]), abs=1e-6)
+    assert len(r.json()["candidates"]) == 1
+    top = app_client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.75}}).json()
+    assert top["approach"]["kind"] == "top" and top["approach"]["direction"] == [0.0, 0.0, -1.0]
+
+
+def test_same_request_same_bytes_with_candidates_on_threads(app_client: TestClient) -> None:
+    body = {"object": {"shape": "cylinder", "radius": 0.02, "height": 0.11}, "candidates": 4, "seed": 9}
+    for accept in ("application/json", "model/gltf-binary"):
+        a = app_client.post("/grasp", json=body, headers={"accept": accept})
+        b = app_client.post("/grasp", json=body, headers={"accept": accept})
+        assert a.status_code == b.status_code == 200
+        assert a.content == b.content
+
+
+def test_the_cache_key_holds_the_approach(app_client: TestClient) -> None:
+    obj = {"shape": "box", "size": [0.05, 0.05, 0.12]}
+    side = app_client.post("/grasp", json={"object": obj, "approach": "side"})
+    top = app_client.post("/grasp", json={"object": obj, "approach": "top"})
+    assert side.headers["etag"] != top.headers["etag"]
+    assert side.json()["approach"]["kind"] == "side" and top.json()["approach"]["kind"] == "top"
+    two = app_client.post("/grasp", json={"object": obj, "approach": "side", "candidates": 2})
+    assert two.headers["etag"] != side.headers["etag"]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("candidates", 0), ("candidates", 9), ("approach", "diagonal"), ("candidates", 1.5)]
+)
+def test_bad_approach_fields_are_422_naming_them(app_client: TestClient, field: str, value: object) -> None:
+    post = app_client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.5}, field: value})
+    get = app_client.get("/grasp", params={"shape": "sphere", "scale": "0.5", field: str(value)})
+    for r in (post, get):
+        assert r.status_code == 422
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert [e["field"] for e in r.json()["errors"]] == [field]
+        assert r.json()["detail"].startswith(field)
+
+
+def test_an_unreachable_side_is_a_422_naming_approach(app_client: TestClient) -> None:
+    r = app_client.post("/grasp", json={"object": {"shape": "sphere", "radius": 0.03}, "approach": "side"})
+    assert r.status_code == 422
+    assert r.json()["detail"].startswith("approach")
+    assert app_client.get("/readyz").status_code == 200
+
+
+def test_a_left_hand_takes_the_mirror_image(app_client: TestClient) -> None:
+    obj = {"shape": "box", "size": [0.05, 0.05, 0.12], "position": [0.02, 0.01]}
+    right = app_client.post("/grasp", json={"object": obj}).json()
+    mirrored = {**obj, "position": [-0.02, 0.01]}
+    left = app_client.post("/grasp", json={"object": mirrored, "hand": {"side": "left"}}).json()
+    ra, la = right["approach"], left["approach"]
+    assert la["kind"] == ra["kind"]
+    assert la["direction"] == pytest.approx([-ra["direction"][0], *ra["direction"][1:]], abs=1e-6)
+    assert la["grasp_pos"] == pytest.approx([-ra["grasp_pos"][0], *ra["grasp_pos"][1:]], abs=1e-6)
+    assert left["metrics"] == right["metrics"]
+
+
+def test_uvicorn_serves_approaches_by_get_and_post() -> None:
+    with running_server(DEFAULT_POLICY.parent, env={"MIMICGRASP_CACHE_BYTES": "0"}) as base:
+        q = "shape=box&size=0.05,0.05,0.12&approach=side&candidates=4"
+        got = httpx.get(f"{base}/grasp?{q}", timeout=60)
+        assert got.status_code == 200, got.text
+        body = got.json()
+        assert body["request"]["approach"] == "side" and body["request"]["candidates"] == 4
+        assert body["approach"]["kind"] == "side"
+        assert 1 <= len(body["candidates"]) <= 4
+        assert all(c["approach"]["kind"] == "side" for c in body["candidates"])
+        post = httpx.post(
+            f"{base}/grasp",
+            content=orjson.dumps(
+                {"object": {"shape": "box", "size": [0.05, 0.05, 0.12]}, "approach": "side", "candidates": 4}
+            ),
+            headers={"content-type": "application/json"},
+            timeout=60,
+        )
+        assert post.status_code == 200 and post.json()["frames"] == body["frames"]
+        bad = httpx.get(f"{base}/grasp?shape=sphere&scale=0.5&approach=diagonal", timeout=10)
+        assert bad.status_code == 422 and "approach" in bad.json()["detail"]
