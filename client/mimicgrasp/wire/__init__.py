@@ -315,6 +315,9 @@ class ApproachInfo(BaseModel):
     direction: list[float] = Field(description="Unit world vector, the approach's start to the grasp pose.")
     grasp_pos: list[float] = Field(description="m, world: the wrist (palm origin) at the grasp pose.")
     wrist_quat: list[float] = Field(description="(x, y, z, w), world: the wrist's fixed orientation.")
+    seat: Literal["wrap", "palm"] = Field(
+        "wrap", description="A wrap's object at the wrap's depth, or (from the side) against the palm."
+    )
     score: float = Field(description="The planner's geometric cost (lower ranks first).")
 
 

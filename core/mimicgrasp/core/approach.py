@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, get_args
 
 import mujoco
@@ -61,6 +61,9 @@ SIDE_COST = 0.05  # the shipped policies learnt from above; a side grasp holds b
 # A side approach rises until the reference's motion keeps every hand geom this far above
 # the table, but the palm's centre line may rise at most to this far below the object's top.
 SIDE_MIN_GRIP_M = 0.005
+# From the side the table does not bound the depth: a wrap is also tried with the object
+# against the palm; ranked after the wrap's depth (today's rule) among equal scores.
+SEATS: tuple[Literal["wrap", "palm"], ...] = ("wrap", "palm")
 TABLE_PROBE_STRIDE = 10  # reference frames probed for the table: every 10th and the last
 _SNAP = 1e-9
 
@@ -70,7 +73,9 @@ class Approach:
     """One approach (module doc). ``quat``: (w, x, y, z), hand frame to world. ``grasp_pos``:
     world m, the palm origin at the grasp pose. ``direction``: unit, world, start to grasp.
     ``azimuth``, ``roll``: rad (module doc); a top approach's azimuth is 0. ``score``: the
-    geometric cost it was ranked by (lower is better)."""
+    geometric cost it was ranked by (lower is better). ``seat``: a wrap's object centre at
+    the wrap's depth (``wrist.wrap_centre_depth``) or, from the side only, against the palm
+    (its half extent along the approach plus the clearance); a pinch's is the pinch point."""
 
     kind: Literal["top", "side"]
     preshape: Literal["pinch", "wrap"]
@@ -81,6 +86,7 @@ class Approach:
     roll: float = 0.0
     score: float = 0.0
     distance: float = APPROACH_HEIGHT_M
+    seat: Literal["wrap", "palm"] = "wrap"
 
     @property
     def legacy(self) -> bool:
@@ -113,6 +119,7 @@ class Approach:
             "direction": [round(v, 6) + 0.0 for v in self.direction],
             "grasp_pos": [round(v, 6) + 0.0 for v in self.grasp_pos],
             "wrist_quat": [round(v, 6) + 0.0 for v in (x, y, z, w)],
+            "seat": self.seat,
             "score": round(self.score, 6),
         }
 
@@ -151,9 +158,10 @@ def _plan(obj: ObjectSpec, hand: HandSpec, kind: str) -> tuple[Approach, ...]:
     return tuple(out)
 
 
-def _rank(a: Approach) -> tuple[float, int, float, float]:
+def _rank(a: Approach) -> tuple[float, int, float, float, int]:
     turn = abs(math.remainder(a.azimuth - FIRST_AZIMUTH, 2 * math.pi)) if a.kind == "side" else 0.0
-    return (round(a.score, 9), 0 if a.kind == "top" else 1, round(abs(a.roll), 9), round(turn, 9))
+    kind = 0 if a.kind == "top" else 1
+    return (round(a.score, 9), kind, round(abs(a.roll), 9), round(turn, 9), SEATS.index(a.seat))
 
 
 def _signature(obj: ObjectSpec, a: Approach) -> tuple[object, ...]:
@@ -218,11 +226,11 @@ def _side_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
                 rolls.append(p)
         for x_h in rolls:
             roll = math.atan2(float(np.cross(up, x_h) @ z_h), float(x_h @ up))
-            a = _general(
-                obj, hand, "side", x_h, z_h, az, 0.0 if abs(roll) < _SNAP else roll, raise_for_table=True
-            )
-            if a is not None:
-                out.append(_scored(obj, hand, a))
+            roll = 0.0 if abs(roll) < _SNAP else roll
+            for seat in SEATS:
+                a = _general(obj, hand, "side", x_h, z_h, az, roll, raise_for_table=True, seat=seat)
+                if a is not None:
+                    out.append(_scored(obj, hand, a))
     return out
 
 
@@ -236,6 +244,7 @@ def _general(
     roll: float,
     *,
     raise_for_table: bool,
+    seat: Literal["wrap", "palm"] = "wrap",
 ) -> Approach | None:
     """The approach with hand X ``x_h`` and hand Z (the approach direction) ``z_h``, the
     object placed in the hand as wrist.grasp_centre places it from above; None where the
@@ -248,7 +257,8 @@ def _general(
         px, py, pz, lowest = pinch_point(hand)
         centre_h = np.array([px, py, max(pz, lowest + PALM_CLEARANCE_M - half_along)])
     else:
-        depth = max(half_along + PALM_CLEARANCE_M, wrap_centre_depth(hand))
+        least = wrap_centre_depth(hand) if seat == "wrap" else 0.0
+        depth = max(half_along + PALM_CLEARANCE_M, least)
         centre_h = np.array(
             [GRASP_X_M, MCP_LINE_Y_M - GRASP_BACKOFF_RADII * obj.size / 2.0, depth + PALM_HALF[2]]
         )
@@ -262,7 +272,7 @@ def _general(
             if lift > max(0.0, obj.half_height - SIDE_MIN_GRIP_M):
                 return None
             palm = palm + np.array([0.0, 0.0, lift])
-    return Approach(kind, pre, quat, _floats(palm), _floats(z_h), azimuth, roll)
+    return Approach(kind, pre, quat, _floats(palm), _floats(z_h), azimuth, roll, seat=seat)
 
 
 def _scored(obj: ObjectSpec, hand: HandSpec, a: Approach) -> Approach:
@@ -277,9 +287,7 @@ def _scored(obj: ObjectSpec, hand: HandSpec, a: Approach) -> Approach:
     fit = abs(math.log(e_y / design))
     score = W_ACROSS * across + W_DEPTH * depth + W_FIT * fit + W_ALIGN * align
     score += SIDE_COST if a.kind == "side" else 0.0
-    return Approach(
-        a.kind, a.preshape, a.quat, a.grasp_pos, a.direction, a.azimuth, a.roll, score, a.distance
-    )
+    return replace(a, score=score)
 
 
 def _misalignment(obj: ObjectSpec, r: np.ndarray) -> float:
@@ -342,38 +350,50 @@ def _support(obj: ObjectSpec, n: np.ndarray) -> float:
 
 
 @functools.lru_cache(maxsize=16)
-def _probe(hand: HandSpec) -> tuple[mujoco.MjModel, tuple[int, ...], np.ndarray, int]:
-    """The hand alone on a free mount above the table plane: the model, its hand geoms, the
-    qpos addresses of the finger DoFs and the table geom."""
+def _probe(hand: HandSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The hand's geoms over the default reference's poses (every ``TABLE_PROBE_STRIDE``-th
+    frame and the last), in the hand frame, by forward kinematics of the hand alone: centres
+    [F, G, 3], rotations [F, G, 3, 3], MuJoCo sizes [G, 3] and types [G]."""
     spec = mujoco.MjSpec()
-    spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.01])
-    mount = spec.worldbody.add_body(name="mount")
-    mount.add_freejoint(name="mount")
-    palm = add_hand(mount, hand)
-    palm.pos = [0.0, 0.0, 0.0]
+    add_hand(spec.worldbody, hand)
     m = spec.compile()
-    table = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table"))
-    geoms = tuple(g for g in range(m.ngeom) if g != table)
+    d = mujoco.MjData(m)
     adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in DOF_NAMES])
-    return m, geoms, adr, table
+    palm = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "palm")
+    dof = load_default_reference().dof
+    frames = sorted({*range(0, dof.shape[0], TABLE_PROBE_STRIDE), dof.shape[0] - 1})
+    centres, rots = [], []
+    for k in frames:
+        d.qpos[adr] = dof[k]
+        mujoco.mj_kinematics(m, d)
+        to_hand = d.xmat[palm].reshape(3, 3)
+        centres.append((d.geom_xpos - d.xpos[palm]) @ to_hand)
+        rots.append(np.einsum("ji,gjk->gik", to_hand, d.geom_xmat.reshape(-1, 3, 3)))
+    return np.array(centres), np.array(rots), m.geom_size.copy(), m.geom_type.copy()
 
 
 def lowest_hand_point(hand: HandSpec, quat: tuple[float, ...], palm: tuple[float, ...]) -> float:
     """m: the lowest point of any hand geom above the table top (negative: below it) with the
-    palm origin at ``palm`` turned by ``quat``, over the default reference's poses (every
-    ``TABLE_PROBE_STRIDE``-th frame and the last), by forward kinematics of the hand alone."""
-    m, geoms, adr, table = _probe(hand)
-    d = mujoco.MjData(m)
-    d.qpos[:3], d.qpos[3:7] = palm, quat
-    dof = load_default_reference().dof
-    frames = sorted({*range(0, dof.shape[0], TABLE_PROBE_STRIDE), dof.shape[0] - 1})
-    lowest = math.inf
-    for k in frames:
-        d.qpos[adr] = dof[k]
-        mujoco.mj_kinematics(m, d)
-        for g in geoms:
-            lowest = min(lowest, mujoco.mj_geomDistance(m, d, g, table, 1.0, None))
-    return lowest
+    palm origin at ``palm`` turned by ``quat`` (w, x, y, z), over the default reference's poses
+    (``_probe``): each geom's support in world -Z, in closed form (sphere, capsule, box)."""
+    centres, rots, size, gtype = _probe(hand)
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=np.float64))
+    up = r.reshape(3, 3)[2]  # world z in the hand frame's components
+    height = centres @ up  # [F, G]
+    u = np.einsum("i,fgik->fgk", up, rots)  # world z in each geom's frame
+    below = np.where(
+        gtype == mujoco.mjtGeom.mjGEOM_BOX,
+        np.sum(np.abs(u) * size, axis=-1),
+        np.where(
+            gtype == mujoco.mjtGeom.mjGEOM_CAPSULE, np.abs(u[..., 2]) * size[:, 1] + size[:, 0], size[:, 0]
+        ),
+    )
+    if not np.isin(
+        gtype, (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE)
+    ).all():
+        raise ValueError("the hand has a geom type the table probe does not know")
+    return float(palm[2] + np.min(height - below))
 
 
 def _floats(v: object) -> tuple[float, ...]:
