@@ -77,6 +77,7 @@ def main() -> None:
     ap.add_argument("--policy", type=Path, default=ROOT / "policies" / "default.onnx")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--timing-only", action="store_true", help="only the K = 4 against K = 1 times")
     args = ap.parse_args()
     policy = OnnxPolicy(args.policy)
     print(
@@ -89,7 +90,7 @@ def main() -> None:
     head = f"{'object':30s}" + "".join(f" | {kind + ' K=' + str(k):>22s}" for kind, k in MODES)
     print(head)
     print("-" * len(head))
-    for name, obj in GRID.items():
+    for name, obj in GRID.items() if not args.timing_only else ():
         cells = []
         for kind, k in MODES:
             runs = [_best(policy, _request(obj, kind, k, s), args.threads) for s in range(args.seeds)]
@@ -103,25 +104,27 @@ def main() -> None:
             kinds = "".join(sorted({r.approach.kind[0] for r in done if r.approach is not None}))
             cells.append(f"{hold}/{len(done)} {sim:5.3f} {pen:4.1f}mm {kinds:>3s}")
         print(f"{name:30s}" + "".join(f" | {c:>22s}" for c in cells))
-    # The time of K = 4 on the threads against K = 1, on the standing can (2 distinct
-    # candidates there) and the standing box (3): best of 5 repeats each.
+    # The time of K = 4 on the threads against K = 1, on the standing can and box: best of 5
+    # repeats each, wall clock and this process's CPU time (the load average says how
+    # much of the machine other processes took meanwhile).
     print()
     for name in ("cylinder r3.3 h12 standing", "box 5x5x12 standing"):
         req1, req4 = _request(GRID[name], "auto", 1, 0), _request(GRID[name], "auto", 4, 0)
         n4 = len(approaches(req4))
 
-        def clock(req: wire.GraspRequest, threads: int) -> float:
-            best = math.inf
+        def clock(req: wire.GraspRequest, threads: int) -> tuple[float, float]:
+            wall, cpu = math.inf, math.inf
             for _ in range(5):
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 _best(policy, req, threads)
-                best = min(best, time.perf_counter() - t)
-            return best
+                wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
+            return wall, cpu
 
-        t1, t4 = clock(req1, 1), clock(req4, args.threads)
+        (w1, c1), (w4, c4) = clock(req1, 1), clock(req4, args.threads)
         print(
-            f"{name}: K=1 {t1 * 1000:.0f} ms; K=4 ({n4} distinct candidates) on {args.threads} "
-            f"threads {t4 * 1000:.0f} ms; ratio {t4 / t1:.2f}"
+            f"{name}: K=1 {w1 * 1000:.0f} ms ({c1 * 1000:.0f} ms CPU); K=4 ({n4} distinct candidates) on "
+            f"{args.threads} threads {w4 * 1000:.0f} ms ({c4 * 1000:.0f} ms CPU); wall ratio {w4 / w1:.2f}, "
+            f"CPU ratio {c4 / c1:.2f}; load average {os.getloadavg()[0]:.1f}"
         )
 
 
