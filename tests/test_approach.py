@@ -279,3 +279,48 @@ def test_uvicorn_serves_approaches_by_get_and_post() -> None:
         assert post.status_code == 200 and post.json()["frames"] == body["frames"]
         bad = httpx.get(f"{base}/grasp?shape=sphere&scale=0.5&approach=diagonal", timeout=10)
         assert bad.status_code == 422 and "approach" in bad.json()["detail"]
+
+
+def test_k_candidates_keep_within_the_worker_bound() -> None:
+    """One worker slot: K candidates take turns in it (never two rollouts at once); two
+    slots: they share both."""
+    body = {"object": {"shape": "box", "size": [0.05, 0.05, 0.12]}, "candidates": 4, "seed": 4}
+    for slots in (1, 2):
+        app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0, max_concurrency=slots))
+        with TestClient(app) as c:
+            assert c.post("/grasp", json=body).status_code == 200
+            peak = [
+                ln
+                for ln in c.get("/metrics").text.splitlines()
+                if ln.startswith("mimicgrasp_rollouts_in_flight_peak ")
+            ]
+            assert float(peak[0].split()[1]) == slots
+
+
+def test_the_glb_is_the_chosen_candidates(app_client: TestClient) -> None:
+    from .glbutil import accessor, parse
+
+    body = {"object": {"shape": "cylinder", "radius": 0.033, "height": 0.12}, "candidates": 2}
+    as_json = app_client.post("/grasp", json=body).json()
+    doc, binary = parse(app_client.post("/grasp", json=body, headers={"accept": "model/gltf-binary"}).content)
+    extras = doc["extras"]
+    assert extras["approach"] == as_json["approach"]
+    assert extras["candidates"] == as_json["candidates"]
+    # The wrist's rotation track is the chosen approach's orientation (in the Z-up
+    # simulation frame, under the root node's Y-up turn): constant over the clip.
+    anim = doc["animations"][0]
+    rot = [ch for ch in anim["channels"] if ch["target"]["path"] == "rotation"]
+    wrist_track = accessor(doc, binary, anim["samplers"][rot[0]["sampler"]]["output"])
+    np.testing.assert_allclose(wrist_track[0], as_json["approach"]["wrist_quat"], atol=1e-6)
+    np.testing.assert_allclose(wrist_track, np.tile(wrist_track[0], (len(wrist_track), 1)), atol=1e-6)
+
+
+def test_the_sdk_takes_approach_and_candidates() -> None:
+    from mimicgrasp.client import GraspClient, LocalValidationError
+
+    req = GraspClient.build_request("box", size=(0.05, 0.05, 0.12), approach="side", candidates=4)
+    assert (req.approach, req.candidates) == ("side", 4)
+    with pytest.raises(LocalValidationError, match="candidates"):
+        GraspClient.build_request("sphere", 0.5, candidates=9)
+    with pytest.raises(LocalValidationError, match="approach"):
+        GraspClient.build_request("sphere", 0.5, approach="diagonal")
