@@ -258,7 +258,7 @@ def test_a_left_hand_takes_the_mirror_image(app_client: TestClient) -> None:
     assert left["metrics"] == right["metrics"]
 
 
-def test_uvicorn_serves_approaches_by_get_and_post() -> None:
+def test_uvicorn_serves_approaches_by_get_and_post(tmp_path: Path) -> None:
     with running_server(DEFAULT_POLICY.parent, env={"MIMICGRASP_CACHE_BYTES": "0"}) as base:
         q = "shape=box&size=0.05,0.05,0.12&approach=side&candidates=4"
         got = httpx.get(f"{base}/grasp?{q}", timeout=60)
@@ -279,6 +279,13 @@ def test_uvicorn_serves_approaches_by_get_and_post() -> None:
         assert post.status_code == 200 and post.json()["frames"] == body["frames"]
         bad = httpx.get(f"{base}/grasp?shape=sphere&scale=0.5&approach=diagonal", timeout=10)
         assert bad.status_code == 422 and "approach" in bad.json()["detail"]
+        # The CLI's flags, over the same server.
+        from mimicgrasp.client.cli import main
+
+        out = tmp_path / "box.json"
+        argv = ["--url", base, "grasp", "box", "--size", "0.05", "0.05", "0.12", "--approach", "side"]
+        assert main([*argv, "--candidates", "4", "-o", str(out)]) == 0
+        assert orjson.loads(out.read_bytes())["frames"] == body["frames"]
 
 
 def test_k_candidates_keep_within_the_worker_bound() -> None:
