@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from . import observation as obs_mod
+from .approach import Approach
 from .config import MAX_QVEL, SUBSTEPS
 from .errors import InvalidInputError, SimulationDiverged, SimulationFailed
 from .hand import MAX_DOF_SPEED, HandSpec, to_hand_frame
@@ -424,8 +425,11 @@ def observe_general(state: EnvState, g: GeneralFrame, paper_obs: np.ndarray) -> 
     out[_G["object_axes"]] = (d.ximat[sc.object_body].reshape(3, 3).T @ rot).ravel()
     out[_G["up"]] = rot[2]
     out[_G["approach_axis"]] = g.approach @ rot
-    fromto = np.empty(6)
-    mujoco.mj_geomDistance(sc.model, d, g.palm_geom, sc.object_geom, _DISTMAX, fromto)
+    fromto, other, nearest = np.empty(6), np.empty(6), math.inf
+    for h in range(sc.object_geom, sc.object_geom + sc.object_ngeom):  # one geom, or a mesh's hulls
+        dist = mujoco.mj_geomDistance(sc.model, d, g.palm_geom, h, _DISTMAX, other)
+        if dist < nearest:
+            nearest, fromto[:] = dist, other
     out[_G["palm_to_surface"]] = (fromto[3:] - fromto[:3]) @ rot
     return out
 
@@ -442,10 +446,12 @@ def reset(
     reference: Reference | None = None,
     setting: str | RewardSetting = "ours",
     init_noise: float = INIT_NOISE_RAD,
+    approach: Approach | None = None,
     layout: str | obs_mod.Layout = obs_mod.PAPER,
 ) -> tuple[EnvState, np.ndarray]:
-    """Start an episode: the hand above the object in the reference's first pose.
-    ``layout``: the observation's (observation.LAYOUTS), the policy's own."""
+    """Start an episode: the hand at its approach's start (``approach`` None: above the
+    object, today's) in the reference's first pose. ``layout``: the observation's
+    (observation.LAYOUTS), the policy's own."""
     if isinstance(layout, str):
         layout = obs_mod.layout_named(layout)
     hand = hand or HandSpec()
@@ -454,7 +460,7 @@ def reset(
         if setting not in SETTINGS:
             raise InvalidInputError(f"reward setting must be one of {list(SETTINGS)}, got {setting!r}")
         setting = SETTINGS[setting]
-    scene = build_scene(hand, obj)
+    scene = build_scene(hand, obj) if approach is None else build_scene(hand, obj, approach)
     d = mujoco.MjData(scene.model)
     q0 = np.clip(ref.dof[0] + rng.uniform(-init_noise, init_noise, N_DOFS), DOF_LOWER, DOF_UPPER)
     d.qpos[scene.dof_qpos] = q0
@@ -462,7 +468,12 @@ def reset(
     mujoco.mj_forward(scene.model, d)
     lengths = np.array([hand.finger_length(f) for f in FINGERS])
     state = EnvState(scene, ref, setting, d, 0, reference_tips(scene, ref), finger_length=lengths)
-    state.wrist = wrist_offsets(ref.timeline, ref.n_steps)
+    a = scene.approach
+    state.wrist = (
+        wrist_offsets(ref.timeline, ref.n_steps)
+        if a.legacy
+        else wrist_offsets(ref.timeline, ref.n_steps, a.direction, a.distance)
+    )
     state.layout = layout
     if layout is not obs_mod.PAPER:
         state.general = _general_frame(state)
