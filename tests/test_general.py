@@ -20,8 +20,9 @@ from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.trainer.config import PRESETS, TaskConfig
 from mimicgrasp.trainer.export import export_run
+from mimicgrasp.trainer.shapes import KINDS, draw
 from mimicgrasp.trainer.train import build_model, train
-from mimicgrasp.trainer.vecenv import sample_task
+from mimicgrasp.trainer.vecenv import VecEnv, sample_task
 
 REPO = Path(__file__).resolve().parents[1]
 TEACHER = REPO / "policies" / "paper-ours.onnx"  # a shipped policy of the paper layout
@@ -153,3 +154,42 @@ def test_a_teacher_must_read_a_prefix_of_the_students_observation(tmp_path: Path
     cfg = replace(PRESETS["smoke"][1], name="s", out_dir=str(tmp_path), teacher=str(general_policy))
     with pytest.raises(ValueError, match="does not begin the student's paper layout"):
         train(cfg)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_procedural_objects_are_mesh_objects_within_the_limits(kind: str) -> None:
+    a = draw(np.random.default_rng(5), kind, (0.03, 0.15))
+    assert a.id == draw(np.random.default_rng(5), kind, (0.03, 0.15)).id  # a pure function of the draw
+    assert max(a.extents) <= 0.15 + 1e-6 and min(a.extents) >= EXTENT_MIN_M
+    assert (len(a.hulls) >= 2) == (kind == "compound")
+    obj = ObjectSpec(shape="mesh", mesh=a.id)
+    state, obs = env.reset(np.random.default_rng(0), obj, layout="general")
+    np.testing.assert_allclose(
+        np.sort(O.field(obs, "object_extents", O.GENERAL)), np.sort(a.extents), atol=0.03
+    )
+    # The object rests on the table: its lowest point at z = 0 (within the contact margin).
+    assert state.scene.object_ngeom == len(a.hulls)
+
+
+def test_the_general_task_draws_every_kind_of_object_and_approach() -> None:
+    task = PRESETS["general"][1].task
+    rng = np.random.default_rng(1)
+    draws = [sample_task(rng, task) for _ in range(60)]
+    shapes = {o.shape for o, _, _ in draws}
+    assert {"mesh", "box", "sphere"} <= shapes
+    kinds = {a.kind for _, _, a in draws if a is not None}
+    assert kinds <= {"top", "side"} and "side" in kinds
+    assert any(a is None for _, _, a in draws)  # and today's approach from above
+    plain = TaskConfig()
+    assert all(sample_task(np.random.default_rng(k), plain)[2] is None for k in range(5))
+
+
+def test_the_general_task_steps_in_the_batched_environments() -> None:
+    task = replace(PRESETS["general"][1].task, procedural_share=0.5, approach_share=0.5)
+    with VecEnv(4, 0, task, "ours-grip", seed=3, layout="general") as vec:
+        obs = vec.reset()
+        assert obs.shape == (4, O.GENERAL.size)
+        ref = load_default_reference()
+        for k in range(20):
+            batch = vec.step(np.repeat(ref.velocity[k][None], 4, axis=0))
+        assert np.isfinite(batch.obs).all() and batch.failures == 0

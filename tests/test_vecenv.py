@@ -70,7 +70,7 @@ def test_uniform_hands_are_whole_hands_and_leave_other_runs_draws_alone() -> Non
     rng = np.random.default_rng(0)
     scales = []
     for _ in range(50):
-        _, hand = sample_task(rng, whole)
+        _, hand, _ = sample_task(rng, whole)
         flat = {v for row in hand.finger_scale for v in row}
         assert len(flat) == 1
         scales.append(flat.pop())
@@ -78,7 +78,7 @@ def test_uniform_hands_are_whole_hands_and_leave_other_runs_draws_alone() -> Non
 
     per_finger = TaskConfig(hand_randomisation=1.0)
     rng = np.random.default_rng(3)
-    _, hand = sample_task(rng, per_finger)
+    _, hand, _ = sample_task(rng, per_finger)
     rng = np.random.default_rng(3)
     rng.choice(list(per_finger.shapes)), rng.uniform(0.5, 1.0), rng.uniform(0.0, 0.0, 2)
     assert rng.random() < 1.0

@@ -333,10 +333,14 @@ def _principal_axes(obj: ObjectSpec) -> list[np.ndarray]:
 
 def _support(obj: ObjectSpec, n: np.ndarray) -> float:
     """m: the object's half extent along the unit world direction ``n`` (its support
-    function; every primitive is symmetric through its centre), as objects.half_height."""
+    function; every primitive is symmetric through its centre, as objects.half_height; a
+    mesh, centred on its bounding box, by half its hulls' extent along n)."""
     u = _own_axes(obj).T @ n
-    g = obj.geom_size
     t = obj.geom_type
+    if t == mujoco.mjtGeom.mjGEOM_MESH:  # half the extent of its hulls' points along n
+        along = np.concatenate(obj.hull_points()) @ u
+        return float(along.max() - along.min()) / 2.0
+    g = obj.geom_size
     if t == mujoco.mjtGeom.mjGEOM_SPHERE:
         return float(g[0])
     if t == mujoco.mjtGeom.mjGEOM_BOX:

@@ -41,6 +41,16 @@ class TaskConfig:
     """m: the range of each full extent (edge, diameter, height) of sized primitives."""
     lying_share: float = 0.5
     """Share of sized primitives laid on their side (their z axis horizontal)."""
+    procedural_share: float = 0.0
+    """Share of episodes whose object is procedural (shapes.py: a random convex hull, a
+    superquadric or a compound of two to four primitives), its longest extent within
+    sized_extent_range, simulated as its hulls (the mesh form of the object model)."""
+    approach_share: float = 0.0
+    """Share of episodes whose wrist approach the planner draws (approach.plan, "auto":
+    from above and from the side), uniformly among its approach_candidates best; the others
+    come from above as the paper's."""
+    approach_candidates: int = 4
+    """How many of the planner's best approaches an episode draws among."""
     pinch_setting: str = ""
     """Reward setting of the episodes whose object the wrist pinches (lambda below
     wrist.PINCH_BELOW_SCALE); empty: the run's setting."""
@@ -230,6 +240,8 @@ GENERAL_TASK = TaskConfig(
     pinch_setting="pinch",
     large_setting="ours-track",
     sized_share=0.4,
+    procedural_share=0.2,
+    approach_share=0.3,
 )
 GENERAL_DISTIL = TrainConfig(
     name="general-distil",

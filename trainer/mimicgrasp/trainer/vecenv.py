@@ -23,10 +23,11 @@ from typing import Any
 import numpy as np
 
 from mimicgrasp.core import env
-from mimicgrasp.core.errors import SimulationDiverged, SimulationFailed
+from mimicgrasp.core.approach import Approach, plan
+from mimicgrasp.core.errors import InvalidObjectError, SimulationDiverged, SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
-from mimicgrasp.core.objects import SIZED_SHAPES, ObjectSpec
+from mimicgrasp.core.objects import MESH, SIZED_SHAPES, ObjectSpec
 from mimicgrasp.core.observation import Layout, layout_named
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.reference import Reference, load_default_reference
@@ -66,26 +67,47 @@ def sample_sized(rng: np.random.Generator, task: TaskConfig, offset: tuple[float
     return ObjectSpec(shape, offset=offset, yaw=round(yaw, 6), orientation=orientation, **fields)
 
 
-def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec, HandSpec]:
+def sample_procedural(rng: np.random.Generator, task: TaskConfig, offset: tuple[float, float]) -> ObjectSpec:
+    """A procedural object (shapes.py: a random hull, a superquadric or a compound, drawn
+    uniformly), its longest extent within ``sized_extent_range``, upright at a uniform yaw."""
+    from .shapes import KINDS, draw  # the mesh form's registry lives in the worker
+
+    for _ in range(8):  # a draw whose thinnest extent falls under the object limits is redrawn
+        asset = draw(rng, str(rng.choice(list(KINDS))), task.sized_extent_range)
+        yaw = round(float(rng.uniform(-1.5, 1.5)) / 0.05) * 0.05
+        try:
+            return ObjectSpec(shape=MESH, mesh=asset.id, offset=offset, yaw=round(yaw, 6))
+        except InvalidObjectError:
+            continue
+    raise RuntimeError(f"no procedural object within the limits in 8 draws of {task.sized_extent_range}")
+
+
+def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec, HandSpec, Approach | None]:
+    """One episode's object, hand and wrist approach (None: today's from above)."""
     shape = str(rng.choice(list(task.shapes)))
     lo, hi = task.scale_range
     scale = round(float(rng.uniform(lo, hi)) / task.scale_step) * task.scale_step
     offset = tuple(float(v) for v in rng.uniform(-task.offset_jitter_m, task.offset_jitter_m, 2))
     where = (round(offset[0], 3), round(offset[1], 3))
-    # The share is drawn only when it is set, so that runs without it keep their draws.
-    if task.sized_share and rng.random() < task.sized_share:
+    # Each share is drawn only when it is set, so that runs without it keep their draws.
+    if task.procedural_share and rng.random() < task.procedural_share:
+        obj = sample_procedural(rng, task, where)
+    elif task.sized_share and rng.random() < task.sized_share:
         obj = sample_sized(rng, task, where)
     else:
         obj = ObjectSpec(shape, round(scale, 6), offset=where)
     hand = HandSpec()
     if rng.random() < task.hand_randomisation:
         flo, fhi = task.finger_scale_range
-        # The share is drawn only when it is set, so that runs without it keep their draws.
         if task.uniform_hand_share and rng.random() < task.uniform_hand_share:
             hand = HandSpec.from_scale(round(float(rng.uniform(flo, fhi)), 2))
         else:
             hand = HandSpec.from_scale([round(float(v), 2) for v in rng.uniform(flo, fhi, 5)])
-    return obj, hand
+    approach = None
+    if task.approach_share and rng.random() < task.approach_share:
+        options = plan(obj, hand, "auto")[: task.approach_candidates]
+        approach = options[int(rng.integers(len(options)))]
+    return obj, hand, approach
 
 
 @dataclass
@@ -116,9 +138,11 @@ class _Shard:
         self.specs: list[tuple[ObjectSpec, HandSpec]] = []
 
     def _start(self, i: int) -> np.ndarray:
-        obj, hand = sample_task(self.rngs[i], self.task)
+        obj, hand, approach = sample_task(self.rngs[i], self.task)
         setting = episode_setting(self.task, self.setting, obj.size_factor)
-        state, obs = env.reset(self.rngs[i], obj, hand, self.ref, setting, layout=self.layout)
+        state, obs = env.reset(
+            self.rngs[i], obj, hand, self.ref, setting, approach=approach, layout=self.layout
+        )
         rec = EpisodeRecorder(state.reference.n_steps)
         rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
         if i < len(self.states):
