@@ -14,6 +14,8 @@ import torch
 
 from mimicgrasp.core import env
 from mimicgrasp.core import observation as O
+from mimicgrasp.core.baselines import ReplayPolicy
+from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import EXTENT_MAX_M, EXTENT_MIN_M, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
@@ -193,3 +195,30 @@ def test_the_general_task_steps_in_the_batched_environments() -> None:
         for k in range(20):
             batch = vec.step(np.repeat(ref.velocity[k][None], 4, axis=0))
         assert np.isfinite(batch.obs).all() and batch.failures == 0
+
+
+def test_the_report_grasps_a_manifests_meshes_as_an_upload_would(tmp_path: Path) -> None:
+    """mimicgrasp-eval --meshes: each file loaded as POST /objects loads it, at its size and
+    up axis, from above and by the planner's approach; the figures are the rollouts'."""
+    import json as json_
+
+    import trimesh
+
+    from mimicgrasp.core import meshes
+    from mimicgrasp.core.approach import plan
+    from mimicgrasp.trainer.evaluate import mesh_cell, read_manifest, run_cells
+
+    trimesh.creation.capsule(height=40.0, radius=15.0).export(tmp_path / "pill.stl")  # millimetres
+    manifest = tmp_path / "set.json"
+    entry = {"name": "pill", "file": "pill.stl", "format": "stl", "size_m": 0.09, "up": "z"}
+    manifest.write_text(json_.dumps({"about": "", "meshes": [{**entry, "content_type": "model/stl"}]}))
+    (e,) = read_manifest(manifest)
+    cells = [mesh_cell("replay", e), mesh_cell("replay", e, "auto")]
+    results = run_cells(cells, episodes=1, workers=1)
+    asset = meshes.load((tmp_path / "pill.stl").read_bytes(), "model/stl", size=0.09, up="z")
+    assert max(asset.extents) == pytest.approx(0.09, abs=1e-5)
+    obj = ObjectSpec(shape="mesh", mesh=asset.id)
+    top = rollout(ReplayPolicy(), obj, seed=0).metrics
+    planned = rollout(ReplayPolicy(), obj, seed=0, approach=plan(obj, HandSpec(), "auto")[0]).metrics
+    assert results[cells[0]].sim == top.sim and results[cells[0]].hold == float(top.hold_success)
+    assert results[cells[1]].sim == planned.sim

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -21,9 +22,11 @@ from typing import Any
 
 import numpy as np
 
+from mimicgrasp.core import meshes
+from mimicgrasp.core.approach import plan
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
-from mimicgrasp.core.objects import SHAPES, ObjectSpec
+from mimicgrasp.core.objects import MESH, SHAPES, ObjectSpec
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import Policy, rollout
@@ -84,20 +87,70 @@ OBJECTS: dict[str, ObjectSpec] = {
 }
 
 
+MESH_KEY = "mesh:"  # a Cell.obj naming a file of a mesh manifest: "mesh:<path>"
+
+
+@dataclass(frozen=True)
+class MeshEntry:
+    """One mesh of a manifest (``--meshes``, e.g. tests/data/meshes/heldout.json): uploaded
+    as POST /objects would (meshes.load) at its ``size_m`` with its ``up`` axis."""
+
+    name: str
+    path: str
+    size_m: float
+    up: str
+    content_type: str
+
+
+def read_manifest(path: Path) -> list[MeshEntry]:
+    data = json.loads(path.read_text())
+    return [
+        MeshEntry(
+            m["name"] + f" ({m['format']})",
+            str(path.parent / m["file"]),
+            m["size_m"],
+            m["up"],
+            m["content_type"],
+        )
+        for m in data["meshes"]
+    ]
+
+
+@functools.cache
+def _mesh_object(path: str, size: float, up: str, content_type: str) -> ObjectSpec:
+    """The mesh object of a manifest's file, registered in this process (once)."""
+    asset = meshes.load(Path(path).read_bytes(), content_type, size=size, up=up)
+    meshes.REGISTRY.put(asset)
+    return ObjectSpec(shape=MESH, mesh=asset.id)
+
+
 @dataclass(frozen=True)
 class Cell:
     policy: str  # "replay", "curl" or a path to an ONNX file
     shape: str
     scale: float
     hand: str = "normal"
-    obj: str = ""  # a key of OBJECTS: that object (shape is its family, scale -1)
+    obj: str = ""  # a key of OBJECTS, or MESH_KEY and a MeshEntry's JSON: that object
+    approach: str = ""  # "": the paper's from above; "auto": the planner's best (approach.plan)
 
     def object_spec(self) -> ObjectSpec:
+        if self.obj.startswith(MESH_KEY):
+            e = json.loads(self.obj[len(MESH_KEY) :])
+            return _mesh_object(e["path"], e["size_m"], e["up"], e["content_type"])
         return OBJECTS[self.obj] if self.obj else ObjectSpec(self.shape, self.scale)
 
+    @property
+    def label(self) -> str:
+        return json.loads(self.obj[len(MESH_KEY) :])["name"] if self.obj.startswith(MESH_KEY) else self.obj
 
-def object_cell(policy: str, name: str, hand: str = "normal") -> Cell:
-    return Cell(policy, OBJECTS[name].shape, -1.0, hand, name)
+
+def object_cell(policy: str, name: str, hand: str = "normal", approach: str = "") -> Cell:
+    return Cell(policy, OBJECTS[name].shape, -1.0, hand, name, approach)
+
+
+def mesh_cell(policy: str, entry: MeshEntry, approach: str = "") -> Cell:
+    key = MESH_KEY + json.dumps(entry.__dict__, sort_keys=True)
+    return Cell(policy, MESH, -1.0, "normal", key, approach)
 
 
 @dataclass(frozen=True)
@@ -137,7 +190,9 @@ def run_cell(args: tuple[Cell, int]) -> CellResult:
     policy = make_policy(cell.policy)
     episodes_ = []
     for s in range(episodes):
-        m = rollout(policy, cell.object_spec(), hand_of(cell.hand), seed=s).metrics
+        obj, hand = cell.object_spec(), hand_of(cell.hand)
+        approach = plan(obj, hand, "auto")[0] if cell.approach == "auto" else None
+        m = rollout(policy, obj, hand, seed=s, approach=approach).metrics
         episodes_.append(
             CellResult(
                 cell,
@@ -246,6 +301,31 @@ def report(
     for family in sorted({o.shape for o in OBJECTS.values()}):
         rs = [r for name, r in sized.items() if OBJECTS[name].shape == family]
         out.append(_row(f"every {family}", _aggregate(rs[0].cell, rs)))
+    planned = [
+        results[c]
+        for c in results
+        if c.policy == default and c.approach == "auto" and not c.obj.startswith(MESH_KEY)
+    ]
+    if planned:
+        out.append(_row("every sized object, the planner's approach", _aggregate(planned[0].cell, planned)))
+    mesh_cells = sorted(
+        (c for c in results if c.policy == default and c.obj.startswith(MESH_KEY)),
+        key=lambda c: (c.label, c.approach),
+    )
+    if mesh_cells:
+        out += [
+            "",
+            "## Held-out meshes (real third-party files no training or tuning saw; the standard hand)",
+            "",
+            HEADER,
+        ]
+        for c in mesh_cells:
+            out.append(_row(f"{c.label}, {'the planner' if c.approach else 'from above'}", results[c]))
+        for approach in ("", "auto"):
+            rs = [results[c] for c in mesh_cells if c.approach == approach]
+            if rs:
+                how = "the planner's approach" if approach else "from above"
+                out.append(_row(f"every held-out mesh, {how}", _aggregate(rs[0].cell, rs)))
     out.append(
         _row(
             "every sized object", _aggregate(object_cell(default, next(iter(OBJECTS))), list(sized.values()))
@@ -263,12 +343,13 @@ TARGET_GROUPS: dict[str, list[tuple[str, float, str]]] = {
 }
 
 
-def plan(default: str, ablation: dict[str, str]) -> list[Cell]:
+def eval_plan(default: str, ablation: dict[str, str], mesh_entries: Sequence[MeshEntry] = ()) -> list[Cell]:
     cells: list[Cell] = []
     for pol in (default, "replay", "curl"):
         cells += [Cell(pol, *c) for group in TARGET_GROUPS.values() for c in group]
     cells += [Cell(default, s, lam, h) for h in OTHER_HANDS for s in SHAPES for lam in TRAIN_SCALES]
-    cells += [object_cell(default, name) for name in OBJECTS]
+    cells += [object_cell(default, name, approach=a) for name in OBJECTS for a in ("", "auto")]
+    cells += [mesh_cell(default, e, a) for e in mesh_entries for a in ("", "auto")]
     for path in ablation.values():
         cells += [Cell(path, "sphere", lam) for lam in TRAIN_SCALES]
     return list(dict.fromkeys(cells))
@@ -631,6 +712,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--runs", type=Path, metavar="LOGS", help="only write RUNS.md, the table of the training logs in LOGS"
     )
+    ap.add_argument(
+        "--meshes",
+        type=Path,
+        metavar="MANIFEST",
+        help="also grasp the meshes of this manifest (tests/data/meshes/heldout.json: held out)",
+    )
     args = ap.parse_args(argv)
     if args.runs:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -651,7 +738,8 @@ def main(argv: list[str] | None = None) -> None:
     OnnxPolicy(args.policy)  # refuse a mismatched policy before any work
     version = code_version()  # before this run writes its report into the tree
     t0 = time.perf_counter()
-    results = run_cells(plan(args.policy, ablation), args.episodes, args.workers)
+    entries = read_manifest(args.meshes) if args.meshes else []
+    results = run_cells(eval_plan(args.policy, ablation, entries), args.episodes, args.workers)
     args.out.mkdir(parents=True, exist_ok=True)
     lines = [
         f"# Evaluation of `{Path(args.policy).name}`",
