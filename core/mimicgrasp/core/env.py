@@ -367,7 +367,9 @@ def reset(
         if setting not in SETTINGS:
             raise InvalidInputError(f"reward setting must be one of {list(SETTINGS)}, got {setting!r}")
         setting = SETTINGS[setting]
-    scene = build_scene(hand, obj) if approach is None else build_scene(hand, obj, approach)
+    # Today's approach builds today's scene (one cache entry, whatever its score says).
+    legacy = approach is None or approach.legacy
+    scene = build_scene(hand, obj) if legacy else build_scene(hand, obj, approach)
     d = mujoco.MjData(scene.model)
     q0 = np.clip(ref.dof[0] + rng.uniform(-init_noise, init_noise, N_DOFS), DOF_LOWER, DOF_UPPER)
     d.qpos[scene.dof_qpos] = q0

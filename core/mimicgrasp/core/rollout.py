@@ -171,7 +171,9 @@ def rollout(
         obs = res.obs
         rec.add_step(state, res)
     traj = rec.trajectory()
-    return RolloutResult(obj, hand, ref, seed, traj, episode_metrics(traj, obj, ref), state.scene.approach)
+    return RolloutResult(
+        obj, hand, ref, seed, traj, episode_metrics(traj, obj, ref), approach or state.scene.approach
+    )
 
 
 @dataclass(frozen=True)
