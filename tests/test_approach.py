@@ -296,6 +296,12 @@ def test_k_candidates_keep_within_the_worker_bound() -> None:
         app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0, max_concurrency=slots))
         with TestClient(app) as c:
             assert c.post("/grasp", json=body).status_code == 200
+            ran = [
+                ln
+                for ln in c.get("/metrics").text.splitlines()
+                if ln.startswith("mimicgrasp_rollouts_total ")
+            ]
+            assert float(ran[0].split()[1]) == len(ap.plan(STANDING_BOX, HAND)[:4])
             peak = [
                 ln
                 for ln in c.get("/metrics").text.splitlines()

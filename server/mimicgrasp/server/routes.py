@@ -179,6 +179,7 @@ async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: st
             failed = next((r for r in done if isinstance(r, BaseException)), None)
             if failed is not None:
                 raise failed
+            state.metrics.rollouts.inc(len(done) - 1)  # every candidate is a rollout; compute counts one
             body = await run(_answer, req, policy, mime, list(done))
             return body
     except (TimeoutError, RolloutTimeout) as exc:
