@@ -369,7 +369,10 @@ def _probe(hand: HandSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
         to_hand = d.xmat[palm].reshape(3, 3)
         centres.append((d.geom_xpos - d.xpos[palm]) @ to_hand)
         rots.append(np.einsum("ji,gjk->gik", to_hand, d.geom_xmat.reshape(-1, 3, 3)))
-    return np.array(centres), np.array(rots), m.geom_size.copy(), m.geom_type.copy()
+    out = (np.array(centres), np.array(rots), m.geom_size.copy(), m.geom_type.copy())
+    for a in out:
+        a.setflags(write=False)  # cached, shared by threads
+    return out
 
 
 def lowest_hand_point(hand: HandSpec, quat: tuple[float, ...], palm: tuple[float, ...]) -> float:
