@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import collections
+import hashlib
 import inspect
 import json
 import math
@@ -407,3 +409,260 @@ def test_the_readmes_sdk_example_runs_in_a_client_only_venv(policy_dir: Path, tm
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.startswith("Sim ") and "frames of 20 joint angles" in out.stdout
     assert (tmp_path / "grasp.glb").read_bytes()[:4] == b"glTF"
+
+
+# --- meshes: POST /objects, grasps by id or by file, the re-upload to a replica that lacks it
+
+HELDOUT = ROOT / "tests" / "data" / "meshes"
+
+
+def _has_objects_route(policy_dir: Path) -> bool:
+    app = create_app(Settings(policies=policy_dir))
+    return any(
+        getattr(r, "path", None) == "/objects" and "POST" in getattr(r, "methods", ()) for r in app.routes
+    )
+
+
+@pytest.fixture
+def objects_route(policy_dir: Path) -> None:
+    """The server's POST /objects (issue 18 section 2) lands on another branch: these tests
+    skip where the app has no such route, and only there."""
+    if not _has_objects_route(policy_dir):
+        pytest.skip("this server has no POST /objects route (issue 18 section 2) yet")
+
+
+def _replica_env(folder: Path) -> dict[str, str]:
+    """Settings for a replica of its own: every path setting about objects or meshes (the
+    mesh store) points into ``folder``, and so do the user's home and cache folders."""
+    env = {"HOME": str(folder), "XDG_CACHE_HOME": str(folder / "cache")}
+    for name, f in Settings.model_fields.items():
+        if ("object" in name or "mesh" in name) and "Path" in str(f.annotation):
+            env[f"MIMICGRASP_{name.upper()}"] = str(folder / name)
+    return env
+
+
+class _Switch(httpx.BaseTransport):
+    """A load balancer that moved the client to another replica: each request goes over real
+    loopback HTTP to ``target`` (a base URL), whatever host the client names."""
+
+    def __init__(self, target: str) -> None:
+        self.target = target
+        self._http = httpx.HTTPTransport()
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        target = httpx.URL(self.target)
+        request.url = request.url.copy_with(host=target.host, port=target.port)
+        return self._http.handle_request(request)
+
+
+def test_a_mesh_the_sdk_cannot_send_fails_before_any_request(tmp_path: Path) -> None:
+    from mimicgrasp.client import MeshFileError
+
+    app, seen = _scripted([])
+    (tmp_path / "mug.ply").write_bytes(b"ply\n")
+    (tmp_path / "mug.obj").write_text("v 0 0 0\n")
+    with GraspClient("http://testserver", transport=_transport(app)) as c:
+        cases = {
+            lambda: c.upload(
+                tmp_path / "mug.ply"
+            ): "expected a mesh file ending .glb, .obj, .stl, got 'mug.ply'",
+            lambda: c.grasp(str(tmp_path / "mug.ply")): "got 'mug.ply'",
+            lambda: c.upload(tmp_path / "none.stl"): "no such mesh file",
+            lambda: c.upload(b"solid x", size=0.1): "bytes need content_type=",
+            lambda: c.upload(b"solid x", content_type="model/ply"): "content_type: expected one of",
+            lambda: c.upload(tmp_path / "mug.obj", size=-0.1): "size: expected the longest extent",
+            lambda: c.upload(tmp_path / "mug.obj", size=float("nan")): "got nan",
+            lambda: c.upload(tmp_path / "mug.obj", up="x"): "up: expected one of ['y', 'z'], got 'x'",
+            lambda: c.grasp(tmp_path / "mug.obj", up="-z"): "got '-z'",
+        }
+        for call, message in cases.items():
+            with pytest.raises(MeshFileError, match=re.escape(message)):
+                call()
+        with pytest.raises(LocalValidationError, match="exactly one of shape or mesh, got both"):
+            c.grasp("sphere", 0.5, mesh="0123456789abcdef")
+        with pytest.raises(LocalValidationError, match=r"object\.mesh"):
+            c.grasp(mesh="not-hex")
+    assert seen == []
+
+
+def _scripted_replicas() -> tuple[Any, dict[str, list[tuple[str, str, int]]], dict[str, Any]]:
+    """Two replicas that share nothing, as scripted ASGI apps behind one switch: each holds
+    the meshes uploaded to it (but a replica in ``state["forgetful"]``); a grasp naming another
+    answers 404 unknown-object. ``log``: per replica, (method, path, status); ``state["to"]``:
+    where requests go."""
+    held: dict[str, set[str]] = collections.defaultdict(set)
+    log: dict[str, list[tuple[str, str, int]]] = collections.defaultdict(list)
+    state: dict[str, Any] = {"to": "a", "bodies": [], "forgetful": set()}
+
+    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "lifespan":
+            while (await receive())["type"] != "lifespan.shutdown":
+                await send({"type": "lifespan.startup.complete"})
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+        body = b""
+        while True:
+            message = await receive()
+            body += message.get("body", b"")
+            if not message.get("more_body"):
+                break
+        replica, path = state["to"], scope["path"]
+        if path == "/objects":
+            mesh = hashlib.sha256(body + scope["query_string"]).hexdigest()[:32]
+            state["bodies"].append((body, scope["query_string"].decode(), dict(scope["headers"])))
+            status = 200 if mesh in held[replica] else 201
+            if replica not in state["forgetful"]:
+                held[replica].add(mesh)
+            info = {"id": mesh, "extents": [0.1, 0.08, 0.06], "vertices": 8, "faces": 12, "hulls": 1}
+            out = json.dumps({**info, "watertight": True}).encode()
+        else:
+            mesh = json.loads(body)["object"]["mesh"]
+            status = 200 if mesh in held[replica] else 404
+            problem = {"type": "https://mimicgrasp.dev/problems/unknown-object", "status": 404, "title": "x"}
+            out = b"glTF" if status == 200 else json.dumps({**problem, "detail": f"no mesh {mesh}"}).encode()
+        log[replica].append((scope["method"], path, status))
+        await send({"type": "http.response.start", "status": status, "headers": []})
+        await send({"type": "http.response.body", "body": out})
+
+    return app, log, state
+
+
+def test_the_sdk_re_uploads_once_to_a_replica_that_lacks_the_mesh(tmp_path: Path) -> None:
+    """The SDK's own bookkeeping (id -> what it sent), on scripted replicas; the same against
+    the real server: test_a_mesh_round_trips_between_real_replicas."""
+    mesh = tmp_path / "duck.stl"
+    mesh.write_bytes(b"solid duck\nendsolid duck\n")
+    app, log, state = _scripted_replicas()
+    with GraspClient("http://testserver", transport=_transport(app)) as c:
+        info = c.upload(mesh, size=0.08, up="z")
+        assert (info.extents, info.hulls) == ((0.1, 0.08, 0.06), 1)
+        assert c.grasp_glb(mesh, size=0.08, up="z") == b"glTF"  # the same file: not sent again
+        assert log["a"] == [("POST", "/objects", 201), ("POST", "/grasp", 200)]
+        state["to"] = "b"  # a replica that never saw it
+        assert c.grasp_glb(mesh=info.id) == b"glTF"
+        assert log["b"] == [("POST", "/grasp", 404), ("POST", "/objects", 201), ("POST", "/grasp", 200)]
+        first, again = state["bodies"]
+        assert again[0] == first[0] == mesh.read_bytes() and again[1] == first[1] == "size=0.08&up=z"
+        assert again[2][b"content-type"] == b"model/stl"
+        state["to"] = "c"  # a replica that loses it at once: one re-upload, then the 404 stands
+        state["forgetful"].add("c")
+        with pytest.raises(NotFound):
+            c.grasp_glb(mesh=info.id)
+        assert log["c"] == [("POST", "/grasp", 404), ("POST", "/objects", 201), ("POST", "/grasp", 404)]
+
+
+def test_a_404_is_not_retried_for_a_mesh_this_client_never_sent() -> None:
+    app, log, _ = _scripted_replicas()
+    with GraspClient("http://testserver", transport=_transport(app)) as c, pytest.raises(NotFound) as err:
+        c.grasp_glb(mesh="0123456789abcdef0123456789abcdef")
+    assert log["a"] == [("POST", "/grasp", 404)] and err.value.problem["type"].endswith("/unknown-object")
+
+
+def test_the_async_client_re_uploads_the_same_way(tmp_path: Path) -> None:
+    mesh = tmp_path / "mug.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    app, log, state = _scripted_replicas()
+
+    async def run() -> bytes:
+        async with AsyncGraspClient("http://testserver", transport=httpx.ASGITransport(app=app)) as c:
+            await c.grasp_glb(mesh, size=0.1)
+            state["to"] = "b"
+            return await c.grasp_glb(str(mesh), size=0.1)  # known id: no upload, then the 404
+
+    assert asyncio.run(run()) == b"glTF"
+    assert log["a"] == [("POST", "/objects", 201), ("POST", "/grasp", 200)]
+    assert log["b"] == [("POST", "/grasp", 404), ("POST", "/objects", 201), ("POST", "/grasp", 200)]
+    assert state["bodies"][1][1] == "size=0.1" and state["bodies"][1][2][b"content-type"] == b"model/obj"
+
+
+def test_batch_names_the_row_and_column_of_a_mesh_mistake(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "mug.obj").write_text("v 0 0 0\n")
+    cases = {
+        "mesh,size\nmug.ply,0.1\n": "bad.csv row 2, column mesh: expected a mesh file ending .glb, .obj",
+        "mesh,size\nnone.stl,0.1\n": "bad.csv row 2, column mesh: no such mesh file",
+        "mesh,size\nmug.obj,0.1 0.1 0.1\n": "bad.csv row 2, column size: a mesh file takes one size",
+        "mesh,up\nmug.obj,x\n": "bad.csv row 2, column up: up: expected one of ['y', 'z'], got 'x'",
+        "mesh,up\n0123456789abcdef,z\n": "bad.csv row 2, column up: up belongs to a mesh file",
+        "shape,mesh,scale\nsphere,0123456789abcdef,0.5\n": "bad.csv row 2, column object: Value error, "
+        "expected exactly one of shape or mesh, got both",
+        "mesh,seed\nnot-an-id,1\n": "bad.csv row 2, column mesh: expected a mesh file ending",
+    }
+    bad = tmp_path / "bad.csv"
+    for text, message in cases.items():
+        bad.write_text(text)
+        assert cli(["--url", "http://127.0.0.1:9", "batch", str(bad), "-o", str(tmp_path / "x")]) == 2
+        assert capsys.readouterr().err.startswith(f"error: {message}"), text
+
+
+def _heldout(fmt: str) -> tuple[Path, dict[str, Any]]:
+    """The first held-out mesh of a format (tests/data/meshes/heldout.json), and its entry."""
+    manifest = json.loads((HELDOUT / "heldout.json").read_text())
+    entry = next(m for m in manifest["meshes"] if m["format"] == fmt)
+    return HELDOUT / entry["file"], entry
+
+
+@pytest.mark.usefixtures("objects_route")
+def test_a_mesh_round_trips_between_real_replicas(policy_dir: Path, tmp_path: Path) -> None:
+    """Two real replicas on loopback, sharing nothing: the mesh uploaded to the first is unknown
+    to the second (404 unknown-object); the SDK sends it there and the grasp goes through."""
+    path, entry = _heldout("stl")
+    with (
+        running_server(policy_dir, env=_replica_env(tmp_path / "a")) as a,
+        running_server(policy_dir, env=_replica_env(tmp_path / "b")) as b,
+    ):
+        switch = _Switch(a)
+        with GraspClient("http://replica", transport=switch) as c:
+            info = c.upload(path, size=entry["size_m"], up=entry["up"])
+            assert max(info.extents) == pytest.approx(entry["size_m"], rel=1e-3)
+            assert (
+                c.upload(path.read_bytes(), size=entry["size_m"], up=entry["up"], content_type="model/stl")
+                == info
+            )
+            assert c.get_object(info.id) == info
+            lost = httpx.post(f"{b}/grasp", json={"object": {"mesh": info.id}}, timeout=60)
+            assert lost.status_code == 404 and lost.json()["type"].endswith("/unknown-object")
+            switch.target = b
+            res = c.grasp(mesh=info.id, fps=10)
+            assert res.response.request.object.mesh == info.id
+            assert res.frames.object_pos[0][2] == pytest.approx(info.extents[2] / 2, abs=2e-3)
+            assert c.get_object(info.id) == info  # now the second replica holds it too
+            glb = c.grasp_glb(path, size=entry["size_m"], up=entry["up"], fps=10)
+            assert glb[:4] == b"glTF"
+        got = httpx.get(f"{b}/grasp", params={"mesh": info.id, "fps": 10}, timeout=60)
+        assert got.status_code == 200 and got.json()["request"]["object"]["mesh"] == info.id
+
+
+@pytest.mark.usefixtures("objects_route")
+def test_the_cli_uploads_grasps_and_batches_meshes(
+    policy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    stl, stl_entry = _heldout("stl")
+    obj, obj_entry = _heldout("obj")
+    with running_server(policy_dir, env=_replica_env(tmp_path / "srv")) as base:
+        assert cli(["--url", base, "upload", str(stl), "--size", str(stl_entry["size_m"]), "--up", "z"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert set(info) >= {"id", "extents", "vertices", "faces", "hulls", "watertight"}
+        assert max(info["extents"]) == pytest.approx(stl_entry["size_m"], rel=1e-3)
+        out = tmp_path / "mesh.glb"
+        size = str(obj_entry["size_m"])
+        assert (
+            cli(["--url", base, "grasp", str(obj), "--size", size, "--up", obj_entry["up"], "-o", str(out)])
+            == 0
+        )
+        assert out.read_bytes()[:4] == b"glTF" and "sim " in capsys.readouterr().out
+        assert (
+            cli(["--url", base, "grasp", info["id"], "--fps", "10", "-o", str(tmp_path / "by-id.json")]) == 0
+        )
+        assert json.loads((tmp_path / "by-id.json").read_text())["request"]["object"]["mesh"] == info["id"]
+        csv_path = tmp_path / "meshes.csv"
+        (tmp_path / "m").mkdir()
+        (tmp_path / "m" / obj.name).write_bytes(obj.read_bytes())
+        up = obj_entry["up"]
+        rows = [f"m/{obj.name},{size},{up},10,rel", f"{info['id']},,,10,", f"{obj},{size},{up},10,abs"]
+        csv_path.write_text("mesh,size,up,fps,name\n" + "\n".join(rows) + "\n")
+        assert cli(["--url", base, "batch", str(csv_path), "-o", str(tmp_path / "out")]) == 0
+    written = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert written == [f"0002_mesh_{info['id'][:8]}.json", "abs.json", "rel.json"]
+    assert "3 succeeded, 0 failed" in capsys.readouterr().out

@@ -1,5 +1,6 @@
 """MimicGrasp's Python SDK: ``GraspClient`` and ``AsyncGraspClient`` (httpx + pydantic only)."""
 
+from mimicgrasp.wire import ObjectInfo
 from mimicgrasp.wire import ObjectRequest as Object
 
 from ._async import AsyncGraspClient
@@ -11,6 +12,7 @@ from .errors import (
     BadRequest,
     ConnectionFailed,
     LocalValidationError,
+    MeshFileError,
     MimicGraspClientError,
     NotAcceptable,
     NotFound,
@@ -28,10 +30,12 @@ __all__ = [
     "GraspClient",
     "GraspResult",
     "LocalValidationError",
+    "MeshFileError",
     "MimicGraspClientError",
     "NotAcceptable",
     "NotFound",
     "Object",
+    "ObjectInfo",
     "Overloaded",
     "RateLimited",
     "ServerError",

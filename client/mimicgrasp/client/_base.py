@@ -4,11 +4,13 @@ I/O halves in ``_sync`` and ``_async`` only send and sleep."""
 
 from __future__ import annotations
 
+import math
 import os
 import random
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from email.utils import parsedate_to_datetime
+from pathlib import Path
 from time import time
 from typing import Any
 
@@ -16,24 +18,33 @@ import httpx
 from pydantic import ValidationError
 
 from mimicgrasp.wire import (
+    ALL_SHAPES,
     Frames,
     GraspRequest,
     GraspResponse,
     Metrics,
+    ObjectInfo,
     ObjectRequest,
     PolicyList,
     describe_errors,
 )
 
 from . import _constants as C
-from .errors import LocalValidationError, error_for
+from .errors import APIError, LocalValidationError, MeshFileError, error_for
 
 JSON = "application/json"
 GLB = "model/gltf-binary"
+# The media types of POST /objects, by file suffix (docs/API.md "Meshes").
+MESH_TYPES = {".glb": "model/gltf-binary", ".obj": "model/obj", ".stl": "model/stl"}
+MESH_UP = ("y", "z")
+# The problem type (its last path segment) of a grasp naming a mesh this replica lacks.
+UNKNOWN_OBJECT = "/unknown-object"
 FingerScale = float | Sequence[float] | Sequence[Sequence[float]]
-# What ``grasp`` takes as its object: a shape's name (with scale or its size keywords), or a
-# whole ``Object`` (``mimicgrasp.wire.ObjectRequest``).
-ObjectLike = str | ObjectRequest
+# What ``grasp`` takes as its object: a shape's name (with scale or its size keywords), a
+# mesh file's path (.glb, .obj, .stl: uploaded first), or a whole ``Object``
+# (``mimicgrasp.wire.ObjectRequest``); ``mesh=<id>`` names an uploaded mesh instead.
+ObjectLike = str | os.PathLike[str] | ObjectRequest
+MeshSource = str | os.PathLike[str] | bytes
 
 
 @dataclass(frozen=True)
@@ -69,6 +80,78 @@ class Call:
     path: str
     json: dict[str, Any] | None = None
     accept: str = JSON
+    content: bytes | None = None
+    content_type: str | None = None
+    params: dict[str, str] = field(default_factory=dict)
+
+    def headers(self) -> dict[str, str]:
+        h = {"Accept": self.accept}
+        if self.content_type:
+            h["Content-Type"] = self.content_type
+        return h
+
+
+@dataclass(frozen=True)
+class Upload:
+    """One POST /objects as the SDK sent it, kept to send again to a replica that lacks the
+    mesh (replicas share nothing; the id is a digest, the same on every replica)."""
+
+    source: Path | bytes
+    content_type: str
+    size: float | None = None
+    up: str | None = None
+
+    def call(self) -> Call:
+        body = self.source.read_bytes() if isinstance(self.source, Path) else self.source
+        params = {k: str(v) for k, v in (("size", self.size), ("up", self.up)) if v is not None}
+        return Call("POST", "/objects", content=body, content_type=self.content_type, params=params)
+
+    def key(self) -> tuple[object, ...] | None:
+        """The same unchanged file with the same parameters: the id is known, skip the upload."""
+        if not isinstance(self.source, Path):
+            return None
+        st = self.source.stat()
+        return (str(self.source.resolve()), st.st_mtime_ns, st.st_size, self.content_type, self.size, self.up)
+
+
+def is_mesh_path(shape: object) -> bool:
+    """A path (``Path``, or a string that is no shape's name and has a suffix): a mesh file."""
+    if isinstance(shape, os.PathLike):
+        return True
+    return isinstance(shape, str) and shape not in ALL_SHAPES and Path(shape).suffix != ""
+
+
+def upload_of(
+    source: MeshSource, size: float | None = None, up: str | None = None, content_type: str | None = None
+) -> Upload:
+    """Check an upload before any request: the file exists, its suffix (or ``content_type``)
+    is one POST /objects takes, ``size`` is a positive length in metres, ``up`` y or z."""
+    kinds = ", ".join(MESH_TYPES)
+    if content_type is not None and content_type not in MESH_TYPES.values():
+        raise MeshFileError(
+            f"content_type: expected one of {sorted(set(MESH_TYPES.values()))}, got {content_type!r}"
+        )
+    if isinstance(source, bytes | bytearray | memoryview):
+        if content_type is None:
+            raise MeshFileError(f"bytes need content_type= (one of {sorted(set(MESH_TYPES.values()))})")
+        data: Path | bytes = bytes(source)
+    else:
+        path = Path(source)
+        ctype = MESH_TYPES.get(path.suffix.lower())
+        if content_type is None and ctype is None:
+            raise MeshFileError(f"expected a mesh file ending {kinds}, got {path.name!r}")
+        if not path.is_file():
+            raise MeshFileError(f"no such mesh file: {str(path)!r}")
+        content_type = content_type or ctype
+        data = path
+    if size is not None and (
+        isinstance(size, bool) or not isinstance(size, int | float) or not math.isfinite(size) or size <= 0
+    ):
+        raise MeshFileError(f"size: expected the longest extent in metres (a number > 0), got {size!r}")
+    if up is not None and up not in MESH_UP:
+        raise MeshFileError(f"up: expected one of {list(MESH_UP)}, got {up!r}")
+    assert content_type is not None  # nosec B101 - narrowed above, for mypy
+    return Upload(data, content_type, None if size is None else float(size), up)
 
 
 class BaseClient:
@@ -86,6 +169,8 @@ class BaseClient:
         self.timeout = httpx.Timeout(read_timeout, connect=connect_timeout)
         self.max_retries = max_retries
         self._rng = random.Random()  # retry jitter, not a secret  # nosec B311
+        self._uploads: dict[str, Upload] = {}  # mesh id -> what was sent, to send it again
+        self._known: dict[tuple[object, ...], ObjectInfo] = {}  # unchanged file -> its answer
 
     def _headers(self) -> dict[str, str]:
         h = {"User-Agent": "mimicgrasp-client/0.1"}
@@ -95,9 +180,10 @@ class BaseClient:
 
     @staticmethod
     def build_request(
-        shape: ObjectLike,
+        shape: ObjectLike | None = None,
         scale: float | None = None,
         *,
+        mesh: str | None = None,
         size: Sequence[float] | None = None,
         radius: float | None = None,
         height: float | None = None,
@@ -118,18 +204,24 @@ class BaseClient:
         ``("sphere", 0.75)``, or a sized one: ``("box", size=(0.05, 0.05, 0.12))``,
         ``("sphere", radius=0.03)``, ``("cylinder", radius=0.033, height=0.12)``, ``("capsule",
         radius=, height=)``, ``("ellipsoid", size=)``, in metres, with an optional ``orientation``
-        (x, y, z, w); or an ``ObjectRequest`` as ``shape``. ``position`` is the object's centre
+        (x, y, z, w); or an uploaded mesh, ``mesh=<id>`` (``scale``: a multiplier); or an
+        ``ObjectRequest`` as ``shape``. ``position`` is the object's centre
         (x, y) on the table in metres, ``yaw`` its rotation about up in radians; ``side`` the
         hand ("right" or "left"), ``root`` "world" or "wrist" (a hand-local clip)."""
         form = {"scale": scale, "size": size, "radius": radius, "height": height, "orientation": orientation}
+        if is_mesh_path(shape):
+            raise TypeError(
+                f"a mesh file ({shape!s}) is uploaded by grasp(), not build_request(): use mesh=<id>"
+            )
         if isinstance(shape, ObjectRequest):
-            given = [k for k, v in form.items() if v is not None]
+            given = [k for k, v in form.items() if v is not None] + (["mesh"] if mesh else [])
             if given or tuple(position) != (0.0, 0.0) or yaw != 0.0:
                 extra = ", ".join(given) or "position, yaw"
                 raise TypeError(f"an ObjectRequest carries its own fields; do not also pass {extra}")
             obj: dict[str, Any] = shape.model_dump(mode="json", exclude_none=True)
         else:
-            obj = {"shape": shape, "position": _plain(position), "yaw": yaw}
+            obj = {"position": _plain(position), "yaw": yaw}
+            obj.update({k: v for k, v in (("shape", shape), ("mesh", mesh)) if v is not None})
             obj.update({k: _plain(v) for k, v in form.items() if v is not None})
         data = {
             "object": obj,
@@ -150,7 +242,44 @@ class BaseClient:
             ) from None
 
     def grasp_call(self, req: GraspRequest, accept: str) -> Call:
-        return Call("POST", "/grasp", req.model_dump(mode="json"), accept)
+        return Call("POST", "/grasp", req.model_dump(mode="json", exclude_none=True), accept)
+
+    @staticmethod
+    def pending_upload(shape: ObjectLike | None, kw: dict[str, Any]) -> Upload | None:
+        """For a mesh file given as ``shape``: its upload, taking ``size`` (the longest extent,
+        metres), ``up`` and ``content_type`` out of ``kw``; None for any other object."""
+        if not is_mesh_path(shape):
+            return None
+        assert not isinstance(shape, ObjectRequest) and shape is not None  # nosec B101 - mypy
+        return upload_of(shape, kw.pop("size", None), kw.pop("up", None), kw.pop("content_type", None))
+
+    def known(self, upload: Upload) -> ObjectInfo | None:
+        """The answer of an earlier upload of the same unchanged file, if any."""
+        key = upload.key()
+        return None if key is None else self._known.get(key)
+
+    def object_info(self, upload: Upload, response: httpx.Response) -> ObjectInfo:
+        """Parse POST /objects' answer and remember the upload under its id."""
+        info = ObjectInfo.model_validate_json(response.content)
+        self._uploads[info.id] = upload
+        key = upload.key()
+        if key is not None:
+            self._known[key] = info
+        return info
+
+    def reupload_for(self, exc: APIError, req: GraspRequest) -> Upload | None:
+        """The upload to send again when a grasp's mesh is unknown to the replica that
+        answered (404, problem type ``.../unknown-object``) and this client sent it."""
+        kind = str(exc.problem.get("type") or "")
+        if exc.status != 404 or not kind.endswith(UNKNOWN_OBJECT) or req.object.mesh is None:
+            return None
+        return self._uploads.get(req.object.mesh)
+
+    @staticmethod
+    def with_mesh(req: GraspRequest, mesh: str) -> GraspRequest:
+        """The same request naming ``mesh`` (a re-upload's id: the same digest, unless the
+        server's canonical form changed)."""
+        return req.model_copy(update={"object": req.object.model_copy(update={"mesh": mesh})})
 
     def parse(self, response: httpx.Response) -> httpx.Response:
         """Raise the status family's exception for an error response."""

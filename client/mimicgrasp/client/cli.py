@@ -2,6 +2,8 @@
 
 mimicgrasp grasp sphere --scale 0.75 -o grasp.glb      (format from the suffix)
 mimicgrasp grasp box --size 0.05 0.05 0.12 --orientation 0 0 0 1 -o box.glb
+mimicgrasp grasp mug.obj --size 0.1 -o mug.glb          (a mesh file: uploaded first)
+mimicgrasp upload mug.stl --size 0.1 --up z             (prints the ObjectInfo JSON)
 mimicgrasp batch objects.csv -o out/ --format glb       (CSV with a header row: BATCH_COLUMNS)
 mimicgrasp policies
 mimicgrasp health
@@ -12,13 +14,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import struct
 import sys
 from pathlib import Path
 from typing import Any
 
-from mimicgrasp.wire import GraspRequest
+from mimicgrasp.wire import MESH_ID_PATTERN, GraspRequest
 
+from ._base import MESH_TYPES, MESH_UP, Upload, is_mesh_path, upload_of
 from ._sync import GraspClient
 from .errors import MimicGraspClientError
 
@@ -46,9 +50,37 @@ def _numbers(text: str) -> list[float]:
     return [float(v) for v in text.replace(",", " ").split()]
 
 
+def _grasp_object(a: argparse.Namespace) -> tuple[str | None, dict[str, Any]]:
+    """The positional object: a shape's name, a mesh file (uploaded first, ``--size`` its
+    longest extent) or an uploaded mesh's id; -> (shape or path, the object's keywords)."""
+    size = a.size
+    if re.match(MESH_ID_PATTERN, a.object):
+        if size is not None or a.up is not None:
+            raise _Usage(f"--size and --up belong to an upload; {a.object!r} names an uploaded mesh")
+        return None, {"mesh": a.object}
+    if is_mesh_path(a.object):
+        if size is not None and len(size) != 1:
+            raise _Usage(f"--size of a mesh: one number (its longest extent, metres), got {size}")
+        return a.object, {"size": None if size is None else size[0], "up": a.up}
+    if a.up is not None:
+        raise _Usage(f"--up belongs to a mesh file, not to the shape {a.object!r}")
+    if size is not None and len(size) != 3:
+        raise _Usage(f"--size of a {a.object!r}: three numbers (full extents x y z, metres), got {size}")
+    return a.object, {"size": size}
+
+
+class _Usage(ValueError):
+    """A command-line mistake (exit status 2)."""
+
+
 def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
+    try:
+        shape, form = _grasp_object(a)
+    except _Usage as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     kw = {
-        "size": a.size,
+        **form,
         "radius": a.radius,
         "height": a.height,
         "orientation": a.orientation,
@@ -64,10 +96,10 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
     }
     out = Path(a.output)
     if out.suffix.lower() == ".glb":
-        c.save_glb(out, a.shape, a.scale, **kw)
+        c.save_glb(out, shape, a.scale, **kw)
         metrics = _metrics_of_glb(out.read_bytes())
     elif out.suffix.lower() == ".json":
-        res = c.grasp(a.shape, a.scale, **kw)
+        res = c.grasp(shape, a.scale, **kw)
         out.write_text(res.response.model_dump_json())
         metrics = res.response.metrics.model_dump()
     else:
@@ -77,12 +109,20 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
     return 0
 
 
-# The batch CSV's columns (a header row names them, in any order): shape is required; each
-# row gives the paper's scale or the shape's size fields (docs/API.md "Objects"); size and
-# orientation are several numbers in one cell ("0.05 0.05 0.12"); a column left empty in a
-# row takes the request's default.
+def cmd_upload(c: GraspClient, a: argparse.Namespace) -> int:
+    print(c.upload(a.file, size=a.size, up=a.up).model_dump_json())
+    return 0
+
+
+# The batch CSV's columns (a header row names them, in any order): shape or mesh is required;
+# each row gives the paper's scale or the shape's size fields (docs/API.md "Objects"), or a
+# mesh: an uploaded mesh's id or a mesh file's path relative to the CSV (uploaded first, with
+# size its longest extent and up); size and orientation are several numbers in one cell
+# ("0.05 0.05 0.12"); a column left empty in a row takes the request's default.
 BATCH_COLUMNS = (
     "shape",
+    "mesh",
+    "up",
     "scale",
     "size",
     "radius",
@@ -100,10 +140,13 @@ BATCH_COLUMNS = (
     "yaw",
     "name",
 )
-_REQUIRED_COLUMNS = ("shape",)
+_OBJECT_COLUMNS = ("shape", "mesh")  # one of them
+# A mesh file's row is checked with this id in its place until the file is uploaded.
+_PLACEHOLDER_ID = "0" * 16
 # Where each request field comes from (the field's dotted name in the server's problem).
 _COLUMN_OF_FIELD = {
     "object.shape": "shape",
+    "object.mesh": "mesh",
     "object.scale": "scale",
     "object.size": "size",
     "object.radius": "radius",
@@ -134,16 +177,39 @@ def _cell(path: Path, row: int, column: str, text: str, parse: Any) -> Any:
         raise BatchError(path, row, column, f"expected {kind}, got {text!r}") from None
 
 
-def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> GraspRequest:
+Item = tuple[str, GraspRequest, Upload | None]  # output name, request, a mesh file to upload first
+
+
+def _mesh_of_row(path: Path, row: int, cells: dict[str, str], size: Any) -> tuple[str | None, Upload | None]:
+    """The mesh cell: an id as it is, or a file (relative to the CSV) to upload with size and up."""
+    text = (cells.get("mesh") or "").strip()
+    up = (cells.get("up") or "").strip() or None
+    if not text or re.match(MESH_ID_PATTERN, text):
+        if up is not None:
+            raise BatchError(path, row, "up", f"up belongs to a mesh file, got {up!r} for mesh {text!r}")
+        return text or None, None
+    if size is not None and len(size) != 1:
+        raise BatchError(path, row, "size", f"a mesh file takes one size (its longest extent, m), got {size}")
+    file = Path(text) if Path(text).is_absolute() else path.parent / text
+    try:
+        return _PLACEHOLDER_ID, upload_of(file, None if size is None else size[0], up)
+    except MimicGraspClientError as exc:
+        raise BatchError(path, row, "up" if str(exc).startswith("up:") else "mesh", str(exc)) from None
+
+
+def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> tuple[GraspRequest, Upload | None]:
     def get(column: str, parse: Any, default: Any) -> Any:
         text = (cells.get(column) or "").strip()
         return _cell(path, row, column, text, parse) if text else default
 
+    size = get("size", _numbers, None)
+    mesh, upload = _mesh_of_row(path, row, cells, size)
     try:
-        return GraspClient.build_request(
-            (cells.get("shape") or "").strip(),
+        req = GraspClient.build_request(
+            (cells.get("shape") or "").strip() or None,
             get("scale", float, None),
-            size=get("size", _numbers, None),
+            mesh=mesh,
+            size=None if upload else size,
             radius=get("radius", float, None),
             height=get("height", float, None),
             orientation=get("orientation", _numbers, None),
@@ -157,6 +223,7 @@ def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> GraspRequest
             side=(cells.get("side") or "").strip() or "right",
             root=(cells.get("root") or "").strip() or "world",
         )
+        return req, upload
     except MimicGraspClientError as exc:
         problem = getattr(exc, "problem", {})
         errors = problem.get("errors") or [{}]
@@ -165,30 +232,34 @@ def _request_of_row(path: Path, row: int, cells: dict[str, str]) -> GraspRequest
         raise BatchError(path, row, column, str(errors[0].get("message") or exc)) from None
 
 
-def _read_batch(path: Path) -> list[tuple[str, GraspRequest]]:
-    """(output name, request) for every data row of the CSV at ``path``."""
+def _read_batch(path: Path) -> list[Item]:
+    """(output name, request, mesh file to upload first) for every data row of the CSV at
+    ``path``: every mistake is found before the first request."""
     items = []
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
         header = [c.strip() for c in reader.fieldnames or []]
-        for column in _REQUIRED_COLUMNS:
-            if column not in header:
-                raise BatchError(path, 1, column, f"the header row has no {column!r} column: {header}")
+        if not any(column in header for column in _OBJECT_COLUMNS):
+            raise BatchError(path, 1, "shape", f"the header row has no 'shape' column (nor 'mesh'): {header}")
         for column in header:
             if column not in BATCH_COLUMNS:
                 raise BatchError(path, 1, column, f"unknown column; the columns are {list(BATCH_COLUMNS)}")
         reader.fieldnames = header
         for k, cells in enumerate(reader, start=1):
             row = reader.line_num
-            req = _request_of_row(path, row, cells)
-            name = (cells.get("name") or "").strip() or f"{k:04d}_{_label(req)}"
-            items.append((name, req))
+            req, upload = _request_of_row(path, row, cells)
+            label = _label(req) if upload is None else Path(str(cells.get("mesh")).strip()).stem
+            name = (cells.get("name") or "").strip() or f"{k:04d}_{label}"
+            items.append((name, req, upload))
     return items
 
 
 def _label(req: GraspRequest) -> str:
-    """``cube_0.7`` for the paper's form, ``box_0.05x0.05x0.12``, ``cylinder_r0.02_h0.18``."""
+    """``cube_0.7`` for the paper's form, ``box_0.05x0.05x0.12``, ``cylinder_r0.02_h0.18``,
+    ``mesh_<first 8 hex digits of the id>``."""
     o = req.object
+    if o.mesh is not None:
+        return f"mesh_{o.mesh[:8]}"
     if o.scale is not None:
         return f"{o.shape}_{o.scale}"
     if o.size is not None:
@@ -206,8 +277,10 @@ def cmd_batch(c: GraspClient, a: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     failed = 0
     rows = []
-    for k, (name, req) in enumerate(items, start=1):
+    for k, (name, req, upload) in enumerate(items, start=1):
         try:
+            if upload is not None:  # the same unchanged file is sent once for all its rows
+                req = c.with_mesh(req, c.upload_once(upload).id)
             text = _one_of_batch(c, req, out / f"{name}.{a.format}", a.format)
         except MimicGraspClientError as exc:
             failed += 1
@@ -259,11 +332,22 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("grasp", help="one grasp to a .glb or .json file")
     g.add_argument(
-        "shape", help="sphere, cube or cylinder with --scale; box, sphere, cylinder, capsule, ellipsoid"
+        "object",
+        help="sphere, cube or cylinder with --scale; box, sphere, cylinder, capsule, ellipsoid with "
+        f"their sizes; a mesh file ({', '.join(MESH_TYPES)}: uploaded first) or an uploaded mesh's id",
     )
-    g.add_argument("--scale", type=float, help="the paper's lambda (sphere, cube, cylinder)")
     g.add_argument(
-        "--size", type=float, nargs=3, metavar=("X", "Y", "Z"), help="box, ellipsoid: full extents, metres"
+        "--scale", type=float, help="the paper's lambda (sphere, cube, cylinder); a mesh's multiplier"
+    )
+    g.add_argument(
+        "--size",
+        type=float,
+        nargs="+",
+        metavar="M",
+        help="box, ellipsoid: full extents X Y Z, metres; a mesh file: its longest extent, metres",
+    )
+    g.add_argument(
+        "--up", choices=MESH_UP, help="a mesh file's up axis (default: y for .glb/.obj, z for .stl)"
     )
     g.add_argument("--radius", type=float, help="sphere, cylinder, capsule: metres")
     g.add_argument("--height", type=float, help="cylinder, capsule: end-to-end length, metres")
@@ -296,12 +380,23 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--side", default="right", choices=("right", "left"), help="which hand")
     g.add_argument("--root", default="world", choices=("world", "wrist"), help="wrist: a hand-local clip")
     g.add_argument("-o", "--output", required=True, help="output file, .glb or .json")
+    u = sub.add_parser(
+        "upload",
+        help="upload a mesh (POST /objects); prints its id, extents, hulls as JSON",
+        description=f"Upload a mesh file ({', '.join(MESH_TYPES)}); grasp it by the id it prints.",
+    )
+    u.add_argument("file", help=f"a mesh file: {', '.join(MESH_TYPES)}")
+    u.add_argument(
+        "--size", type=float, help="its longest extent after scaling, metres (default: file units)"
+    )
+    u.add_argument("--up", choices=MESH_UP, help="the file's up axis (default: y for .glb/.obj, z for .stl)")
     b = sub.add_parser(
         "batch",
         help="grasps for every row of a CSV",
         description="A header row names the columns: "
         + ", ".join(BATCH_COLUMNS)
-        + " (shape required, and scale or the shape's size, radius, height; size and orientation:"
+        + " (shape, and scale or the shape's size, radius, height; or mesh: an uploaded mesh's id, or a"
+        " mesh file's path relative to the CSV with size its longest extent and up; size and orientation:"
         " numbers separated by spaces in one cell; metres, radians; name: the output file's).",
     )
     b.add_argument("csv")
@@ -310,7 +405,13 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("policies", help="list the server's policies")
     sub.add_parser("health", help="the server's readiness")
     a = ap.parse_args(argv)
-    commands = {"grasp": cmd_grasp, "batch": cmd_batch, "policies": cmd_policies, "health": cmd_health}
+    commands = {
+        "grasp": cmd_grasp,
+        "upload": cmd_upload,
+        "batch": cmd_batch,
+        "policies": cmd_policies,
+        "health": cmd_health,
+    }
     try:
         with GraspClient(a.url, api_key=a.api_key) as c:
             return commands[a.cmd](c, a)

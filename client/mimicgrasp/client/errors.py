@@ -13,6 +13,11 @@ class ConnectionFailed(MimicGraspClientError):
     """The server could not be reached (after the retries)."""
 
 
+class MeshFileError(MimicGraspClientError, ValueError):
+    """A mesh the SDK will not send: no such file, a suffix other than .glb, .obj or .stl, or
+    an upload parameter out of its domain (raised before any request)."""
+
+
 class APIError(MimicGraspClientError):
     """The server answered with an error status."""
 
@@ -33,7 +38,8 @@ class AuthenticationError(APIError):
 
 
 class NotFound(APIError):
-    """404, e.g. an unknown policy."""
+    """404, e.g. an unknown policy, or a mesh id this replica does not hold (problem type
+    ``.../unknown-object``: the SDK re-uploads a mesh it sent and retries once on its own)."""
 
 
 class NotAcceptable(APIError):
