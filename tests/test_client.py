@@ -666,3 +666,20 @@ def test_the_cli_uploads_grasps_and_batches_meshes(
     written = sorted(p.name for p in (tmp_path / "out").iterdir())
     assert written == [f"0002_mesh_{info['id'][:8]}.json", "abs.json", "rel.json"]
     assert "3 succeeded, 0 failed" in capsys.readouterr().out
+
+
+def test_the_heldout_meshes_are_the_manifests() -> None:
+    """The committed held-out files are the bytes bench/fetch_meshes.py extracts (sha256 in
+    the manifest), at least 20 of them, in all three upload formats, each with its source."""
+    manifest = json.loads((HELDOUT / "heldout.json").read_text())
+    meshes = manifest["meshes"]
+    assert len(meshes) >= 20 and {m["format"] for m in meshes} == {"obj", "stl", "glb"}
+    types = {"obj": "model/obj", "stl": "model/stl", "glb": "model/gltf-binary"}
+    for m in meshes:
+        data = (HELDOUT / m["file"]).read_bytes()
+        assert hashlib.sha256(data).hexdigest() == m["sha256"] and len(data) == m["bytes"], m["name"]
+        assert m["source"] in manifest["sources"] and m["path"] and m["licence"]
+        assert m["content_type"] == types[m["format"]]
+        assert m["up"] in ("y", "z") and 0.015 <= m["size_m"] <= 0.25
+    assert sum(m["bytes"] for m in meshes) < 8_000_000
+    assert "Held out" in (HELDOUT / "README.md").read_text()
