@@ -683,3 +683,29 @@ def test_the_heldout_meshes_are_the_manifests() -> None:
         assert m["up"] in ("y", "z") and 0.015 <= m["size_m"] <= 0.25
     assert sum(m["bytes"] for m in meshes) < 8_000_000
     assert "Held out" in (HELDOUT / "README.md").read_text()
+
+
+@pytest.mark.usefixtures("objects_route")
+def test_the_readmes_mesh_example_runs(policy_dir: Path, tmp_path: Path) -> None:
+    """The README's "Your own mesh" commands as printed, with held-out files as mug.stl and
+    mug.obj, against a real server; the last line's <id> is the one the upload printed."""
+    for fmt in ("stl", "obj"):
+        path, _ = _heldout(fmt)
+        (tmp_path / f"mug.{fmt}").write_bytes(path.read_bytes())
+    lines = [ln.split("  #")[0].strip() for ln in _readme_block("Your own mesh", "sh").splitlines()]
+    with running_server(policy_dir, env=_replica_env(tmp_path / "srv")) as base:
+        bin_dir = Path(sys.executable).parent
+        env = {"MIMICGRASP_URL": base, "PATH": f"{bin_dir}:/usr/bin:/bin"}
+        outputs = []
+        for line in lines:
+            line = line.replace("localhost:8000", base.removeprefix("http://"))
+            if "<id>" in line:
+                line = line.replace("<id>", json.loads(outputs[2])["id"])
+            run = subprocess.run(
+                line, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+            )
+            assert run.returncode == 0, (line, run.stderr[-2000:])
+            outputs.append(run.stdout)
+    assert set(json.loads(outputs[0])) >= {"id", "extents", "hulls"}
+    assert (tmp_path / "mug.glb").read_bytes()[:4] == b"glTF"
+    assert json.loads(outputs[3])["request"]["object"]["mesh"] == json.loads(outputs[2])["id"]
