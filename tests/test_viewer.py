@@ -1,6 +1,7 @@
 """The web viewer as a product page, in headless Chromium over the DevTools protocol against
 uvicorn on loopback: the scene on load, playback, camera presets, the reference ghost, hand
-side and skeleton, downloads, explained metrics, screenshots that are not blank."""
+side and skeleton, downloads, explained metrics, a sized object in an orientation, a dropped
+mesh file, screenshots that are not blank."""
 
 from __future__ import annotations
 
@@ -11,9 +12,13 @@ from pathlib import Path
 
 import pytest
 
+from mimicgrasp.server.app import create_app
+from mimicgrasp.server.settings import Settings
+
 from .test_server_uvicorn import running_server
 
 ROOT = Path(__file__).resolve().parents[1]
+HELDOUT = ROOT / "tests" / "data" / "meshes"
 
 
 def test_viewer_page_interactions(policy_dir: Path, tmp_path: Path) -> None:
@@ -46,8 +51,47 @@ def test_viewer_page_interactions(policy_dir: Path, tmp_path: Path) -> None:
     left = got["left"]
     assert left["side"] == "left" and left["wrist"] and left["colours"] > 20
     assert left["status"].startswith("playing 'grasp'")
-    for name in ("view-front", "view-thumb", "view-top", "ghost-on", "left-cube"):
+    # The sized form: its inputs only, sent as asked, drawn with its extents (glTF is Y up:
+    # the box lying along world y is 12 cm along three's z, 5 cm up), resting on the table.
+    sized = got["sized"]
+    assert sized["scaleHidden"] and sized["radiusHidden"] and sized["heightShown"]
+    half = 0.5**0.5
+    assert sized["requested"]["size"] == [0.05, 0.05, 0.12]
+    assert sized["requested"]["orientation"] == pytest.approx([half, 0, 0, half], abs=1e-6)
+    assert sized["extents"] == pytest.approx([0.05, 0.05, 0.12], abs=1e-3)
+    assert sized["firstZ"] == pytest.approx(0.025, abs=1e-3)
+    assert sized["capsule"] == pytest.approx([0.04, 0.11, 0.04], abs=1e-3)  # standing: 11 cm up
+    assert (
+        sized["error"].startswith("422: ") and "object.height" in sized["error"] and "0.5" in sized["error"]
+    )
+    for name in ("view-front", "view-thumb", "view-top", "ghost-on", "left-cube", "lying-box"):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000
+
+
+def test_the_viewer_uploads_a_dropped_mesh_and_draws_it(policy_dir: Path, tmp_path: Path) -> None:
+    """A held-out STL dropped on the view: POST /objects with the size and up asked, then the
+    grasp by its id, the object drawn as the uploaded mesh with the asked longest extent."""
+    if "post" not in create_app(Settings(policies=policy_dir)).openapi()["paths"].get("/objects", {}):
+        pytest.skip("this server has no POST /objects route (issue 18 section 2) yet")
+    if shutil.which("chromium") is None:
+        pytest.fail("Debian's chromium is missing: make test installs it (make system-deps)")
+    manifest = json.loads((HELDOUT / "heldout.json").read_text())
+    entry = next(m for m in manifest["meshes"] if m["format"] == "stl")
+    mesh = HELDOUT / entry["file"]
+    script = [str(ROOT / "web" / "viewer_page.mjs")]
+    with running_server(policy_dir, env={"HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path)}) as base:
+        args = [f"{base}/", str(tmp_path), str(mesh), str(entry["size_m"]), entry["up"]]
+        out = subprocess.run(
+            ["node", *script, *args], capture_output=True, text=True, timeout=300, check=False
+        )
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["errors"] == []
+    drop = got["drop"]
+    assert drop["dragging"] and drop["meshId"] and drop["requested"]["mesh"] == drop["meshId"]
+    assert drop["meshId"] in drop["info"] and drop["status"].startswith("playing 'grasp'")
+    assert max(drop["extents"]) == pytest.approx(entry["size_m"], rel=0.02)
+    assert drop["colours"] > 20 and (tmp_path / "dropped-mesh.png").stat().st_size > 10_000
 
 
 def test_the_served_bundle_is_a_fresh_build_of_web_src(tmp_path: Path) -> None:

@@ -1,9 +1,13 @@
 // The viewer as a product page, driven in headless Chromium over the DevTools protocol
 // (playwright-core): the scene on load, playback, camera presets, ghost, side and skeleton,
-// downloads. Prints one JSON line of what it saw; screenshots go to the folder given.
+// downloads, a sized object in an orientation. Prints one JSON line of what it saw;
+// screenshots go to the folder given. With a mesh file as a third argument it only loads the
+// page and drops that file on the view (the upload, then the grasp by its id).
+import { readFileSync } from "node:fs";
+import { basename } from "node:path";
 import { chromium } from "playwright-core";
 
-const [url, folder] = process.argv.slice(2);
+const [url, folder, meshPath, meshSize, meshUp] = process.argv.slice(2);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
   args: ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--use-gl=swiftshader",
@@ -11,7 +15,10 @@ const browser = await chromium.launch({
 });
 const page = await browser.newPage({ viewport: { width: 900, height: 600 } });
 const errors = [];
-page.on("console", (m) => { if (m.type() === "error") errors.push(m.text()); });
+let expected = null; // a status the next step provokes on purpose: its "Failed to load resource" is no error
+page.on("console", (m) => {
+  if (m.type() === "error" && !(expected && m.text().includes(`status of ${expected}`))) errors.push(m.text());
+});
 page.on("pageerror", (e) => errors.push(String(e)));
 const out = { errors };
 const time = async () => Number((await page.textContent("#time")).split("/")[0]);
@@ -53,8 +60,35 @@ const scrub = (v) => page.$eval("#scrub", (el, value) => {
   el.dispatchEvent(new Event("input", { bubbles: true }));
 }, v);
 
+const lastJson = () => page.evaluate(async () => (await (await fetch(document.getElementById("dl-json").href)).json()));
+
 await page.goto(url, { waitUntil: "load" });
 await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 }); // no click: the scene on load
+if (meshPath) {
+  // Drop the file on the view, as a user drags it from their desktop.
+  await page.fill("#mesh-size", meshSize); await page.selectOption("#shape", "mesh");
+  if (meshUp) await page.selectOption("#mesh-up", meshUp);
+  const bytes = readFileSync(meshPath).toString("base64");
+  const drop = await page.evaluateHandle(([name, b64]) => {
+    const data = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+    const transfer = new DataTransfer();
+    transfer.items.add(new File([data], name));
+    return transfer;
+  }, [basename(meshPath), bytes]);
+  await page.dispatchEvent("#view", "dragover", { dataTransfer: drop });
+  const dragging = await page.evaluate(() => document.body.classList.contains("dragging"));
+  await page.dispatchEvent("#view", "drop", { dataTransfer: drop });
+  await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 });
+  await scrub(650);
+  await shot("dropped-mesh");
+  const json = await lastJson();
+  out.drop = { dragging, meshId: await page.getAttribute("body", "data-mesh-id"), info: await page.textContent("#mesh-info"),
+    extents: (await page.getAttribute("body", "data-object-extents")).split(" ").map(Number),
+    requested: json.request.object, status: await page.textContent("#status"), colours: await colours() };
+  console.log(JSON.stringify(out));
+  await browser.close();
+  process.exit(0);
+}
 out.onLoad = { status: await page.textContent("#status"), colours: await colours(),
   metrics: await page.$$eval("#metrics tr", (rows) => rows.map((r) => [r.querySelector("th small").textContent, r.querySelector("td").textContent])) };
 out.downloads = await page.evaluate(async () => {
@@ -105,5 +139,31 @@ out.left = await page.evaluate(async () => {
 await shot("left-cube");
 out.left.colours = await colours();
 out.left.status = await page.textContent("#status");
+// A sized form in an orientation: a 5 x 5 x 12 cm box turned 90 degrees about x (lying).
+await page.selectOption("#side", "right"); await page.selectOption("#shape", "box");
+out.sized = { scaleHidden: await page.isHidden("#scale"), radiusHidden: await page.isHidden("#radius") };
+await page.fill("#size-x", "0.05"); await page.fill("#size-y", "0.05"); await page.fill("#size-z", "0.12");
+await page.selectOption("#orient-axis", "x"); await page.fill("#orient-angle", "90");
+await page.click("#go");
+await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 });
+await scrub(650);
+await shot("lying-box");
+out.sized.extents = (await page.getAttribute("body", "data-object-extents")).split(" ").map(Number);
+out.sized.requested = (await lastJson()).request.object;
+out.sized.firstZ = (await lastJson()).frames.object_pos[0][2];
+// A capsule, standing; then an extent out of range: the server's problem, shown as it is.
+await page.selectOption("#shape", "capsule"); await page.fill("#orient-angle", "0");
+out.sized.heightShown = !(await page.isHidden("#height"));
+await page.fill("#radius", "0.02"); await page.fill("#height", "0.11");
+await page.click("#go");
+await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 });
+out.sized.capsule = (await page.getAttribute("body", "data-object-extents")).split(" ").map(Number);
+await page.fill("#height", "0.5");
+expected = 422;
+await page.click("#go");
+await page.waitForSelector("body[data-loaded=failed]", { timeout: 30000 });
+out.sized.error = await page.textContent("#status");
+await page.waitForTimeout(300);
+expected = null;
 console.log(JSON.stringify(out));
 await browser.close();

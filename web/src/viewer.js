@@ -1,5 +1,6 @@
-// MimicGrasp web viewer: ask the service for a grasp (GLB and JSON), play it with the
-// reference as a ghost, explain its metrics, offer both files for download.
+// MimicGrasp web viewer: ask the service for a grasp (GLB and JSON) of any object form (the
+// paper's, a sized primitive in any orientation, or an uploaded mesh: file picker or drop),
+// play it with the reference as a ghost, explain its metrics, offer both files for download.
 import * as THREE from "three";
 import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
@@ -136,13 +137,63 @@ function makeGhost(gltf, json, left) {
   return { root: copy, mixer: ghostMixer, action: ghostAction, pose: referencePose(json, bones, tracks, left) };
 }
 
+// The form each choice of #shape uses (docs/API.md "Objects"), and the inputs it shows.
+const FORMS = {
+  sphere: ["paper"], cube: ["paper"], cylinder: ["paper"],
+  box: ["size"], ellipsoid: ["size"], "sphere-r": ["radius"], "cylinder-rh": ["radius", "height"],
+  capsule: ["radius", "height"], mesh: ["mesh"],
+};
+// POST /objects' media types, by file suffix.
+const MESH_TYPES = { glb: "model/gltf-binary", obj: "model/obj", stl: "model/stl" };
+let meshId = null;
+
+function showForm() {
+  const shown = FORMS[$("shape").value];
+  for (const el of document.querySelectorAll("[data-for]")) el.hidden = !shown.includes(el.dataset.for);
+  if (shown.includes("height")) $("radius").closest("[data-for=radius]").hidden = false;
+}
+
+// A turn of angle degrees about a world axis, as the unit quaternion [x, y, z, w]; null for none.
+function orientation() {
+  const degrees = Number($("orient-angle").value);
+  if (!degrees) return null;
+  const half = (degrees * Math.PI) / 360;
+  const q = [0, 0, 0, Math.cos(half)];
+  q["xyz".indexOf($("orient-axis").value)] = Math.sin(half);
+  return q;
+}
+
+function objectOf() {
+  const choice = $("shape").value;
+  const form = FORMS[choice];
+  let object;
+  if (form.includes("paper")) object = { shape: choice, scale: Number($("scale").value) };
+  else if (form.includes("mesh")) {
+    if (!meshId) throw new Error("choose a GLB, OBJ or STL file first (or drop one on the view)");
+    object = { mesh: meshId };
+  } else {
+    object = { shape: choice.split("-")[0] };
+    if (form.includes("size")) object.size = ["x", "y", "z"].map((a) => Number($(`size-${a}`).value));
+    if (form.includes("radius")) object.radius = Number($("radius").value);
+    if (form.includes("height")) object.height = Number($("height").value);
+  }
+  const q = orientation();
+  if (q) object.orientation = q;
+  return object;
+}
+
 function request() {
   return {
-    object: { shape: $("shape").value, scale: Number($("scale").value) },
+    object: objectOf(),
     hand: { finger_scale: parseFingerScale($("finger").value), side: $("side").value },
     skeleton: $("skeleton").value,
     fps: 30,
   };
+}
+
+async function failure(res) {
+  const problem = await res.json().catch(() => ({ status: res.status, detail: res.statusText }));
+  return new Error(`${problem.status}: ${problem.detail}`);
 }
 
 async function post(body, accept) {
@@ -151,11 +202,29 @@ async function post(body, accept) {
     headers: { "Content-Type": "application/json", Accept: accept },
     body: JSON.stringify(body),
   });
-  if (!res.ok) {
-    const problem = await res.json();
-    throw new Error(`${problem.status}: ${problem.detail}`);
-  }
+  if (!res.ok) throw await failure(res);
   return res.blob();
+}
+
+// POST /objects with the file itself, then grasp it by the id the server gives.
+async function upload(file) {
+  const suffix = file.name.split(".").pop().toLowerCase();
+  const type = MESH_TYPES[suffix];
+  if (!type) throw new Error(`expected a .glb, .obj or .stl file, got '${file.name}'`);
+  const query = new URLSearchParams();
+  if ($("mesh-size").value) query.set("size", $("mesh-size").value);
+  if ($("mesh-up").value) query.set("up", $("mesh-up").value);
+  status.textContent = `uploading ${file.name}...`;
+  const res = await fetch(`/objects?${query}`, { method: "POST", headers: { "Content-Type": type }, body: file });
+  if (!res.ok) throw await failure(res);
+  const info = await res.json();
+  meshId = info.id;
+  $("mesh-info").textContent = `${file.name}: id ${info.id}, ${info.extents.map((v) => (100 * v).toFixed(1)).join(" x ")} cm, `
+    + `${info.faces} faces, ${info.hulls} hull${info.hulls === 1 ? "" : "s"}`;
+  document.body.dataset.meshId = info.id;
+  $("shape").value = "mesh";
+  showForm();
+  return grasp();
 }
 
 async function grasp() {
@@ -185,9 +254,14 @@ async function grasp() {
   applyLoop();
   action.play();
   mixer.timeScale = ghost.mixer.timeScale = Number($("speed").value);
+  // The object is the GLB's own mesh (node "object"): the primitive's or the uploaded mesh,
+  // measured as it rests at the clip's start (its pose is in the animation, not the node).
+  mixer.update(0);
   const obj = current.getObjectByName("object");
-  obj.updateWorldMatrix(true, false);
-  controls.target.copy(obj.getWorldPosition(new THREE.Vector3())).add(new THREE.Vector3(0, 0.05, 0));
+  obj.updateWorldMatrix(true, true);
+  const box = new THREE.Box3().setFromObject(obj);
+  document.body.dataset.objectExtents = box.getSize(new THREE.Vector3()).toArray().map((v) => v.toFixed(4)).join(" ");
+  controls.target.copy(box.getCenter(new THREE.Vector3())).add(new THREE.Vector3(0, 0.03, 0));
   setView(document.body.dataset.view || "thumb");
   offer("glb", glb);
   offer("json", jsonBlob);
@@ -218,7 +292,25 @@ function seek(t) {
   action.enabled = ghost.action.enabled = true;
 }
 
-$("go").addEventListener("click", () => grasp().catch((e) => (status.textContent = String(e.message || e))));
+const report = (e) => {
+  status.textContent = String(e.message || e);
+  document.body.dataset.loaded = "failed";
+};
+$("go").addEventListener("click", () => grasp().catch(report));
+$("shape").addEventListener("change", showForm);
+$("mesh-file").addEventListener("change", (e) => e.target.files[0] && upload(e.target.files[0]).catch(report));
+// Drag and drop a mesh file anywhere on the page.
+window.addEventListener("dragover", (e) => {
+  e.preventDefault();
+  document.body.classList.add("dragging");
+});
+window.addEventListener("dragleave", () => document.body.classList.remove("dragging"));
+window.addEventListener("drop", (e) => {
+  e.preventDefault();
+  document.body.classList.remove("dragging");
+  const file = e.dataTransfer && e.dataTransfer.files[0];
+  if (file) upload(file).catch(report);
+});
 $("play").addEventListener("click", () => {
   if (!action) return;
   const ended = !$("loop").checked && action.time >= action.getClip().duration - 1e-3;
@@ -255,4 +347,5 @@ renderer.setAnimationLoop(() => {
   renderer.render(scene, camera);
 });
 // The scene on load: a default grasp, so the page is never empty.
-grasp().catch((e) => (status.textContent = String(e.message || e)));
+showForm();
+grasp().catch(report);

@@ -142,7 +142,7 @@ BATCH_COLUMNS = (
 )
 _OBJECT_COLUMNS = ("shape", "mesh")  # one of them
 # A mesh file's row is checked with this id in its place until the file is uploaded.
-_PLACEHOLDER_ID = "0" * 16
+_PLACEHOLDER_ID = "0" * 32
 # Where each request field comes from (the field's dotted name in the server's problem).
 _COLUMN_OF_FIELD = {
     "object.shape": "shape",
