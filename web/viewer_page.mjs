@@ -66,7 +66,7 @@ await page.goto(url, { waitUntil: "load" });
 await page.waitForSelector("body[data-loaded=true]", { timeout: 90000 }); // no click: the scene on load
 if (meshPath) {
   // Drop the file on the view, as a user drags it from their desktop.
-  await page.fill("#mesh-size", meshSize); await page.selectOption("#shape", "mesh");
+  await page.selectOption("#shape", "mesh"); await page.fill("#mesh-size", meshSize);
   if (meshUp) await page.selectOption("#mesh-up", meshUp);
   const bytes = readFileSync(meshPath).toString("base64");
   const drop = await page.evaluateHandle(([name, b64]) => {

@@ -214,6 +214,7 @@ async function upload(file) {
   const query = new URLSearchParams();
   if ($("mesh-size").value) query.set("size", $("mesh-size").value);
   if ($("mesh-up").value) query.set("up", $("mesh-up").value);
+  document.body.dataset.loaded = "false";
   status.textContent = `uploading ${file.name}...`;
   const res = await fetch(`/objects?${query}`, { method: "POST", headers: { "Content-Type": type }, body: file });
   if (!res.ok) throw await failure(res);
