@@ -31,6 +31,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     MIMICGRASP_HOST=0.0.0.0 \
     MIMICGRASP_PORT=8000
 WORKDIR /app
+# The mesh store's mount point, the server's user's: a named volume mounted here takes this
+# owner (docs/DEPLOY.md "Mesh store").
+RUN mkdir -p /var/lib/mimicgrasp/objects && chown 10001:10001 /var/lib/mimicgrasp/objects
 USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \

@@ -4,8 +4,12 @@ services:
   grasp:
     build:
       context: .
+    volumes:
+      - objects:/var/lib/mimicgrasp/objects
     environment:
       MIMICGRASP_MAX_QUEUE: "16"
+      # Uploaded meshes (docs/DEPLOY.md "Mesh store"): one named volume, shared by the replicas.
+      MIMICGRASP_OBJECTS_DIR: /var/lib/mimicgrasp/objects
     restart: unless-stopped
     healthcheck:
       test:
@@ -46,3 +50,6 @@ services:
     stop_grace_period: 30s
     tmpfs:
       - /tmp
+
+volumes:
+  objects: {}

@@ -4,6 +4,7 @@ form of the object model, the store, and POST /objects over a real app and a rea
 from __future__ import annotations
 
 import json
+import shutil
 import struct
 import subprocess
 import sys
@@ -32,7 +33,8 @@ from mimicgrasp.server.settings import Settings
 from . import glbutil
 from .test_server_uvicorn import running_server
 
-DATA = Path(__file__).parent / "data" / "meshes"
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data" / "meshes"
 STL, OBJ, GLB = "model/stl", "model/obj", "model/gltf-binary"
 
 
@@ -451,3 +453,31 @@ def test_real_meshes_upload_and_grasp_over_uvicorn(policy_dir: Path, tmp_path: P
             x, y, z = info["extents"]
             assert np.allclose(sorted(e), sorted([x, y, z]), atol=1e-5), (name, e, info["extents"])
         assert httpx.get(f"{base}/readyz", timeout=5).status_code == 200
+
+
+def test_the_glb_of_a_mesh_passes_the_validator(client: TestClient, tmp_path: Path) -> None:
+    """Khronos' glTF validator on the GLBs of a mesh, right and left hand: no error, no warning;
+    the drawn object is the user's surface (its vertex count), not the hulls."""
+    validator = ROOT / "web" / "validate.mjs"
+    if shutil.which("node") is None or not (ROOT / "web" / "node_modules" / "gltf-validator").exists():
+        pytest.fail("the glTF validator is missing: run `make test` (it installs web/ with npm ci)")
+    info = client.post(
+        "/objects", content=_annulus().export(file_type="stl"), headers={"Content-Type": STL}
+    ).json()
+    paths = []
+    for side in ("right", "left"):
+        body = {"object": {"mesh": info["id"], "yaw": 0.3}, "hand": {"side": side}, "fps": 10}
+        r = client.post("/grasp", json=body, headers={"Accept": GLB})
+        assert r.status_code == 200, r.text
+        doc, _ = glbutil.parse(r.content)
+        mesh = next(m for m in doc["meshes"] if m["name"] == "object")
+        assert doc["accessors"][mesh["primitives"][0]["attributes"]["POSITION"]]["count"] == info["vertices"]
+        paths.append(tmp_path / f"{side}.glb")
+        paths[-1].write_bytes(r.content)
+    out = subprocess.run(
+        ["node", str(validator), *map(str, paths)], capture_output=True, text=True, check=False
+    )
+    reports = [json.loads(line) for line in out.stdout.splitlines()]
+    assert len(reports) == len(paths), out.stderr
+    for rep in reports:
+        assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, rep

@@ -28,6 +28,12 @@ spec:
           env:
             - name: MIMICGRASP_MAX_QUEUE
               value: "16"
+            # Uploaded meshes (docs/DEPLOY.md "Mesh store"): the pod's own emptyDir, bounded
+            # below its sizeLimit; a ReadWriteMany PVC here shares them between pods instead.
+            - name: MIMICGRASP_OBJECTS_DIR
+              value: /var/lib/mimicgrasp/objects
+            - name: MIMICGRASP_OBJECTS_BYTES
+              value: "536870912"
           resources:
             requests:
               cpu: "1"
@@ -55,6 +61,11 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: objects
+              mountPath: /var/lib/mimicgrasp/objects
       volumes:
         - name: tmp
           emptyDir: {}
+        - name: objects
+          emptyDir:
+            sizeLimit: 1Gi

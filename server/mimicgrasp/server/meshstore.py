@@ -2,7 +2,9 @@
 content-addressed folder, ``<id>.npz`` per canonical mesh and its hulls, kept across
 restarts, bounded in bytes with least-recently-used eviction (a file's mtime is its last
 use, so the order survives a restart). Writes are atomic (a temporary file, then a
-rename), so a crash or a refused upload leaves nothing half written.
+rename), so a crash or a refused upload leaves nothing half written. Replicas may share the
+folder (one volume): a file another one wrote is taken up when asked for, and two writing
+the same id write the same bytes.
 
 In memory beside them, aliases: the id that one exact upload (its bytes, media type and
 query) became, so that a repeat upload is answered without reading the mesh again.
@@ -62,7 +64,7 @@ class MeshStore:
 
     def __contains__(self, ident: str) -> bool:
         with self._lock:
-            return ident in self._sizes
+            return ident in self._sizes or self._adopt(ident)
 
     def _path(self, ident: str) -> Path:
         return self.folder / f"{ident}{_SUFFIX}"
@@ -70,7 +72,7 @@ class MeshStore:
     def use(self, ident: str) -> bool:
         """Whether ``ident`` is held; if so it is now the most recently used."""
         with self._lock:
-            if ident not in self._sizes:
+            if ident not in self._sizes and not self._adopt(ident):
                 return False
             self._sizes.move_to_end(ident)
         try:
@@ -80,11 +82,25 @@ class MeshStore:
             return False
         return True
 
+    def _adopt(self, ident: str) -> bool:
+        """(Under the lock.) A file of ``ident`` that another replica sharing the folder
+        wrote: counted here from now on."""
+        if not meshes.valid_id(ident):
+            return False
+        try:
+            size = self._path(ident).stat().st_size
+        except OSError:
+            return False
+        self._sizes[ident] = size
+        self.bytes += size
+        self._evict()
+        return ident in self._sizes
+
     def get(self, ident: str) -> MeshAsset | None:
         """The stored asset (now the most recently used), or None where it is not held or
         its file no longer reads (then it is dropped)."""
         with self._lock:
-            if ident not in self._sizes:
+            if ident not in self._sizes and not self._adopt(ident):
                 return None
             self._sizes.move_to_end(ident)
         path = self._path(ident)
