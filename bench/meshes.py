@@ -78,7 +78,9 @@ def repeat_uploads(policies: Path, body: bytes, other: bytes, repeats: int) -> d
                     times.append(time.perf_counter() - t)
                     if r.status_code != 200 or r.json()["id"] != first.json()["id"]:
                         raise SystemExit(f"repeat ({name}): {r.status_code} {r.text[:200]}")
-                out[f"repeat, {name}, ms (median)"] = 1000 * statistics.median(times)
+                # The first: read and canonicalised (no decomposition); the rest: by its bytes.
+                out[f"repeat, {name}, first, ms"] = 1000 * times[0]
+                out[f"repeat, {name}, ms (median of {repeats})"] = 1000 * statistics.median(times)
             return out
 
 

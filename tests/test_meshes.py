@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 import trimesh
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mimicgrasp import wire
 from mimicgrasp.core import env, meshes
@@ -481,3 +483,27 @@ def test_the_glb_of_a_mesh_passes_the_validator(client: TestClient, tmp_path: Pa
     assert len(reports) == len(paths), out.stderr
     for rep in reports:
         assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, rep
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    body=st.one_of(
+        st.binary(max_size=400),
+        st.builds(
+            lambda n, tail: b"\0" * 80 + struct.pack("<I", n) + tail,
+            st.integers(0, 9),
+            st.binary(max_size=500),
+        ),
+        st.text(alphabet="vf 0123456789.-e\n/", max_size=300).map(str.encode),
+    ),
+    media=st.sampled_from([STL, OBJ, GLB]),
+)
+def test_any_body_is_an_object_or_a_4xx_problem(client: TestClient, body: bytes, media: str) -> None:
+    """Arbitrary bytes of each type (raw, binary-STL-shaped, OBJ-like text): a 201/200 with
+    finite extents, or a 4xx problem; never a 500, and the server stays ready."""
+    r = client.post("/objects", content=body, headers={"Content-Type": media})
+    assert r.status_code in (200, 201) or 400 <= r.status_code < 500, r.text
+    if r.status_code < 300:
+        assert all(np.isfinite(r.json()["extents"]))
+    else:
+        assert r.headers["content-type"] == "application/problem+json"

@@ -374,10 +374,13 @@ def load(
     if not len(faces):
         raise InvalidMeshError("no face is left after removing degenerate ones; expected a surface")
     points = q * QUANTUM_M
-    extents = points.max(axis=0) - points.min(axis=0)
+    extents = np.round(points.max(axis=0) - points.min(axis=0), 9)  # (whole micrometres)
     hull = _hull(points)
     _check_extents(extents)
-    faces, watertight, volume = _orient(q, faces)
+    try:
+        faces, watertight, volume = _orient(q, faces)
+    except Exception as exc:  # trimesh's repair on a surface it cannot orient
+        raise InvalidMeshError(f"could not orient the mesh's faces: {str(exc)[:160]}") from exc
     params = {"max_hulls": limits.max_hulls, "coacd": COACD_PARAMS}
     ident = mesh_id(q, faces, params)
     held = known(ident) if known is not None else None
