@@ -165,10 +165,17 @@ def test_each_bad_upload_is_refused_in_the_core(case: str, body: bytes, media: s
         meshes.load(body, media)
 
 
-def test_too_many_faces_is_refused_with_the_bound() -> None:
+def test_too_many_faces_are_decimated_to_the_bound() -> None:
     body = trimesh.creation.icosphere(subdivisions=3, radius=0.05).export(file_type="stl")
-    with pytest.raises(InvalidMeshError, match="1280 faces, at most 1000"):
-        meshes.load(body, STL, limits=meshes.MeshLimits(max_faces=1000))
+    a = meshes.load(body, STL, limits=meshes.MeshLimits(max_faces=1000))
+    assert 900 <= len(a.faces) <= 1000 and a.info()["decimated_from"] == 1280
+    assert np.allclose(a.extents, 0.1, atol=0.004) and a.hulls
+    assert (
+        meshes.load(
+            body, STL, limits=meshes.MeshLimits(max_faces=1000), known=lambda i: a if i == a.id else None
+        ).id
+        == a.id
+    )
 
 
 # -- the mesh form of the object model ---------------------------------------------------------
@@ -326,6 +333,8 @@ def test_each_bad_upload_is_a_4xx_problem_and_nothing_is_stored(
         ({"Content-Type": "model/stl"}, "?size=0.5", 422, "size"),
         ({"Content-Type": "model/stl"}, "?size=nan", 422, "size"),
         ({"Content-Type": "model/stl"}, "?up=x", 422, "up"),
+        ({"Content-Type": "model/stl"}, "?sise=0.1", 422, "sise"),
+        ({"Content-Type": "model/stl"}, "?size=0.1&size=0.2", 422, "more than once"),
     ],
 )
 def test_a_wrong_type_or_query_is_refused(

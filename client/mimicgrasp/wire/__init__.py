@@ -276,6 +276,9 @@ class ObjectInfo(BaseModel):
     format: str = Field(description="glb, obj or stl: the format it was uploaded as.")
     up: str = Field(description="The file's up axis that was turned to Z (y or z).")
     size: float | None = Field(description="The longest extent asked for, metres; null: the file's units.")
+    decimated_from: int | None = Field(
+        None, description="The upload's triangles where there were more than the limit (then decimated)."
+    )
 
 
 class PolicyRef(BaseModel):

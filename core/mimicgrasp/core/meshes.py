@@ -54,7 +54,7 @@ class MeshLimits:
     """The bounds of one upload (the server's settings carry them)."""
 
     max_bytes: int = 16 << 20
-    max_faces: int = 200_000
+    max_faces: int = 50_000  # more are decimated to this many (quadric decimation)
     decompose_s: float = 30.0  # wall clock: twice the one-core target, for a loaded replica
     max_hulls: int = 16
 
@@ -115,6 +115,7 @@ class MeshAsset:
             "format": self.source.get("format"),
             "up": self.source.get("up"),
             "size": self.source.get("size"),
+            "decimated_from": self.source.get("decimated_from"),
         }
 
     def to_bytes(self) -> bytes:
@@ -237,17 +238,13 @@ def _check_stl(data: bytes) -> None:
         )
 
 
-def _check_raw(v: np.ndarray, f: np.ndarray, limits: MeshLimits) -> None:
+def _check_raw(v: np.ndarray, f: np.ndarray) -> None:
     if not np.isfinite(v).all():
         bad = int((~np.isfinite(v)).any(axis=1).sum())
         raise InvalidMeshError(f"{bad} of {len(v)} vertices are NaN or infinite; expected finite coordinates")
     if len(f) and (f.min() < 0 or f.max() >= len(v)):
         raise InvalidMeshError(
             f"faces index vertex {int(f.max())} of a list of {len(v)}; expected indices below {len(v)}"
-        )
-    if len(f) > limits.max_faces:
-        raise InvalidMeshError(
-            f"the mesh has {len(f)} faces, at most {limits.max_faces} are taken; decimate it first"
         )
 
 
@@ -369,8 +366,13 @@ def load(
     if len(data) > limits.max_bytes:
         raise InvalidMeshError(f"the body has {len(data)} bytes, at most {limits.max_bytes} are taken")
     v, f = _read(data, fmt)
-    _check_raw(v, f, limits)
-    q, faces = _canonical(_place(v, axis, size), f)
+    _check_raw(v, f)
+    placed = _place(v, axis, size)
+    decimated_from = None
+    if len(f) > limits.max_faces:
+        decimated_from = len(f)
+        placed, f = _decimate(placed, f, limits.max_faces)
+    q, faces = _canonical(placed, f)
     if not len(faces):
         raise InvalidMeshError("no face is left after removing degenerate ones; expected a surface")
     points = q * QUANTUM_M
@@ -400,8 +402,28 @@ def load(
         watertight=watertight,
         volume=volume if watertight else float(hull.volume),
         convex=convex,
-        source={"format": fmt, "up": axis, "size": size},
+        source={"format": fmt, "up": axis, "size": size, "decimated_from": decimated_from},
     )
+
+
+def _decimate(v: np.ndarray, f: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh decimated to ``count`` faces (quadric error, fast-simplification through
+    trimesh: deterministic); refused where that cannot be done."""
+    import trimesh
+
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out = trimesh.Trimesh(v, f, process=False).simplify_quadric_decimation(face_count=count)
+    except Exception as exc:
+        raise InvalidMeshError(
+            f"the mesh has {len(f)} faces, more than the {count} taken, and could not be decimated "
+            f"({str(exc)[:120]}); decimate it first"
+        ) from exc
+    faces = np.asarray(out.faces, dtype=np.int64)
+    if not 0 < len(faces) <= count:
+        raise InvalidMeshError(f"the mesh has {len(f)} faces, at most {count} are taken; decimate it first")
+    return np.asarray(out.vertices, dtype=np.float64), faces
 
 
 # -- convex decomposition ---------------------------------------------------------------------

@@ -219,6 +219,28 @@ def mesh_store(state: StateDep) -> MeshStore:
 StoreDep = Annotated[MeshStore, Depends(mesh_store)]
 
 
+def only_query(*names: str) -> Any:
+    """A dependency: any query parameter but ``names`` is a 422 naming it (as GET /grasp's)."""
+
+    async def check(request: Request) -> None:
+        unknown = [k for k in request.query_params if k not in names]
+        if unknown:
+            expected = ", ".join(names) or "none"
+            raise RequestValidationError(
+                [
+                    {
+                        "type": "extra_forbidden",
+                        "loc": ("query", k),
+                        "msg": f"unknown parameter; expected {expected}",
+                        "input": request.query_params[k],
+                    }
+                    for k in unknown
+                ]
+            )
+
+    return Depends(check)
+
+
 def require_mesh(state: State, ident: str) -> None:
     """A mesh this replica holds (now its most recently used); else 404 of its own type."""
     if state.meshes is None or not state.meshes.use(ident):
@@ -279,6 +301,7 @@ IdPath = Annotated[str, Path(pattern=MESH_ID_PATTERN, description="The id POST /
         **_object_responses(400, 401, 413, 415, 422, 503),
     },
     openapi_extra=_MESH_BODY,
+    dependencies=[only_query("size", "up")],
 )
 async def post_object(
     request: Request, state: StateDep, store: StoreDep, size: SizeQuery = None, up: UpQuery = None
@@ -314,7 +337,10 @@ async def post_object(
 
 
 @objects_router.get(
-    "/objects/{mesh_id}", response_model=ObjectInfo, responses=_object_responses(400, 401, 404, 422)
+    "/objects/{mesh_id}",
+    response_model=ObjectInfo,
+    responses=_object_responses(400, 401, 404, 422),
+    dependencies=[only_query()],
 )
 async def get_object(mesh_id: IdPath, state: StateDep, store: StoreDep) -> Response:
     """The mesh an upload became, as POST /objects answered it."""

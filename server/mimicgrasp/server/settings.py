@@ -43,7 +43,9 @@ class Settings(BaseSettings):
         description="bytes of stored meshes at most; past it the least recently used go",
     )
     mesh_max_bytes: int = Field(16 << 20, ge=1024, description="largest mesh upload (413 past it)")
-    mesh_max_faces: int = Field(200_000, ge=4, description="most triangles an uploaded mesh may have")
+    mesh_max_faces: int = Field(
+        50_000, ge=100, description="most triangles a mesh keeps; more are decimated to this many"
+    )
     mesh_decompose_s: float = Field(
         30.0, gt=0, description="time limit (wall clock) of a non-convex mesh's convex decomposition"
     )
