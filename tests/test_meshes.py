@@ -38,6 +38,8 @@ from .test_server_uvicorn import running_server
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data" / "meshes"
 STL, OBJ, GLB = "model/stl", "model/obj", "model/gltf-binary"
+# Decompositions here are not timed (bench/meshes.py is): a loaded test machine may be slow.
+SLOW = meshes.MeshLimits(decompose_s=600)
 
 
 def _annulus() -> trimesh.Trimesh:
@@ -82,21 +84,26 @@ def test_a_real_mesh_has_one_id_in_every_format_and_every_process() -> None:
     in a fresh interpreter (nothing of the process enters the digest)."""
     data = (DATA / "pybullet_motor_cover.stl").read_bytes()
     raw = trimesh.load(trimesh.util.wrap_as_stream(data), file_type="stl")
+    first = meshes.load(data, STL, size=0.08, limits=SLOW)
+
+    def same(ident: str) -> meshes.MeshAsset | None:  # (an equal id skips the decomposition)
+        return first if ident == first.id else None
+
     ids = {
-        meshes.load(data, STL, size=0.08).id,
-        meshes.load(_y_up(raw).export(file_type="obj").encode(), OBJ, size=0.08).id,
-        meshes.load(_glb(_y_up(raw)), GLB, size=0.08).id,
+        first.id,
+        meshes.load(_y_up(raw).export(file_type="obj").encode(), OBJ, size=0.08, limits=SLOW, known=same).id,
+        meshes.load(_glb(_y_up(raw)), GLB, size=0.08, limits=SLOW, known=same).id,
     }
     code = (
-        "import sys; from mimicgrasp.core import meshes; "
-        "print(meshes.load(sys.stdin.buffer.read(), 'model/stl', size=0.08).id)"
+        "import sys; from mimicgrasp.core import meshes; limits = meshes.MeshLimits(decompose_s=600); "
+        "print(meshes.load(sys.stdin.buffer.read(), 'model/stl', size=0.08, limits=limits).id)"
     )
     other = subprocess.run([sys.executable, "-c", code], input=data, capture_output=True, check=True)
     assert ids == {other.stdout.decode().strip()}
 
 
 def test_a_non_convex_mesh_becomes_several_hulls_and_a_convex_one_one() -> None:
-    ring = meshes.load(_annulus().export(file_type="stl"), STL)
+    ring = meshes.load(_annulus().export(file_type="stl"), STL, limits=SLOW)
     assert not ring.convex and 2 <= len(ring.hulls) <= meshes.MeshLimits().max_hulls
     # The hulls cover the ring and none fills its hole.
     pts = np.vstack(ring.hulls)
@@ -107,8 +114,13 @@ def test_a_non_convex_mesh_becomes_several_hulls_and_a_convex_one_one() -> None:
     assert len(meshes.load(trimesh.creation.icosphere(radius=0.03).export(file_type="stl"), STL).hulls) == 1
 
 
+def test_a_decomposition_past_its_time_bound_is_refused() -> None:
+    with pytest.raises(InvalidMeshError, match=r"longer than 0\.05 s"):
+        meshes.load(_annulus().export(file_type="stl"), STL, limits=meshes.MeshLimits(decompose_s=0.05))
+
+
 def test_the_stored_form_reads_back_the_same() -> None:
-    a = meshes.load(_annulus().export(file_type="stl"), STL)
+    a = meshes.load(_annulus().export(file_type="stl"), STL, limits=SLOW)
     b = meshes.MeshAsset.from_bytes(a.to_bytes())
     assert b.info() == a.info()
     assert np.array_equal(b.vertices, a.vertices) and np.array_equal(b.faces, a.faces)
@@ -167,12 +179,15 @@ def test_each_bad_upload_is_refused_in_the_core(case: str, body: bytes, media: s
 
 def test_too_many_faces_are_decimated_to_the_bound() -> None:
     body = trimesh.creation.icosphere(subdivisions=3, radius=0.05).export(file_type="stl")
-    a = meshes.load(body, STL, limits=meshes.MeshLimits(max_faces=1000))
+    a = meshes.load(body, STL, limits=meshes.MeshLimits(max_faces=1000, decompose_s=600))
     assert 900 <= len(a.faces) <= 1000 and a.info()["decimated_from"] == 1280
     assert np.allclose(a.extents, 0.1, atol=0.004) and a.hulls
     assert (
         meshes.load(
-            body, STL, limits=meshes.MeshLimits(max_faces=1000), known=lambda i: a if i == a.id else None
+            body,
+            STL,
+            limits=meshes.MeshLimits(max_faces=1000, decompose_s=600),
+            known=lambda i: a if i == a.id else None,
         ).id
         == a.id
     )
@@ -183,7 +198,7 @@ def test_too_many_faces_are_decimated_to_the_bound() -> None:
 
 @pytest.fixture(scope="module")
 def ring() -> meshes.MeshAsset:
-    asset = meshes.load(_annulus().export(file_type="stl"), STL)
+    asset = meshes.load(_annulus().export(file_type="stl"), STL, limits=SLOW)
     meshes.REGISTRY.put(asset)
     return asset
 
@@ -437,7 +452,7 @@ def _object_extents(glb: bytes) -> np.ndarray:
 
 
 def test_real_meshes_upload_and_grasp_over_uvicorn(policy_dir: Path, tmp_path: Path) -> None:
-    env_ = {"MIMICGRASP_OBJECTS_DIR": str(tmp_path)}
+    env_ = {"MIMICGRASP_OBJECTS_DIR": str(tmp_path), "MIMICGRASP_MESH_DECOMPOSE_S": "600"}
     with running_server(policy_dir, env=env_) as base:
         for name, media, size, up in REAL:
             query = f"size={size}" + (f"&up={up}" if up else "")

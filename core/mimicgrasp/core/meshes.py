@@ -310,6 +310,15 @@ def _orient(q: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, bool, float]:
     return faces, watertight, volume
 
 
+def _check_solid(points: np.ndarray) -> None:
+    """Points that span three dimensions (their centred singular values), before any hull."""
+    if len(points) >= 4:
+        sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+        if sv[2] > 1e-9 * sv[0]:
+            return
+    raise InvalidMeshError(f"the mesh has no volume: its {len(points)} points lie in one plane or line")
+
+
 def _hull(points: np.ndarray) -> Any:
     import trimesh
 
@@ -377,7 +386,7 @@ def load(
         raise InvalidMeshError("no face is left after removing degenerate ones; expected a surface")
     points = q * QUANTUM_M
     extents = np.round(points.max(axis=0) - points.min(axis=0), 9)  # (whole micrometres)
-    hull = _hull(points)
+    _check_solid(points)
     _check_extents(extents)
     try:
         faces, watertight, volume = _orient(q, faces)
@@ -388,6 +397,7 @@ def load(
     held = known(ident) if known is not None else None
     if held is not None:
         return held
+    hull = _hull(points)
     convex = watertight and volume >= CONVEX_VOLUME_RATIO * float(hull.volume)
     if convex:
         hulls: tuple[np.ndarray, ...] = (np.asarray(hull.vertices, dtype=np.float64),)
