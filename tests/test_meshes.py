@@ -4,6 +4,7 @@ form of the object model, the store, and POST /objects over a real app and a rea
 from __future__ import annotations
 
 import json
+import shutil
 import struct
 import subprocess
 import sys
@@ -16,6 +17,8 @@ import numpy as np
 import pytest
 import trimesh
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mimicgrasp import wire
 from mimicgrasp.core import env, meshes
@@ -32,8 +35,11 @@ from mimicgrasp.server.settings import Settings
 from . import glbutil
 from .test_server_uvicorn import running_server
 
-DATA = Path(__file__).parent / "data" / "meshes"
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data" / "meshes"
 STL, OBJ, GLB = "model/stl", "model/obj", "model/gltf-binary"
+# Decompositions here are not timed (bench/meshes.py is): a loaded test machine may be slow.
+SLOW = meshes.MeshLimits(decompose_s=600)
 
 
 def _annulus() -> trimesh.Trimesh:
@@ -78,21 +84,26 @@ def test_a_real_mesh_has_one_id_in_every_format_and_every_process() -> None:
     in a fresh interpreter (nothing of the process enters the digest)."""
     data = (DATA / "pybullet_motor_cover.stl").read_bytes()
     raw = trimesh.load(trimesh.util.wrap_as_stream(data), file_type="stl")
+    first = meshes.load(data, STL, size=0.08, limits=SLOW)
+
+    def same(ident: str) -> meshes.MeshAsset | None:  # (an equal id skips the decomposition)
+        return first if ident == first.id else None
+
     ids = {
-        meshes.load(data, STL, size=0.08).id,
-        meshes.load(_y_up(raw).export(file_type="obj").encode(), OBJ, size=0.08).id,
-        meshes.load(_glb(_y_up(raw)), GLB, size=0.08).id,
+        first.id,
+        meshes.load(_y_up(raw).export(file_type="obj").encode(), OBJ, size=0.08, limits=SLOW, known=same).id,
+        meshes.load(_glb(_y_up(raw)), GLB, size=0.08, limits=SLOW, known=same).id,
     }
     code = (
-        "import sys; from mimicgrasp.core import meshes; "
-        "print(meshes.load(sys.stdin.buffer.read(), 'model/stl', size=0.08).id)"
+        "import sys; from mimicgrasp.core import meshes; limits = meshes.MeshLimits(decompose_s=600); "
+        "print(meshes.load(sys.stdin.buffer.read(), 'model/stl', size=0.08, limits=limits).id)"
     )
     other = subprocess.run([sys.executable, "-c", code], input=data, capture_output=True, check=True)
     assert ids == {other.stdout.decode().strip()}
 
 
 def test_a_non_convex_mesh_becomes_several_hulls_and_a_convex_one_one() -> None:
-    ring = meshes.load(_annulus().export(file_type="stl"), STL)
+    ring = meshes.load(_annulus().export(file_type="stl"), STL, limits=SLOW)
     assert not ring.convex and 2 <= len(ring.hulls) <= meshes.MeshLimits().max_hulls
     # The hulls cover the ring and none fills its hole.
     pts = np.vstack(ring.hulls)
@@ -103,8 +114,13 @@ def test_a_non_convex_mesh_becomes_several_hulls_and_a_convex_one_one() -> None:
     assert len(meshes.load(trimesh.creation.icosphere(radius=0.03).export(file_type="stl"), STL).hulls) == 1
 
 
+def test_a_decomposition_past_its_time_bound_is_refused() -> None:
+    with pytest.raises(InvalidMeshError, match=r"longer than 0\.05 s"):
+        meshes.load(_annulus().export(file_type="stl"), STL, limits=meshes.MeshLimits(decompose_s=0.05))
+
+
 def test_the_stored_form_reads_back_the_same() -> None:
-    a = meshes.load(_annulus().export(file_type="stl"), STL)
+    a = meshes.load(_annulus().export(file_type="stl"), STL, limits=SLOW)
     b = meshes.MeshAsset.from_bytes(a.to_bytes())
     assert b.info() == a.info()
     assert np.array_equal(b.vertices, a.vertices) and np.array_equal(b.faces, a.faces)
@@ -161,10 +177,20 @@ def test_each_bad_upload_is_refused_in_the_core(case: str, body: bytes, media: s
         meshes.load(body, media)
 
 
-def test_too_many_faces_is_refused_with_the_bound() -> None:
+def test_too_many_faces_are_decimated_to_the_bound() -> None:
     body = trimesh.creation.icosphere(subdivisions=3, radius=0.05).export(file_type="stl")
-    with pytest.raises(InvalidMeshError, match="1280 faces, at most 1000"):
-        meshes.load(body, STL, limits=meshes.MeshLimits(max_faces=1000))
+    a = meshes.load(body, STL, limits=meshes.MeshLimits(max_faces=1000, decompose_s=600))
+    assert 900 <= len(a.faces) <= 1000 and a.info()["decimated_from"] == 1280
+    assert np.allclose(a.extents, 0.1, atol=0.004) and a.hulls
+    assert (
+        meshes.load(
+            body,
+            STL,
+            limits=meshes.MeshLimits(max_faces=1000, decompose_s=600),
+            known=lambda i: a if i == a.id else None,
+        ).id
+        == a.id
+    )
 
 
 # -- the mesh form of the object model ---------------------------------------------------------
@@ -172,7 +198,7 @@ def test_too_many_faces_is_refused_with_the_bound() -> None:
 
 @pytest.fixture(scope="module")
 def ring() -> meshes.MeshAsset:
-    asset = meshes.load(_annulus().export(file_type="stl"), STL)
+    asset = meshes.load(_annulus().export(file_type="stl"), STL, limits=SLOW)
     meshes.REGISTRY.put(asset)
     return asset
 
@@ -322,6 +348,8 @@ def test_each_bad_upload_is_a_4xx_problem_and_nothing_is_stored(
         ({"Content-Type": "model/stl"}, "?size=0.5", 422, "size"),
         ({"Content-Type": "model/stl"}, "?size=nan", 422, "size"),
         ({"Content-Type": "model/stl"}, "?up=x", 422, "up"),
+        ({"Content-Type": "model/stl"}, "?sise=0.1", 422, "sise"),
+        ({"Content-Type": "model/stl"}, "?size=0.1&size=0.2", 422, "more than once"),
     ],
 )
 def test_a_wrong_type_or_query_is_refused(
@@ -424,7 +452,7 @@ def _object_extents(glb: bytes) -> np.ndarray:
 
 
 def test_real_meshes_upload_and_grasp_over_uvicorn(policy_dir: Path, tmp_path: Path) -> None:
-    env_ = {"MIMICGRASP_OBJECTS_DIR": str(tmp_path)}
+    env_ = {"MIMICGRASP_OBJECTS_DIR": str(tmp_path), "MIMICGRASP_MESH_DECOMPOSE_S": "600"}
     with running_server(policy_dir, env=env_) as base:
         for name, media, size, up in REAL:
             query = f"size={size}" + (f"&up={up}" if up else "")
@@ -451,3 +479,55 @@ def test_real_meshes_upload_and_grasp_over_uvicorn(policy_dir: Path, tmp_path: P
             x, y, z = info["extents"]
             assert np.allclose(sorted(e), sorted([x, y, z]), atol=1e-5), (name, e, info["extents"])
         assert httpx.get(f"{base}/readyz", timeout=5).status_code == 200
+
+
+def test_the_glb_of_a_mesh_passes_the_validator(client: TestClient, tmp_path: Path) -> None:
+    """Khronos' glTF validator on the GLBs of a mesh, right and left hand: no error, no warning;
+    the drawn object is the user's surface (its vertex count), not the hulls."""
+    validator = ROOT / "web" / "validate.mjs"
+    if shutil.which("node") is None or not (ROOT / "web" / "node_modules" / "gltf-validator").exists():
+        pytest.fail("the glTF validator is missing: run `make test` (it installs web/ with npm ci)")
+    info = client.post(
+        "/objects", content=_annulus().export(file_type="stl"), headers={"Content-Type": STL}
+    ).json()
+    paths = []
+    for side in ("right", "left"):
+        body = {"object": {"mesh": info["id"], "yaw": 0.3}, "hand": {"side": side}, "fps": 10}
+        r = client.post("/grasp", json=body, headers={"Accept": GLB})
+        assert r.status_code == 200, r.text
+        doc, _ = glbutil.parse(r.content)
+        mesh = next(m for m in doc["meshes"] if m["name"] == "object")
+        assert doc["accessors"][mesh["primitives"][0]["attributes"]["POSITION"]]["count"] == info["vertices"]
+        paths.append(tmp_path / f"{side}.glb")
+        paths[-1].write_bytes(r.content)
+    out = subprocess.run(
+        ["node", str(validator), *map(str, paths)], capture_output=True, text=True, check=False
+    )
+    reports = [json.loads(line) for line in out.stdout.splitlines()]
+    assert len(reports) == len(paths), out.stderr
+    for rep in reports:
+        assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, rep
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    body=st.one_of(
+        st.binary(max_size=400),
+        st.builds(
+            lambda n, tail: b"\0" * 80 + struct.pack("<I", n) + tail,
+            st.integers(0, 9),
+            st.binary(max_size=500),
+        ),
+        st.text(alphabet="vf 0123456789.-e\n/", max_size=300).map(str.encode),
+    ),
+    media=st.sampled_from([STL, OBJ, GLB]),
+)
+def test_any_body_is_an_object_or_a_4xx_problem(client: TestClient, body: bytes, media: str) -> None:
+    """Arbitrary bytes of each type (raw, binary-STL-shaped, OBJ-like text): a 201/200 with
+    finite extents, or a 4xx problem; never a 500, and the server stays ready."""
+    r = client.post("/objects", content=body, headers={"Content-Type": media})
+    assert r.status_code in (200, 201) or 400 <= r.status_code < 500, r.text
+    if r.status_code < 300:
+        assert all(np.isfinite(r.json()["extents"]))
+    else:
+        assert r.headers["content-type"] == "application/problem+json"

@@ -2,7 +2,8 @@
 check it, decompose it into convex hulls for the physics, and name it by a digest.
 
 - ``load(data, media_type, size=, up=)`` -> ``MeshAsset``: the canonical mesh (Z up, metres,
-  centred on its bounding box, the longest extent ``size``), its hulls and its id.
+  centred on its bounding box, the longest extent ``size``), its hulls (``decompose.py``)
+  and its id.
 - ``REGISTRY``: the assets this process holds, by id, and the sources (the server's store)
   that load one it does not; ``ObjectSpec(shape="mesh", mesh=id)`` resolves through it.
 
@@ -16,10 +17,7 @@ import hashlib
 import io
 import json
 import math
-import os
 import re
-import subprocess  # decompose runs this package's own module  # nosec B404
-import sys
 import threading
 import warnings
 from collections import OrderedDict
@@ -29,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from .decompose import COACD_PARAMS, decompose
 from .errors import InvalidMeshError, UnknownMeshError
 
 # The media types of an upload and the format each names (docs/API.md "Objects: meshes").
@@ -54,31 +53,9 @@ class MeshLimits:
     """The bounds of one upload (the server's settings carry them)."""
 
     max_bytes: int = 16 << 20
-    max_faces: int = 200_000
+    max_faces: int = 50_000  # more are decimated to this many (quadric decimation)
     decompose_s: float = 30.0  # wall clock: twice the one-core target, for a loaded replica
     max_hulls: int = 16
-
-
-# CoACD's parameters (github.com/SarahWeiii/CoACD, its README "Parameters"), chosen for time:
-# every mesh is first remeshed as a manifold on a 20-voxel grid (its defaults: only when not
-# manifold, 50 voxels), so the cost no longer grows with the upload's faces; a concavity
-# threshold of 0.2 (default 0.05: a hand needs no finer pieces), 300 samples per part and a
-# short tree search (10 nodes, 20 iterations, depth 2; defaults 20, 150, 3). A 20k-face torus
-# takes about 4 s of one core (bench/meshes.py; the defaults took over 40 s for an 864-face
-# mug). Hulls are decimated to 64 vertices: plenty for a fingertip, cheap for MuJoCo.
-COACD_PARAMS: dict[str, Any] = {
-    "threshold": 0.2,
-    "preprocess_mode": "on",
-    "preprocess_resolution": 20,
-    "resolution": 300,
-    "mcts_nodes": 10,
-    "mcts_iterations": 20,
-    "mcts_max_depth": 2,
-    "merge": True,
-    "decimate": True,
-    "max_ch_vertex": 64,
-    "seed": 0,
-}
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,6 +92,7 @@ class MeshAsset:
             "format": self.source.get("format"),
             "up": self.source.get("up"),
             "size": self.source.get("size"),
+            "decimated_from": self.source.get("decimated_from"),
         }
 
     def to_bytes(self) -> bytes:
@@ -237,17 +215,13 @@ def _check_stl(data: bytes) -> None:
         )
 
 
-def _check_raw(v: np.ndarray, f: np.ndarray, limits: MeshLimits) -> None:
+def _check_raw(v: np.ndarray, f: np.ndarray) -> None:
     if not np.isfinite(v).all():
         bad = int((~np.isfinite(v)).any(axis=1).sum())
         raise InvalidMeshError(f"{bad} of {len(v)} vertices are NaN or infinite; expected finite coordinates")
     if len(f) and (f.min() < 0 or f.max() >= len(v)):
         raise InvalidMeshError(
             f"faces index vertex {int(f.max())} of a list of {len(v)}; expected indices below {len(v)}"
-        )
-    if len(f) > limits.max_faces:
-        raise InvalidMeshError(
-            f"the mesh has {len(f)} faces, at most {limits.max_faces} are taken; decimate it first"
         )
 
 
@@ -313,6 +287,15 @@ def _orient(q: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, bool, float]:
     return faces, watertight, volume
 
 
+def _check_solid(points: np.ndarray) -> None:
+    """Points that span three dimensions (their centred singular values), before any hull."""
+    if len(points) >= 4:
+        sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+        if sv[2] > 1e-9 * sv[0]:
+            return
+    raise InvalidMeshError(f"the mesh has no volume: its {len(points)} points lie in one plane or line")
+
+
 def _hull(points: np.ndarray) -> Any:
     import trimesh
 
@@ -369,20 +352,29 @@ def load(
     if len(data) > limits.max_bytes:
         raise InvalidMeshError(f"the body has {len(data)} bytes, at most {limits.max_bytes} are taken")
     v, f = _read(data, fmt)
-    _check_raw(v, f, limits)
-    q, faces = _canonical(_place(v, axis, size), f)
+    _check_raw(v, f)
+    placed = _place(v, axis, size)
+    decimated_from = None
+    if len(f) > limits.max_faces:
+        decimated_from = len(f)
+        placed, f = _decimate(placed, f, limits.max_faces)
+    q, faces = _canonical(placed, f)
     if not len(faces):
         raise InvalidMeshError("no face is left after removing degenerate ones; expected a surface")
     points = q * QUANTUM_M
-    extents = points.max(axis=0) - points.min(axis=0)
-    hull = _hull(points)
+    extents = np.round(points.max(axis=0) - points.min(axis=0), 9)  # (whole micrometres)
+    _check_solid(points)
     _check_extents(extents)
-    faces, watertight, volume = _orient(q, faces)
+    try:
+        faces, watertight, volume = _orient(q, faces)
+    except Exception as exc:  # trimesh's repair on a surface it cannot orient
+        raise InvalidMeshError(f"could not orient the mesh's faces: {str(exc)[:160]}") from exc
     params = {"max_hulls": limits.max_hulls, "coacd": COACD_PARAMS}
     ident = mesh_id(q, faces, params)
     held = known(ident) if known is not None else None
     if held is not None:
         return held
+    hull = _hull(points)
     convex = watertight and volume >= CONVEX_VOLUME_RATIO * float(hull.volume)
     if convex:
         hulls: tuple[np.ndarray, ...] = (np.asarray(hull.vertices, dtype=np.float64),)
@@ -397,60 +389,28 @@ def load(
         watertight=watertight,
         volume=volume if watertight else float(hull.volume),
         convex=convex,
-        source={"format": fmt, "up": axis, "size": size},
+        source={"format": fmt, "up": axis, "size": size, "decimated_from": decimated_from},
     )
 
 
-# -- convex decomposition ---------------------------------------------------------------------
+def _decimate(v: np.ndarray, f: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh decimated to ``count`` faces (quadric error, fast-simplification through
+    trimesh: deterministic); refused where that cannot be done."""
+    import trimesh
 
-
-def decompose(vertices: np.ndarray, faces: np.ndarray, limits: MeshLimits) -> tuple[np.ndarray, ...]:
-    """CoACD's convex pieces (at most ``limits.max_hulls``), each its vertices float [k, 3] m.
-
-    It runs in a child process on one thread: the time bound can stop it (a C call in this
-    process could not be), and a crash in it is a refused upload, not a lost server."""
-    payload = io.BytesIO()
-    np.savez(payload, vertices=vertices, faces=faces, max_hulls=np.array(limits.max_hulls))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     try:
-        done = subprocess.run(  # fixed argv, data on stdin  # nosec B603
-            [sys.executable, "-m", "mimicgrasp.core.meshes"],
-            input=payload.getvalue(),
-            capture_output=True,
-            timeout=limits.decompose_s,
-            env=env,
-            check=False,
-        )
-    except subprocess.TimeoutExpired as exc:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out = trimesh.Trimesh(v, f, process=False).simplify_quadric_decimation(face_count=count)
+    except Exception as exc:
         raise InvalidMeshError(
-            f"the convex decomposition took longer than {limits.decompose_s} s; "
-            "upload a simpler mesh (fewer faces, fewer concave parts)"
+            f"the mesh has {len(f)} faces, more than the {count} taken, and could not be decimated "
+            f"({str(exc)[:120]}); decimate it first"
         ) from exc
-    if done.returncode != 0:
-        why = done.stderr.decode(errors="replace").strip().splitlines()[-1:] or ["no message"]
-        raise InvalidMeshError(f"the convex decomposition failed on this mesh: {why[0][:200]}")
-    with np.load(io.BytesIO(done.stdout), allow_pickle=False) as z:
-        hulls = tuple(z[f"hull{k}"] for k in range(len(z.files)))
-    if not hulls:
-        raise InvalidMeshError("the convex decomposition found no piece with volume")
-    return hulls
-
-
-def _decompose_here(vertices: np.ndarray, faces: np.ndarray, max_hulls: int) -> list[np.ndarray]:
-    import coacd
-
-    coacd.set_log_level("error")
-    parts = coacd.run_coacd(coacd.Mesh(vertices, faces), max_convex_hull=max_hulls, **COACD_PARAMS)
-    return [np.asarray(v, dtype=np.float64) for v, _ in parts if len(v) >= 4]
-
-
-def _main() -> None:
-    """The child process of ``decompose``: the mesh as .npz on stdin, the hulls on stdout."""
-    with np.load(io.BytesIO(sys.stdin.buffer.read()), allow_pickle=False) as z:
-        hulls = _decompose_here(z["vertices"], z["faces"], int(z["max_hulls"]))
-    out = io.BytesIO()
-    np.savez(out, **{f"hull{k}": h for k, h in enumerate(hulls)})  # type: ignore[arg-type]
-    sys.stdout.buffer.write(out.getvalue())
+    faces = np.asarray(out.faces, dtype=np.int64)
+    if not 0 < len(faces) <= count:
+        raise InvalidMeshError(f"the mesh has {len(f)} faces, at most {count} are taken; decimate it first")
+    return np.asarray(out.vertices, dtype=np.float64), faces
 
 
 # -- the registry -----------------------------------------------------------------------------
@@ -508,7 +468,3 @@ REGISTRY = MeshRegistry()
 def resolve(mesh_id: str) -> MeshAsset:
     """The asset of an id, from the process's registry."""
     return REGISTRY.get(mesh_id)
-
-
-if __name__ == "__main__":
-    _main()
