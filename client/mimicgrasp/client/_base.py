@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 import os
 import random
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from email.utils import parsedate_to_datetime
@@ -20,6 +19,7 @@ from pydantic import ValidationError
 
 from mimicgrasp.wire import (
     ALL_SHAPES,
+    UNKNOWN_OBJECT_PROBLEM,
     Frames,
     GraspRequest,
     GraspResponse,
@@ -40,7 +40,6 @@ MESH_TYPES = {".glb": "model/gltf-binary", ".obj": "model/obj", ".stl": "model/s
 MESH_UP = ("y", "z")
 # The problem type's last segment (after its last "/" or ":", URL or URN alike) of a grasp
 # naming a mesh this replica does not hold.
-UNKNOWN_OBJECT = "unknown-object"
 FingerScale = float | Sequence[float] | Sequence[Sequence[float]]
 # What ``grasp`` takes as its object: a shape's name (with scale or its size keywords), a
 # mesh file's path (.glb, .obj, .stl: uploaded first), or a whole ``Object``
@@ -276,10 +275,9 @@ class BaseClient:
 
     def reupload_for(self, exc: APIError, req: GraspRequest) -> Upload | None:
         """The upload to send again when a grasp's mesh is unknown to the replica that
-        answered (404, problem type ``.../unknown-object`` or ``...:unknown-object``) and this
-        client sent it."""
-        kind = re.split(r"[/:]", str(exc.problem.get("type") or ""))[-1]
-        if exc.status != 404 or kind != UNKNOWN_OBJECT or req.object.mesh is None:
+        answered (404 of the wire's problem type UNKNOWN_OBJECT_PROBLEM) and this client
+        sent it."""
+        if exc.status != 404 or exc.problem.get("type") != UNKNOWN_OBJECT_PROBLEM or req.object.mesh is None:
             return None
         return self._uploads.get(req.object.mesh)
 
