@@ -249,8 +249,8 @@ GENERAL_DISTIL = TrainConfig(
     task=GENERAL_TASK,
     obs_layout="general",
     teacher="size-bands",
-    total_steps=2_000_000,
-    max_minutes=10.0,
+    total_steps=4_000_000,
+    max_minutes=25.0,
 )
 GENERAL = replace(
     GENERAL_DISTIL,
@@ -368,14 +368,16 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         from_sizes_grip("large", "ours-track", (1.05, 1.35), 10.0),
     ),
     "general-distil": (
-        "The default's first stage: one network distils the size-band policy by DAgger (10 min).",
+        "The default: one network distils the size-band policy by DAgger over the general task (25 min).",
         # The teacher is the size-band composition shipped before one network did; its states
         # are the general task's, which widens it (docs/TRAINING.md "Distillation").
         GENERAL_DISTIL,
     ),
     "general": (
-        "The default's second stage: PPO over every object form and hand, from general-distil.",
-        # At the distilled network's own pace: a small step, so the warm start is not lost.
+        "PPO over every object form and hand, from general-distil (not yet in the default's chain).",
+        # Measured: over 180 updates (21 min) from a 10-minute distillation its training episodes
+        # fell from 56% to 28% hold (docs/TRAINING.md "The default chain"), so the default's
+        # chain ends at the distillation until this stage improves on it.
         GENERAL,
     ),
     "paper-ours": (
@@ -411,8 +413,8 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 # before it (init_from names it). The last stage's network is the policy.
 CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": (
-        "The default policy: general-distil, then general (45 min); evaluated and exported.",
-        ("general-distil", "general"),
+        "The default policy: general-distil (25 min); evaluated and exported.",
+        ("general-distil",),
     ),
     "smoke-chain": (
         "CI smoke of the chain: a distillation and a PPO stage of a few steps each.",
