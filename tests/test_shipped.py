@@ -12,8 +12,7 @@ from mimicgrasp.core.hand import HAND_PRESETS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
-from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
-from mimicgrasp.trainer.config import PRESETS, preset_of
+from mimicgrasp.trainer.config import CHAINS, PRESETS, preset_of
 from mimicgrasp.trainer.evaluate import components
 
 POLICIES = Path(__file__).resolve().parents[1] / "policies"
@@ -27,8 +26,8 @@ def test_shipped_policy_loads_and_has_a_card(name: str) -> None:
     meta = policy.info.metadata
     assert int(meta["training_steps"]) > 100_000
     assert (POLICIES / f"{name}.md").read_text().strip()  # the card GET /policies serves
-    # Every shipped policy is what presets train: `mimicgrasp-train <preset>` remakes each of
-    # its runs (and `mimicgrasp-compose` a composition of them, docs/TRAINING.md).
+    # Every shipped policy is what presets train: `mimicgrasp-train <preset>` (or the chain that
+    # names it, `mimicgrasp-train default`) remakes it (docs/TRAINING.md).
     for part in components(meta):
         assert preset_of(json.loads(part["training_config"])) is not None, part["name"]
 
@@ -61,10 +60,9 @@ SMALL_AND_LARGE = [("sphere", 0.3), ("cylinder", 0.3), ("cube", 0.4), ("cylinder
 
 @pytest.mark.parametrize(("shape", "scale"), SMALL_AND_LARGE)
 def test_default_policy_holds_small_and_large_objects(shape: str, scale: float) -> None:
-    """The 3 cm ball, the 2.1 cm cylinder, the 3.2 cm cube and the 8.4 cm cylinder: the
-    stage-4 run alone (the default's policy inside its size band) held none of the first two
-    and the last; below and above the band the default has runs of their own
-    (docs/TRAINING.md "Composition")."""
+    """The 3 cm ball, the 2.1 cm cylinder, the 3.2 cm cube and the 8.4 cm cylinder: one run
+    of the size-band teacher alone held none of the first two and the last (docs/TRAINING.md
+    "The size-band teacher")."""
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), seed=0)
     assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0
@@ -83,21 +81,22 @@ def test_default_policy_pinches_small_objects(shape: str) -> None:
     assert res.metrics.sim == 1.0
 
 
-def test_the_default_pinches_exactly_where_the_wrist_does() -> None:
-    parts = components(OnnxPolicy(POLICIES / "default.onnx").info.metadata)
-    bands = {p["scale_band"][0] for p in parts if isinstance(p["scale_band"], list)}
-    assert bands == {PINCH_BELOW_SCALE}
-    below = [preset_of(json.loads(p["training_config"])) for p in parts if p["scale_band"] == "below"]
-    # One run below the band, of a preset trained on the pinched sizes only.
-    [name] = below
-    assert PRESETS[name][1].task.scale_range[1] < PINCH_BELOW_SCALE
+def test_the_default_is_one_network_trained_by_its_chain() -> None:
+    """No gate: one network of the general observation layout, whose metadata names the
+    stages of `mimicgrasp-train default` (config.CHAINS), each a preset."""
+    meta = OnnxPolicy(POLICIES / "default.onnx").info.metadata
+    assert "components" not in meta
+    assert [s["preset"] for s in json.loads(meta["stages"])] == list(CHAINS["default"][1])
+    assert (
+        OnnxPolicy(POLICIES / "default.onnx").layout.name == PRESETS[CHAINS["default"][1][-1]][1].obs_layout
+    )
+    assert preset_of(json.loads(meta["training_config"])) == CHAINS["default"][1][-1]
 
 
 @pytest.mark.parametrize(("hand", "shape", "scale"), [("long", "cylinder", 0.5), ("short", "cylinder", 1.0)])
 def test_default_policy_holds_what_the_retargeted_hands_dropped(hand: str, shape: str, scale: float) -> None:
-    """The long hand's 3.5 cm and the short hand's 7 cm cylinder: the stage-4 run alone dropped
-    both; for every hand but the standard one the default's band is the hands run
-    (docs/TRAINING.md "Composition")."""
+    """The long hand's 3.5 cm and the short hand's 7 cm cylinder, which one run of the
+    size-band teacher alone dropped (docs/TRAINING.md "The size-band teacher")."""
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), HAND_PRESETS[hand], seed=0)
     assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0

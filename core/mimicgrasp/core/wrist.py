@@ -48,7 +48,7 @@ WRAP_RADIUS_M = 0.0375
 # Objects below this size factor are pinched instead of wrapped: their centre sits at the
 # pinch point (below), between the thumb and index fingertips of the reference's closed pose,
 # where those two close on it within a few hundredths of a rad^2 of that pose (DESIGN.md
-# "Wrist"). The lower edge of the default policy's core band (compose.py) is the same lambda.
+# "Wrist"). The lower edge of the size-band teacher's core band (trainer teachers) is the same.
 PINCH_BELOW_SCALE = 0.475
 
 

@@ -57,7 +57,7 @@ class TaskConfig:
     large_setting: str = ""
     """Reward setting of the episodes with lambda above large_from; empty: the run's setting."""
     large_from: float = 1.075
-    """lambda above which large_setting applies (the default's band edge, compose.py)."""
+    """lambda above which large_setting applies (the size-band teacher's band edge)."""
 
 
 def episode_setting(task: TaskConfig, setting: str, scale: float) -> str:
@@ -212,7 +212,7 @@ SIZES_GRIP = replace(OURS_GRIP, name="sizes-grip", max_minutes=13.0, init_from="
 
 def from_sizes_grip(name: str, setting: str, scale_range: tuple[float, float], minutes: float) -> TrainConfig:
     """A stage from the sizes-grip run over one lambda range, seed 1: the default's runs
-    outside its core band (compose.py)."""
+    outside its core band (the size-band teacher, teachers/size-bands.md)."""
     task = replace(OURS_TASK, scale_range=scale_range)
     return replace(
         SIZES_GRIP,
@@ -302,13 +302,13 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # The three earlier stages were trained with the wrist placement that put small
         # objects 3 mm under the palm (docs/DESIGN.md "Wrist"); this one, at a fifth of the
         # ours run's step size, adapts the grasp to the wrap's depth: the default's run inside its size
-        # band for the standard hand (compose.py).
+        # band for the standard hand (the size-band teacher).
         OURS_WRAP,
     ),
     "sizes": (
         "Stage 2 with the current wrist: every shape, size and hand, from paper-ours (13 min).",
         # The first stage of the chain trained from the start with the current wrist placement.
-        # With sizes-grip, the default's policy outside its core size band (compose.py).
+        # With sizes-grip, the default's policy outside its core size band (the size-band teacher).
         replace(OURS_STAGE2, name="sizes", max_minutes=13.0),
     ),
     "sizes-grip": (
@@ -340,7 +340,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         "The ours-wrap grasp fine-tuned on smaller, larger and uneven hands (8 min).",
         # From the ours-wrap run: three episodes in four get a randomised hand, six
         # in ten of those a whole hand of one scale; lambda only over the band where the
-        # default uses this run, for the hands other than the standard one (compose.py).
+        # default uses this run, for the hands other than the standard one (the size-band teacher).
         replace(
             OURS_WRAP,
             name="hands",
@@ -358,13 +358,13 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "small-2": (
         "The small run's pinch trained 8 min more, seed 2.",
-        # The default's policy below its core band (compose.py).
+        # The default's policy below its core band (the size-band teacher).
         replace(SMALL, name="small-2", max_minutes=8.0, seed=2, init_from="small"),
     ),
     "large": (
         "The sizes-grip grasp fine-tuned on the objects above lambda 1.05 (10 min).",
         # From sizes-grip with half the adaptive weight (ours-track), lambda in [1.05, 1.35]:
-        # the default's policy above its core band for the standard hand (compose.py).
+        # the default's policy above its core band for the standard hand (the size-band teacher).
         from_sizes_grip("large", "ours-track", (1.05, 1.35), 10.0),
     ),
     "general-distil": (

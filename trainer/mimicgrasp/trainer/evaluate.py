@@ -586,7 +586,8 @@ def _run_words(cfg: dict[str, object], where: str) -> str:
 
 
 def components(metadata: dict[str, str]) -> list[dict[str, Any]]:
-    """The runs in an exported policy: its components if composed (compose.py), else itself
+    """The runs in an exported policy: its components if composed (the size-band teacher's
+    file, docs/TRAINING.md "The size-band teacher"), else itself
     (with the band lambda covers entirely). Each names its lambda band ("scale_band": [lo, hi],
     "outside", "below", "above" or "all") and the hands it acts for ("hands": "standard",
     "retargeted" or "all"; compositions written before the hand gate have none, so "all")."""
@@ -639,7 +640,7 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
         lines.append(
             f"- composed of {len(parts)} runs in one graph, chosen by the object's size lambda"
             + (" and the hand's size" if any(p["hands"] != "all" for p in parts) else "")
-            + ' (`mimicgrasp-compose`, docs/TRAINING.md "Composition"), with the reward settings'
+            + ' (docs/TRAINING.md "The size-band teacher"), with the reward settings'
             + f" `{meta.get('reward_setting', '?')}` between them:"
         )
     if "stages" not in meta:
@@ -656,9 +657,10 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
             *(f"  - preset `{st['preset']}`: {st['steps']:,} steps in {st['minutes']} min" for st in stages),
             f"- observation layout `{cfg.get('obs_layout', 'paper')}`; reward settings "
             f"`{meta.get('reward_setting', '?')}`; objects: {', '.join(task.get('shapes', []))} with lambda "
-            f"in {task.get('scale_range')} and sized primitives in {task.get('sized_share', 0):.0%} of "
-            f"episodes; randomised hands (finger scales {task.get('finger_scale_range')}) in "
-            f"{task.get('hand_randomisation', 0):.0%}",
+            f"in {task.get('scale_range')}, procedural objects in {task.get('procedural_share', 0):.0%} of "
+            f"episodes and sized primitives in {task.get('sized_share', 0):.0%} of the rest; the planner's "
+            f"approaches in {task.get('approach_share', 0):.0%}; randomised hands (finger scales "
+            f"{task.get('finger_scale_range')}) in {task.get('hand_randomisation', 0):.0%}",
         ]
     lines.append(f"- the results below measured with code {measured_with}")
     lines += [

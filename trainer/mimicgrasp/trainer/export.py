@@ -52,7 +52,7 @@ def _layout(model: ActorCritic | torch.nn.Module) -> Layout:
 
 def _exported(model: ActorCritic | torch.nn.Module) -> torch.nn.Module:
     """What the graph holds: a trained model's deterministic policy, or a module that is one
-    already (compose.ComposedPolicy)."""
+    already."""
     return (DeterministicPolicy(model) if isinstance(model, ActorCritic) else model).eval()
 
 
