@@ -119,7 +119,7 @@ def _lowest_over_rollout(obj: ObjectSpec, a: ap.Approach) -> tuple[float, float]
     """m: the lowest point of any hand geom above the table top over a real closed-loop
     rollout of the shipped default policy, and the object's lift (mm)."""
     pol = OnnxPolicy(DEFAULT_POLICY)
-    state, obs = env.reset(np.random.default_rng(0), obj, HAND, approach=a)
+    state, obs = env.reset(np.random.default_rng(0), obj, HAND, approach=a, layout=pol.layout)
     sc, d = state.scene, state.data
     lowest = math.inf
     pol.reset()

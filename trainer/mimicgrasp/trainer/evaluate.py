@@ -87,6 +87,7 @@ OBJECTS: dict[str, ObjectSpec] = {
 }
 
 
+EVAL_DECOMPOSE_S = 600.0  # s: the convex decomposition's wall-clock bound for a manifest's mesh
 MESH_KEY = "mesh:"  # a Cell.obj naming a file of a mesh manifest: "mesh:<path>"
 
 
@@ -119,7 +120,10 @@ def read_manifest(path: Path) -> list[MeshEntry]:
 @functools.cache
 def _mesh_object(path: str, size: float, up: str, content_type: str) -> ObjectSpec:
     """The mesh object of a manifest's file, registered in this process (once)."""
-    asset = meshes.load(Path(path).read_bytes(), content_type, size=size, up=up)
+    # Not a request: the decomposition may take what a loaded machine needs (the server's
+    # bound is a setting; an evaluation's is this).
+    limits = meshes.MeshLimits(decompose_s=EVAL_DECOMPOSE_S)
+    asset = meshes.load(Path(path).read_bytes(), content_type, size=size, up=up, limits=limits)
     meshes.REGISTRY.put(asset)
     return ObjectSpec(shape=MESH, mesh=asset.id)
 
