@@ -55,7 +55,7 @@ def _opt(**values: float) -> Cut:
     return apply
 
 
-def _geom(name: str, **values: int) -> Cut:
+def _geom(name: str, **values: float) -> Cut:
     def apply(m: mujoco.MjModel) -> None:
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
         for key, v in values.items():
@@ -66,6 +66,11 @@ def _geom(name: str, **values: int) -> Cut:
 
 def _sleep(m: mujoco.MjModel) -> None:
     m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+
+
+def _refsafe_off(m: mujoco.MjModel) -> None:
+    # MuJoCo clamps a contact's time constant to at least twice the timestep unless told not to
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_REFSAFE)
 
 
 def _both(*cuts: Cut) -> Cut:
@@ -103,6 +108,14 @@ CUTS: dict[str, Cut] = {
     "current + ls_tolerance 0.1": _opt(ls_tolerance=0.1),
     "current + impratio 5": _opt(impratio=5.0),
     "current + no hand-table contact": _geom("table", conaffinity=2),
+    # the timestep on top of what ships, the contacts' 4 ms time constant kept or clamped
+    "current + 4 ms x 5": _opt(timestep=0.004),
+    "current + 4 ms x 5, refsafe off": _both(_opt(timestep=0.004), _refsafe_off),
+    "current + 5 ms x 4, refsafe off": _both(_opt(timestep=0.005), _refsafe_off),
+    "current + 10 ms x 2, refsafe off": _both(_opt(timestep=0.010), _refsafe_off),
+    # the object's stiffer contact parameters alone (a finger's are MuJoCo's defaults, and a
+    # contact mixes the two geoms' by solmix, 1:1 today)
+    "current + 4 ms x 5, object's contacts": _both(_opt(timestep=0.004), _geom("object", priority=1)),
 }
 
 

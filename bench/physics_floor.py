@@ -24,7 +24,6 @@ import platform
 import statistics
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -77,23 +76,6 @@ def server_cpu(port: int) -> float:
     return sum(procs[p][1] for p in tree) / os.sysconf("SC_CLK_TCK")
 
 
-@contextlib.contextmanager
-def _code_of(tree: Path | None) -> Iterator[None]:
-    """Processes started in the block import the project from ``tree`` (None: this one)."""
-    if tree is None:
-        yield
-        return
-    before = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = ":".join(str(tree / p) for p in ("core", "trainer", "server", "client"))
-    try:
-        yield
-    finally:
-        if before is None:
-            del os.environ["PYTHONPATH"]
-        else:
-            os.environ["PYTHONPATH"] = before
-
-
 def latency(
     policies: Path, requests: int, before: Path | None
 ) -> dict[str, tuple[float, float, float, float]]:
@@ -106,10 +88,10 @@ def latency(
     with contextlib.ExitStack() as stack:
         bases = {}
         for name, tree in trees.items():
-            with _code_of(tree):
-                bases[name] = stack.enter_context(
-                    served.server(policies, 1, concurrency=1, cache_entries=0, core=core)  # type: ignore[attr-defined]
-                )
+            served_policies = policies if tree is None else tree / "policies"  # each its own
+            bases[name] = stack.enter_context(
+                served.server(served_policies, concurrency=1, cache=False, core=core, tree=tree)
+            )
         allowed = os.sched_getaffinity(0)
         os.sched_setaffinity(0, {core})
         clients = {k: stack.enter_context(httpx.Client(base_url=b, timeout=60)) for k, b in bases.items()}

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import mujoco
 
-TIMESTEP_S = 0.002  # physics step
-SUBSTEPS = 10  # physics steps per control step
+TIMESTEP_S = 0.004  # physics step (docs/DESIGN.md "Physics cost": 4 ms, not 2)
+SUBSTEPS = 5  # physics steps per control step
 CONTROL_DT_S = TIMESTEP_S * SUBSTEPS  # 50 Hz: one policy action, one reference frame
 
 # Divergence guard: a finger joint turning faster than this, or any non-finite state, means

@@ -53,10 +53,14 @@ CYLINDER_LENGTH_RATIO = 20.0 / 7.0  # length / diameter: a 7 x 20 cm bottle at l
 DENSITY_KG_M3 = 300.0  # light wood / a hollow plastic toy
 FRICTION = (1.0, 0.005, 0.0001)  # sliding, torsional, rolling (skin on wood, dry)
 OBJECT_CONDIM = 4  # sliding + torsional friction: a held object cannot spin in place
-# Stiffer contacts than MuJoCo's default (timeconst 0.02 s): a 0.004 s time constant (twice the
-# timestep, the stable minimum) keeps fingers from sinking into the object under grip force.
-CONTACT_SOLREF = (0.004, 1.0)
+# Stiffer contacts than MuJoCo's default (timeconst 0.02 s): an 8 ms time constant (twice the
+# 4 ms timestep, the least MuJoCo allows) keeps fingers from sinking into the object under
+# grip force. The object's geoms take precedence (OBJECT_PRIORITY) in every contact they make,
+# with a finger or the table, so these are its contacts' parameters, not an even mix with the
+# other geom's defaults (docs/DESIGN.md "Physics cost").
+CONTACT_SOLREF = (0.008, 1.0)
 CONTACT_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+OBJECT_PRIORITY = 1
 
 SCALE_MIN = 0.25  # the paper tested 0.3 and 1.2; we accept a margin around them
 SCALE_MAX = 1.5
@@ -383,6 +387,7 @@ def _add_object_geom(body: mujoco.MjsBody, obj: ObjectSpec, name: str, **shape: 
         density=DENSITY_KG_M3,
         friction=list(FRICTION),
         condim=OBJECT_CONDIM,
+        priority=OBJECT_PRIORITY,
         solref=list(CONTACT_SOLREF),
         solimp=list(CONTACT_SOLIMP),
         contype=OBJECT_CONTYPE if obj.solid else 0,

@@ -59,6 +59,10 @@ def core_contract(reference: Reference | None = None, layout: Layout = PAPER) ->
     }
 
 
+# The contract's keys that name the physics under the control steps.
+PHYSICS_KEYS = frozenset({"physics_dt", "substeps"})
+
+
 def file_sha256(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -142,8 +146,16 @@ class OnnxPolicy:
     server parallelises across requests, not inside one tiny MLP)."""
 
     def __init__(
-        self, path: str | os.PathLike[str], *, threads: int = 1, reference: Reference | None = None
+        self,
+        path: str | os.PathLike[str],
+        *,
+        threads: int = 1,
+        reference: Reference | None = None,
+        unchecked: frozenset[str] = frozenset(),
     ) -> None:
+        """``unchecked``: keys of ``core_contract()`` not compared (a distillation teacher's
+        physics step, PHYSICS_KEYS: it labels states at the control rate, whatever physics
+        lies under them)."""
         import onnxruntime as ort  # the runtime is only needed where policies run
 
         p = Path(path)
@@ -169,7 +181,8 @@ class OnnxPolicy:
         meta = self._session.get_modelmeta().custom_metadata_map
         found = {k[len(PREFIX) :]: v for k, v in meta.items() if k.startswith(PREFIX)}
         self.layout = _layout_of(p.name, found)
-        _check_contract(p.name, found, core_contract(reference, self.layout))
+        expected = {k: v for k, v in core_contract(reference, self.layout).items() if k not in unchecked}
+        _check_contract(p.name, found, expected)
         self._check_io(p.name)
         # The file name is the policy's name (what requests use); the metadata keeps the run's.
         self.info = PolicyInfo(p.stem, str(p), sha, found, digest_recorded=want is not None)

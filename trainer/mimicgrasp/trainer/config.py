@@ -165,8 +165,10 @@ class TrainConfig:
     distillation stage; it falls linearly to 0 at the last."""
     teacher_buffer: int = 8
     """Updates of labelled states the distillation regresses on (DAgger's aggregate, bounded)."""
-    torch_threads: int = 1
-    """Torch intra-op threads in the learner."""
+    torch_threads: int = 0
+    """Torch intra-op threads while learning, when the workers wait for the learner (0: every
+    core this process may use, 1.6x one on 2 cores); collection runs torch on one thread,
+    beside the workers."""
     progress: bool = True
     """Show a progress bar."""
 

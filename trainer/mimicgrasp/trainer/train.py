@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from mimicgrasp.core.observation import is_prefix, layout_named
-from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.parallel import available_cores
+from mimicgrasp.core.policy import PHYSICS_KEYS, OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS
 
@@ -73,7 +74,9 @@ class Teacher:
     def of(cfg: TrainConfig) -> Teacher | None:
         if not cfg.teacher:
             return None
-        policy = OnnxPolicy(teacher_path(cfg.teacher))
+        # A teacher may have been trained at another physics step: it labels states at the
+        # control rate (docs/TRAINING.md "Distillation").
+        policy = OnnxPolicy(teacher_path(cfg.teacher), unchecked=PHYSICS_KEYS)
         student = layout_named(cfg.obs_layout)
         if not is_prefix(policy.layout, student):
             raise ValueError(
@@ -254,7 +257,7 @@ def train(cfg: TrainConfig) -> Path:
     """Run one training; returns the run folder (log.csv, checkpoint.pt, config.json)."""
     check_settings(cfg)
     seed_everything(cfg.seed)
-    torch.set_num_threads(cfg.torch_threads)
+    learn_threads = cfg.torch_threads or available_cores()
     run = Path(cfg.out_dir) / cfg.name
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
@@ -296,7 +299,9 @@ def train(cfg: TrainConfig) -> Path:
                 group["lr"] = cfg.ppo.learning_rate * (1 - update / n_updates)
             if teacher is not None:  # the teacher's share falls linearly to 0
                 teacher.mix = cfg.teacher_mix * (1 - update / max(1, n_updates - 1))
+            torch.set_num_threads(1)  # collection: the workers have the cores
             obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale, teacher)
+            torch.set_num_threads(learn_threads)  # learning: the workers wait
             if teacher is None:
                 stats = learn(model, opt, buf, obs, cfg)
             else:
