@@ -40,7 +40,7 @@ from mimicgrasp.core.config import CONTROL_DT_S
 from mimicgrasp.core.errors import SimulationDiverged
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import ObjectSpec
-from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.policy import PHYSICS_KEYS, OnnxPolicy
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.trainer.evaluate import TARGET_GROUPS, hand_of
 
@@ -56,21 +56,21 @@ def _opt(**values: float) -> Cut:
 
 
 def _geom(name: str, **values: float) -> Cut:
+    """Set geom ``name``'s fields (``solref0``: its contacts' time constant)."""
+
     def apply(m: mujoco.MjModel) -> None:
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
         for key, v in values.items():
-            getattr(m, f"geom_{key}")[g] = v
+            if key == "solref0":
+                m.geom_solref[g, 0] = v
+            else:
+                getattr(m, f"geom_{key}")[g] = v
 
     return apply
 
 
 def _sleep(m: mujoco.MjModel) -> None:
     m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
-
-
-def _refsafe_off(m: mujoco.MjModel) -> None:
-    # MuJoCo clamps a contact's time constant to at least twice the timestep unless told not to
-    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_REFSAFE)
 
 
 def _both(*cuts: Cut) -> Cut:
@@ -81,16 +81,20 @@ def _both(*cuts: Cut) -> Cut:
     return apply
 
 
-# The settings before these cuts (config.SolverConfig as it was): dense Jacobians, 20
-# line-search iterations.
-BEFORE = _opt(jacobian=int(mujoco.mjtJacobian.mjJAC_DENSE), ls_iterations=20, tolerance=1e-8)
+# The settings before these cuts: dense Jacobians (MuJoCo's choice for this model), a 2 ms
+# step (10 a control step), and object contacts that mix the object's parameters (a 4 ms
+# time constant) 1:1 with a finger's or the table's (MuJoCo's defaults: 20 ms), 12 ms in all.
+SPARSE = _opt(jacobian=int(mujoco.mjtJacobian.mjJAC_SPARSE))
+MIXED_CONTACTS = _geom("object", priority=0, solref0=0.004)
+BEFORE = _both(_opt(jacobian=int(mujoco.mjtJacobian.mjJAC_DENSE), timestep=0.002), MIXED_CONTACTS)
+STEP_2MS = _both(SPARSE, _opt(timestep=0.002), MIXED_CONTACTS)  # the first cut kept, alone
 CUTS: dict[str, Cut] = {
     "before": BEFORE,
     "current": lambda m: None,
     # solver settings, each alone on top of "before"
     "ls_iterations 5": _both(BEFORE, _opt(ls_iterations=5)),
     "ls_iterations 10": _both(BEFORE, _opt(ls_iterations=10)),
-    "sparse jacobian": _both(BEFORE, _opt(jacobian=int(mujoco.mjtJacobian.mjJAC_SPARSE))),
+    "sparse jacobian": _both(BEFORE, SPARSE),
     "tolerance 1e-6": _both(BEFORE, _opt(tolerance=1e-6)),
     "iterations 10": _both(BEFORE, _opt(iterations=10)),
     "pyramidal cone": _both(BEFORE, _opt(cone=int(mujoco.mjtCone.mjCONE_PYRAMIDAL))),
@@ -101,21 +105,17 @@ CUTS: dict[str, Cut] = {
     "object condim 3": _both(BEFORE, _geom("object", condim=3)),
     # bodies at rest
     "sleep": _both(BEFORE, _sleep),
-    # the timestep: 4 ms x 5 physics steps a control step (the same 20 ms control step; the
-    # policies' contract records 2 ms x 10, so this cut would refuse every shipped policy)
-    "timestep 4 ms x 5": _both(BEFORE, _opt(timestep=0.004)),
+    # the timestep (the same 20 ms control step, fewer physics steps in it), on top of sparse
+    # Jacobians; a contact's time constant is at least twice the step (MuJoCo's refsafe)
+    "sparse, 2 ms x 10": STEP_2MS,
+    "sparse, 4 ms x 5": _both(STEP_2MS, _opt(timestep=0.004)),
+    "sparse, 4 ms x 5, object's contacts": _both(SPARSE, _opt(timestep=0.004)),  # = current
+    "sparse, 5 ms x 4, object's contacts": _both(SPARSE, _opt(timestep=0.005)),
+    "sparse, 10 ms x 2, object's contacts": _both(SPARSE, _opt(timestep=0.010)),
     # on top of what ships
     "current + ls_tolerance 0.1": _opt(ls_tolerance=0.1),
     "current + impratio 5": _opt(impratio=5.0),
     "current + no hand-table contact": _geom("table", conaffinity=2),
-    # the timestep on top of what ships, the contacts' 4 ms time constant kept or clamped
-    "current + 4 ms x 5": _opt(timestep=0.004),
-    "current + 4 ms x 5, refsafe off": _both(_opt(timestep=0.004), _refsafe_off),
-    "current + 5 ms x 4, refsafe off": _both(_opt(timestep=0.005), _refsafe_off),
-    "current + 10 ms x 2, refsafe off": _both(_opt(timestep=0.010), _refsafe_off),
-    # the object's stiffer contact parameters alone (a finger's are MuJoCo's defaults, and a
-    # contact mixes the two geoms' by solmix, 1:1 today)
-    "current + 4 ms x 5, object's contacts": _both(_opt(timestep=0.004), _geom("object", priority=1)),
 }
 
 
@@ -156,7 +156,9 @@ def _episode(job: tuple[str, float, str, int]) -> tuple[str, float, str, float, 
 
 @functools.lru_cache(maxsize=1)
 def _policy() -> OnnxPolicy:
-    return OnnxPolicy(os.environ.get("MIMICGRASP_CUTS_POLICY", "policies/default.onnx"))
+    # the cuts change the physics step under the policy on purpose: its own is not checked
+    path = os.environ.get("MIMICGRASP_CUTS_POLICY", "policies/default.onnx")
+    return OnnxPolicy(path, unchecked=PHYSICS_KEYS)
 
 
 def _install(cut: Cut) -> None:

@@ -20,7 +20,7 @@ from mimicgrasp.core.objects import EXTENT_MAX_M, EXTENT_MIN_M, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import rollout
-from mimicgrasp.trainer.config import PRESETS, TaskConfig
+from mimicgrasp.trainer.config import PRESETS, TaskConfig, load_teacher
 from mimicgrasp.trainer.export import export_run
 from mimicgrasp.trainer.shapes import KINDS, draw
 from mimicgrasp.trainer.train import build_model, train
@@ -132,7 +132,7 @@ def test_distillation_brings_the_student_to_its_teacher(tmp_path: Path) -> None:
     trained.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=True)["model"])
     fresh = build_model(cfg)
     fresh.norm.load_state_dict(trained.norm.state_dict())  # the same inputs, untrained actor
-    teacher = OnnxPolicy(TEACHER)
+    teacher = load_teacher(TEACHER)
     # Held-out states: the teacher's own rollout on an object of another seed.
     states = rollout(teacher, ObjectSpec("sphere", 0.8), seed=11, record_obs=True).trajectory.obs
     assert states is not None

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from mimicgrasp.core.objects import SHAPES
+from mimicgrasp.core.policy import PHYSICS_KEYS, OnnxPolicy
 from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
 
 
@@ -457,6 +458,13 @@ def teacher_path(name: str) -> Path:
     """The policy file a stage's ``teacher`` names: one of TEACHERS, else a path."""
     own = TEACHERS / f"{name}.onnx"
     return own if own.exists() else Path(name)
+
+
+def load_teacher(path: str | Path) -> OnnxPolicy:
+    """A teacher's policy (TEACHERS or a path), its physics step not checked: it labels
+    states at the control rate, and may have been trained at another step (docs/TRAINING.md
+    "Distillation")."""
+    return OnnxPolicy(path, unchecked=PHYSICS_KEYS)
 
 
 def init_checkpoint(cfg: TrainConfig) -> Path | None:

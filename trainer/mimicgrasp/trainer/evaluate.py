@@ -31,7 +31,7 @@ from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import Policy, rollout
 
-from .config import preset_of
+from .config import TEACHERS, load_teacher, preset_of
 from .version import code_version
 
 # The paper's results (METHOD section 11), fractions.
@@ -166,6 +166,7 @@ class CellResult:
     slip_mm: float
     pen_mm: float
     all_five: float
+    eta_m: float = math.nan  # eq. 16 as the paper writes it, ||dc|| m / lambda; the paper's form only
 
 
 def make_policy(spec: str) -> Policy:
@@ -173,6 +174,8 @@ def make_policy(spec: str) -> Policy:
         return ReplayPolicy()
     if spec == "curl":
         return CurlUntilContactPolicy()
+    if Path(spec).resolve().parent == TEACHERS.resolve():
+        return load_teacher(spec)  # measured at today's physics step, maybe not its own
     return OnnxPolicy(spec)
 
 
@@ -186,7 +189,13 @@ def _aggregate(cell: Cell, rs: Sequence[CellResult]) -> CellResult:
         slip_mm=float(np.mean([r.slip_mm for r in rs])),
         pen_mm=float(np.max([r.pen_mm for r in rs])),
         all_five=float(np.mean([r.all_five for r in rs])),
+        eta_m=_nanmean([r.eta_m for r in rs]),
     )
+
+
+def _nanmean(values: Sequence[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.mean(finite)) if finite else math.nan
 
 
 def run_cell(args: tuple[Cell, int]) -> CellResult:
@@ -206,6 +215,7 @@ def run_cell(args: tuple[Cell, int]) -> CellResult:
                 m.slip_mm,
                 m.max_penetration_mm,
                 float(m.all_fingertips_touched),
+                math.nan if m.eta_m_per_lambda is None else m.eta_m_per_lambda,
             )
         )
     return _aggregate(cell, episodes_)
@@ -232,16 +242,18 @@ def _mean(
 
 def _row(label: str, r: CellResult, paper: tuple[float, float] | None = None) -> str:
     p = f"{paper[0]:.2%} | {paper[1]:.2%}" if paper else "– | –"
+    eta_m = f"{r.eta_m:.2%}" if math.isfinite(r.eta_m) else "–"
     return (
-        f"| {label} | {r.sim:.2%} | {r.eta:.2%} | {p} | {r.hold:.0%} | {r.slip_mm:.1f} | {r.pen_mm:.1f} |"
-        f" {r.all_five:.0%} |"
+        f"| {label} | {r.sim:.2%} | {r.eta:.2%} | {eta_m} | {p} | {r.hold:.0%} | {r.slip_mm:.1f} |"
+        f" {r.pen_mm:.1f} | {r.all_five:.0%} |"
     )
 
 
+# eta: over the object's size (metrics.py); eta m/lambda: eq. 16 as written, the paper's unit.
 HEADER = (
-    "| | Sim | eta | paper Sim | paper eta | hold success | slip mm | max penetration mm"
+    "| | Sim | eta | eta m/lambda | paper Sim | paper eta | hold success | slip mm | max penetration mm"
     " | five-tip contact |\n"
-    "|---|---|---|---|---|---|---|---|---|"
+    "|---|---|---|---|---|---|---|---|---|---|"
 )
 
 

@@ -23,11 +23,11 @@ import torch
 
 from mimicgrasp.core.observation import is_prefix, layout_named
 from mimicgrasp.core.parallel import available_cores
-from mimicgrasp.core.policy import PHYSICS_KEYS, OnnxPolicy
+from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS
 
-from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint, teacher_path
+from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint, load_teacher, teacher_path
 from .model import ActorCritic
 from .ppo import gae, ppo_loss
 from .vecenv import TERM_NAMES, VecEnv
@@ -74,9 +74,7 @@ class Teacher:
     def of(cfg: TrainConfig) -> Teacher | None:
         if not cfg.teacher:
             return None
-        # A teacher may have been trained at another physics step: it labels states at the
-        # control rate (docs/TRAINING.md "Distillation").
-        policy = OnnxPolicy(teacher_path(cfg.teacher), unchecked=PHYSICS_KEYS)
+        policy = load_teacher(teacher_path(cfg.teacher))
         student = layout_named(cfg.obs_layout)
         if not is_prefix(policy.layout, student):
             raise ValueError(
