@@ -4,6 +4,8 @@ threads of one process."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +41,22 @@ def test_one_blas_thread_limits_blas() -> None:
     one_blas_thread()
     blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
     assert blas and all(p["num_threads"] == 1 for p in blas)
+
+
+def test_a_mimicgrasp_process_starts_no_blas_worker_thread() -> None:
+    """OpenBLAS starts its worker threads when numpy loads unless told not to beforehand; a
+    runtime limit leaves them spinning beside every rollout. Importing the core first tells it."""
+    code = "import os, mimicgrasp.core, numpy; print(len(os.listdir('/proc/self/task')))"
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    bare = subprocess.run(  # the same interpreter, no shell  # nosec B603
+        [sys.executable, "-c", code.replace("mimicgrasp.core, ", "")], env=env, capture_output=True, text=True
+    )
+    ours = subprocess.run(  # nosec B603
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    if os.cpu_count() and os.cpu_count() > 1:  # numpy alone starts workers only with cores to spare
+        assert int(bare.stdout) > 1
+    assert int(ours.stdout) == 1
 
 
 def _same(a: RolloutResult, b: RolloutResult) -> bool:
