@@ -87,7 +87,7 @@ def profile_cell(policy: OnnxPolicy, obj: ObjectSpec, seed: int = 0) -> CellProf
     """One closed-loop episode, stepped one physics step at a time exactly as env.step would
     (the servo targets set once per control step), to count contacts at every physics step."""
     ref = load_default_reference()
-    state, obs = env.reset(np.random.default_rng(seed), obj)
+    state, obs = env.reset(np.random.default_rng(seed), obj, layout=policy.layout)
     sc, d, m = state.scene, state.data, state.scene.model
     out = CellProfile(float(m.opt.timestep))
     name = [_group(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or str(g)) for g in range(m.ngeom)]
@@ -114,6 +114,7 @@ def profile_cell(policy: OnnxPolicy, obj: ObjectSpec, seed: int = 0) -> CellProf
         else:
             s = env.sense(sc, d)
             obs = env.observe(state, s, (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * out.dt))
+        obs = env._observed(state, obs)  # the policy's own layout, as env.step gives it
         state.prev_joint_pos = s.joint_pos
     return out
 

@@ -7,18 +7,28 @@
 - Stable-Baselines3 PPO on the same environment (a gymnasium wrapper of the core), same
   network, same batch, SubprocVecEnv (one process per environment, SB3's multi-core way).
 
+With ``--before DIR`` (e.g. ``git archive <commit> | tar -x -C DIR``, its compiled step
+copied in): instead, the ceiling, MimicGrasp's PPO and its distillation (the default chain's
+stage) for the code of DIR and of this tree, in turns (processes of their own, DIR's parts
+first on the path), and their ratios: the trainer's throughput before and after a change.
+
 Run: .venv/bin/pip install -e '.[bench]' && .venv/bin/python bench/trainer.py [--updates 4]
+     .venv/bin/python bench/trainer.py --before /tmp/base [--rounds 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -61,7 +71,7 @@ def in_process(updates: int, threads: int) -> float:
     return updates * T * NUM_ENVS / (time.perf_counter() - t0)
 
 
-def ours(updates: int) -> float:
+def ours(updates: int, preset: str = "ours") -> float:
     """Collection and learning, steady state: from the end of the first update to the end of
     the last, as the run's own log times them (process start-up and scene compilation, paid
     once per run, excluded like the other figures exclude theirs)."""
@@ -69,9 +79,10 @@ def ours(updates: int) -> float:
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = replace(
-            PRESETS["ours"][1],
+            PRESETS[preset][1],
             out_dir=tmp,
             total_steps=(updates + 1) * T * NUM_ENVS,
+            max_minutes=0.0,
             progress=False,
             init_from="",
         )
@@ -178,14 +189,58 @@ def report(rates: dict[str, float]) -> list[str]:
     ]
 
 
+DISTIL = "MimicGrasp distillation (general-distil), collection + learning"
+
+
+def throughput(updates: int) -> dict[str, float]:
+    """The figures that ``--before`` compares, in this process's code."""
+    return {CEILING: ceiling(updates), OURS: ours(updates), DISTIL: ours(updates, "general-distil")}
+
+
+def side_by_side(before: Path, updates: int, rounds: int) -> list[str]:
+    """``throughput`` for the code of ``before`` and of this tree, in turns, ``rounds`` times
+    each; the best of each, and after over before."""
+    here = Path(__file__).resolve()
+    trees = {"before": before.resolve(), "after": here.parents[1]}
+    best: dict[str, dict[str, float]] = {k: {} for k in trees}
+    for _ in range(rounds):
+        for name, tree in trees.items():
+            path = os.pathsep.join(str(tree / part) for part in ("core", "trainer", "server", "client"))
+            code = (
+                f"import json, sys; sys.path.insert(0, {str(here.parent)!r}); import trainer; "
+                f"print(json.dumps(trainer.throughput({updates})))"
+            )
+            out = subprocess.run(  # this interpreter and our own module, no shell  # nosec B603
+                [sys.executable, "-c", code],
+                env={**os.environ, "PYTHONPATH": path},
+                cwd=tree,
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            for key, rate in json.loads(out.stdout.strip().splitlines()[-1]).items():
+                best[name][key] = max(best[name].get(key, 0.0), rate)
+    lines = [f"{NUM_ENVS} environments, {T}-step episodes; best of {rounds} rounds in turns"]
+    for key in best["after"]:
+        b, a = best["before"][key], best["after"][key]
+        lines.append(f"{key:66s} before {b:6.0f}, after {a:6.0f} env-steps/s: {a / b:.2f}x")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--updates", type=int, default=4, help="updates (episodes per environment) per measurement"
     )
+    ap.add_argument("--before", type=Path, help="a tree of the earlier code, measured in turns with this")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of --before")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
-    for line in report(measure(args.updates)):
+    if args.before:
+        lines = side_by_side(args.before, args.updates, args.rounds)
+    else:
+        lines = report(measure(args.updates))
+    for line in lines:
         print(line)
 
 
