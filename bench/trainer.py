@@ -22,7 +22,7 @@ import argparse
 import json
 import os
 import platform
-import subprocess
+import subprocess  # this interpreter on this project's own code  # nosec B404
 import sys
 import tempfile
 import time
