@@ -86,7 +86,8 @@ def test_every_setting_weights(setting: str) -> None:
     from mimicgrasp.core.baselines import CurlUntilContactPolicy
     from mimicgrasp.core.rollout import rollout
 
-    res = rollout(CurlUntilContactPolicy(), ObjectSpec("sphere", 0.75), setting=setting)
+    # the cube: the curl sinks past the 1 mm free depth into it (1.4 mm), not into the ball
+    res = rollout(CurlUntilContactPolicy(), ObjectSpec("cube", 0.75), setting=setting)
     terms = res.trajectory.terms
     _check_terms(terms, SETTINGS[setting])
     phase = np.arange(1, res.reference.n_steps + 1) / res.reference.n_steps
@@ -107,7 +108,7 @@ def test_every_setting_weights(setting: str) -> None:
     assert np.allclose(
         terms["r_pen"], -np.clip(depth - WEIGHTS.pen_free, 0.0, WEIGHTS.pen_span) / WEIGHTS.pen_span
     )
-    assert np.any(terms["r_pen"] < 0.0), "curl sinks past 1 mm into this ball"
+    assert np.any(terms["r_pen"] < 0.0), "curl sinks past 1 mm into this cube"
 
 
 def test_hanging_penalty_only_after_phase_0_6() -> None:
