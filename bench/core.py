@@ -113,7 +113,7 @@ def figures() -> list[str]:
     return [
         f"scene compile: {compile_ms():.1f} ms",
         f"mj_step with the hand in contact: {us:.1f} us ({ncon} contacts)",
-        f"environment, one core: {e:.0f} control steps/s (10 physics steps each)",
+        f"environment, one core: {e:.0f} control steps/s ({SUBSTEPS} physics steps each)",
         f"physics alone, same steps: {p:.0f} control steps/s; environment / physics: {e / p:.0%}",
         f"environment, general observation layout: {g:.0f} control steps/s"
         f" ({(1 / g - 1 / e) * 1e6:+.0f} us a step against the paper layout, {g / e:.0%} of its rate)",

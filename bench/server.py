@@ -63,6 +63,7 @@ class _Recording:
 
     def __init__(self, policy: OnnxPolicy) -> None:
         self.policy, self.actions = policy, []  # type: ignore[var-annotated]
+        self.layout = policy.layout  # the observation the rollout gives it
 
     def reset(self) -> None:
         self.actions.clear()
@@ -75,7 +76,7 @@ class _Recording:
 
 class PhysicsFloor:
     """The physics of the benchmarked grasp alone: the default policy's own actions for the
-    request's seed replayed open loop (same scene, same 180 x 10 mj_step), no policy, no
+    request's seed replayed open loop (same scene, same 180 x SUBSTEPS mj_step), no policy, no
     observation, no HTTP."""
 
     def __init__(self, policies: Path, seed: int = 0) -> None:

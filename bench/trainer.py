@@ -37,7 +37,7 @@ from mimicgrasp.core import env
 from mimicgrasp.core.hand import MAX_DOF_SPEED
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
-from mimicgrasp.core.observation import OBS_SIZE
+from mimicgrasp.core.observation import OBS_SIZE, layout_named
 from mimicgrasp.trainer.config import PRESETS
 from mimicgrasp.trainer.train import train
 from mimicgrasp.trainer.vecenv import VecEnv, _Shard
@@ -60,7 +60,9 @@ def ceiling(updates: int) -> float:
 def in_process(updates: int, threads: int) -> float:
     cfg = PRESETS["ours"][1]
     seeds = np.random.SeedSequence(0).spawn(NUM_ENVS)
-    shards = [_Shard(list(part), cfg.task, cfg.setting) for part in np.array_split(np.array(seeds), threads)]
+    layout = layout_named(cfg.obs_layout)
+    parts = np.array_split(np.array(seeds), threads)
+    shards = [_Shard(list(part), cfg.task, cfg.setting, layout) for part in parts]
     for s in shards:
         s.reset()
     action = np.full((NUM_ENVS // threads, N_DOFS), 0.3)
