@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 import mujoco
 import numpy as np
 
+from .config import TIMESTEP_S
 from .errors import InvalidObjectError
 
 if TYPE_CHECKING:
@@ -58,7 +59,7 @@ OBJECT_CONDIM = 4  # sliding + torsional friction: a held object cannot spin in 
 # grip force. The object's geoms take precedence (OBJECT_PRIORITY) in every contact they make,
 # with a finger or the table, so these are its contacts' parameters, not an even mix with the
 # other geom's defaults (docs/DESIGN.md "Physics cost").
-CONTACT_SOLREF = (0.008, 1.0)
+CONTACT_SOLREF = (2 * TIMESTEP_S, 1.0)
 CONTACT_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
 OBJECT_PRIORITY = 1
 

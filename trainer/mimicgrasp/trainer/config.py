@@ -359,10 +359,10 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         # wrist pinches (wrist.py).
         SMALL,
     ),
-    "small-2": (
+    "small-refine": (
         "The small run's pinch trained 8 min more, seed 2.",
         # The default's policy below its core band (the size-band teacher).
-        replace(SMALL, name="small-2", max_minutes=8.0, seed=2, init_from="small"),
+        replace(SMALL, name="small-refine", max_minutes=8.0, seed=2, init_from="small"),
     ),
     "large": (
         "The sizes-grip grasp fine-tuned on the objects above lambda 1.05 (10 min).",
