@@ -1,8 +1,9 @@
-"""The compiled sense + observe (core/_step.c) against env.py's numpy definition."""
+"""The compiled sense, observation and reward (core/_step.c) against the numpy definition."""
 
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,10 +14,12 @@ from mimicgrasp.core.errors import SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
+from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import rollout
 
 from .conftest import starve_arena
 
+REPO = Path(__file__).resolve().parents[1]
 CELLS = [("sphere", 0.75, 1.0), ("cube", 0.5, 0.8), ("cylinder", 1.2, (0.7, 1.0, 1.3, 1.0, 0.9))]
 
 
@@ -164,3 +167,54 @@ def test_the_fatal_error_guard_is_per_thread(monkeypatch: pytest.MonkeyPatch) ->
         outcomes = [f.result() for f in failing]
     assert all(t > 10 and "mj_stackAlloc" in msg for t, msg in outcomes)
     assert np.array_equal(beside.result(), alone)
+
+
+def _general_cases() -> list[tuple[ObjectSpec, HandSpec, str, bool]]:
+    """(object, hand, reward setting, from the side): one geom and a compound's hulls, the
+    eq. 5 ramp and constant weights, approaches from above and from the side."""
+    from mimicgrasp.core.objects import MESH
+    from mimicgrasp.trainer.shapes import draw
+
+    asset = draw(np.random.default_rng(7), "compound", (0.06, 0.12))
+    return [
+        (ObjectSpec("box", size_xyz=(0.05, 0.07, 0.12), yaw=0.4), HandSpec(), "ours-grip", False),
+        (ObjectSpec(shape=MESH, mesh=asset.id, yaw=0.3), HandSpec.from_scale(1.2), "ours", True),
+        (ObjectSpec("sphere", 0.4), HandSpec.from_scale((0.8, 1.0, 1.3, 1.0, 0.9)), "pinch", False),
+    ]
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_compiled_general_fields_and_reward_equal_the_numpy_definition(
+    monkeypatch: pytest.MonkeyPatch, case: int
+) -> None:
+    """The general layout's fields and every reward term, step by step, compiled against
+    the numpy path (the same physics, stepped in lockstep): the same to 1e-12."""
+    from mimicgrasp.core.approach import plan
+
+    obj, hand, setting, side = _general_cases()[case]
+    approach = plan(obj, hand, "side")[0] if side else None
+    ref_rng, rng = np.random.default_rng(5), np.random.default_rng(5)
+    compiled, obs_c = env.reset(rng, obj, hand, setting=setting, approach=approach, layout="general")
+    with monkeypatch.context() as m:
+        m.setattr(env, "NUMPY_REFERENCE", True)
+        numpy_state, obs_n = env.reset(
+            ref_rng, obj, hand, setting=setting, approach=approach, layout="general"
+        )
+    assert compiled.kernel is not None and numpy_state.kernel is None
+    assert obs_c.shape == obs_n.shape == (220,)
+    np.testing.assert_allclose(obs_c, obs_n, rtol=0, atol=1e-12)
+    policy = OnnxPolicy(REPO / "policies" / "default.onnx")  # a grasp that touches and lifts
+    touched = drifted = 0
+    while not compiled.done:
+        a = policy.act(obs_c)
+        rc, rn = env.step(compiled, a), env.step(numpy_state, a)
+        obs_c = rc.obs
+        np.testing.assert_array_equal(compiled.data.qpos, numpy_state.data.qpos)
+        np.testing.assert_allclose(rc.obs, rn.obs, rtol=0, atol=1e-12)
+        assert list(rc.terms) == list(rn.terms)
+        for name, value in rn.terms.items():
+            assert rc.terms[name] == pytest.approx(value, abs=1e-12), name
+        assert rc.reward == pytest.approx(rn.reward, abs=1e-12)
+        touched += int(rc.sensed.touching.any())
+        drifted += int(rc.terms["r_h"] < 0.0)
+    assert touched > 20 and drifted > 10, "the test needs steps in contact and after the lift"

@@ -10,11 +10,11 @@ import pytest
 
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.reference import load_default_reference
-from mimicgrasp.core.reward import SETTINGS
+from mimicgrasp.core.reward import SETTINGS, TERM_NAMES
 from mimicgrasp.core.wrist import PINCH_BELOW_SCALE
 from mimicgrasp.trainer.config import PRESETS, TaskConfig, episode_setting, run_settings
 from mimicgrasp.trainer.train import check_settings
-from mimicgrasp.trainer.vecenv import FAILURE_REWARD, TERM_NAMES, VecEnv, sample_task
+from mimicgrasp.trainer.vecenv import FAILURE_REWARD, VecEnv, sample_task
 
 from .conftest import starve_arena
 

@@ -1,4 +1,5 @@
-/* The per-control-step sensing and observation of env.py (env.sense + env.observe), in C.
+/* The per-control-step sensing, observation and reward of env.py (env.sense, env.observe,
+ * env.observe_general and reward.reward_terms), in C.
  *
  * env.py keeps the definition in numpy and is the reference: tests/test_kernel.py checks
  * that both give the same numbers (to 1e-12; the order of floating-point sums may differ).
@@ -6,8 +7,8 @@
  * microseconds with the caches cold after 10 physics steps, which made a served grasp 1.4x
  * its bare physics (docs/RELIABILITY.md "Performance").
  *
- * Two functions: sense(plan_address, t, first), and advance(plan_address, t, 0), which is
- * env.step's physics and checks followed by sense. `plan` is an int64 array that env.Kernel
+ * Two functions: sense(plan_address, t, first), and advance(plan_address, t, reward), which
+ * is env.step's physics and checks followed by sense and, when asked, the reward. `plan` is an int64 array that env.Kernel
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
  * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
  * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.
@@ -41,13 +42,36 @@ enum {
   P_OFF_PHASE, P_OFF_SCALE, P_OFF_TIPSUM, P_OFF_CENTROID, P_OFF_JOINT_POS, P_OFF_JOINT_VEL,
   P_OFF_TIP_TO_SURFACE, P_OBS_SIZE,
   P_ACTION, P_WRIST, P_FINGER_ACT_START, P_WRIST_ACT_START, P_SUBSTEPS, P_OBJECT_NGEOM,
+  /* the general layout (0: the paper layout): its per-episode reals (G_* below) */
+  P_GENERAL, P_PALM_GEOM, P_OFF_EXTENTS, P_OFF_AXES, P_OFF_UP, P_OFF_APPROACH, P_OFF_PALM_SURFACE,
+  /* the reward (0: none): its reals (W_* below), the reference per control step (dof and
+   * velocity [n + 1, 20], fingertips [n + 1, 5, 3]), the terms out (T_* below), the hold
+   * term's state (the object minus the palm at lift start, then 1 once set), the lift's step */
+  P_REWARD, P_REF_DOF, P_REF_VEL, P_REF_TIPS, P_TERMS, P_DRIFT, P_LIFT_STEP,
   P_TIP_GEOM,                              /* 5 */
   P_JOINT_BODY = P_TIP_GEOM + N_TIPS,      /* 15 */
   P_DOF_QPOS = P_JOINT_BODY + N_JOINTS,    /* 20 */
   P_DOF_QVEL = P_DOF_QPOS + N_DOFS,        /* 20 */
   P_ANGLE_IDX = P_DOF_QVEL + N_DOFS,       /* 20 */
   P_RATE_IDX = P_ANGLE_IDX + N_DOFS,       /* 20 */
-  P_SIZE = P_RATE_IDX + N_DOFS
+  P_JOINT_START = P_RATE_IDX + N_DOFS,     /* 15: each joint's first DoF */
+  P_SIZE = P_JOINT_START + N_JOINTS
+};
+
+/* general reals: the object's principal extents (m), the approach direction (unit, world) */
+enum { G_EXTENTS = 0, G_APPROACH = 3, G_SIZE = 6 };
+
+/* reward reals (reward.RewardWeights, the episode's RewardSetting, the normalisers) */
+enum {
+  W_P = 0, W_V, W_E, W_RHO, W_C, W_A, W_PHI_TRANS, W_HANG_PHASE, W_HANG_PENALTY, W_DRIFT_CAP,
+  W_PEN_FREE, W_PEN_SPAN, W_IMITATION, W_ADAPTIVE, W_RAMP, W_HOLD, W_PEN, W_MAX_POSE_DEV,
+  W_MAX_VEL_DEV, W_POSE_TOLERANCE, W_OBJECT_SIZE, W_FINGER_LENGTH_SUM, W_SIZE
+};
+
+/* reward terms out, in reward.TERM_NAMES' order */
+enum {
+  T_P = 0, T_V, T_E, T_RHO, T_C, T_A, T_IMITATION, T_ADAPTIVE, T_W_IMITATION, T_W_ADAPTIVE,
+  T_H, T_W_HOLD, T_PEN, T_W_PEN, T_TOTAL, T_SIZE
 };
 
 /* out layout (doubles): what env.Sensed holds */
@@ -160,6 +184,108 @@ static void sense_observe(const int64_t* p, long t, int first) {
     obs[p[P_RATE_IDX + i]] = d->qvel[p[P_DOF_QVEL + i]];
   }
   memcpy(obs + p[P_OFF_TIP_TO_SURFACE], out + O_TIP_VEC, sizeof(double) * 3 * N_TIPS);
+
+  /* the general layout's fields (env.observe_general), hand frame */
+  const double* g = (const double*)(intptr_t)p[P_GENERAL];
+  if (g == NULL) return;
+  memcpy(obs + p[P_OFF_EXTENTS], g + G_EXTENTS, sizeof(double) * 3);
+  const mjtNum* axes = d->ximat + 9 * obj_body; /* its columns: the principal axes, world */
+  double* ax = obs + p[P_OFF_AXES];
+  for (int i = 0; i < 3; i++) {
+    for (int j = 0; j < 3; j++) {
+      ax[3 * i + j] = axes[i] * rot[j] + axes[3 + i] * rot[3 + j] + axes[6 + i] * rot[6 + j];
+    }
+  }
+  memcpy(obs + p[P_OFF_UP], rot + 6, sizeof(double) * 3);
+  const mjtNum zero[3] = {0.0, 0.0, 0.0};
+  to_frame(g + G_APPROACH, zero, rot, obs + p[P_OFF_APPROACH]);
+  mjtNum nearest = INFINITY, best[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+  for (int h = og; h < og + ong; h++) {
+    mjtNum other[6];
+    mjtNum dh = mj_geomDistance(m, d, (int)p[P_PALM_GEOM], h, reals[R_DISTMAX], other);
+    if (dh < nearest) {
+      nearest = dh;
+      memcpy(best, other, sizeof(best));
+    }
+  }
+  mjtNum vec[3] = {best[3] - best[0], best[4] - best[1], best[5] - best[2]};
+  to_frame(vec, zero, rot, obs + p[P_OFF_PALM_SURFACE]);
+}
+
+static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* sum over the 15 joints of the norm of each joint's DoFs of a - b (reward._per_joint_norm) */
+static double per_joint_norm(const double* a, const double* b, const int64_t* start) {
+  double total = 0.0;
+  for (int j = 0; j < N_JOINTS; j++) {
+    int64_t end = j + 1 < N_JOINTS ? start[j + 1] : N_DOFS;
+    double sq = 0.0;
+    for (int64_t i = start[j]; i < end; i++) sq += (a[i] - b[i]) * (a[i] - b[i]);
+    total += sqrt(sq);
+  }
+  return total;
+}
+
+/* reward.reward_terms of control step k (its inputs as env.step gathers them) into the plan's
+ * terms buffer; sense_observe of step k has run. */
+static void reward_terms(const int64_t* p, long k) {
+  const mjData* d = (const mjData*)(intptr_t)p[P_DATA];
+  const double* out = (const double*)(intptr_t)p[P_OUT];
+  const double* w = (const double*)(intptr_t)p[P_REWARD];
+  const double* ref_dof = (const double*)(intptr_t)p[P_REF_DOF] + N_DOFS * k;
+  const double* ref_vel = (const double*)(intptr_t)p[P_REF_VEL] + N_DOFS * k;
+  const double* ref_tips = (const double*)(intptr_t)p[P_REF_TIPS] + 3 * N_TIPS * k;
+  double* drift_state = (double*)(intptr_t)p[P_DRIFT];
+  double* r = (double*)(intptr_t)p[P_TERMS];
+  const int64_t* start = p + P_JOINT_START;
+  double dof[N_DOFS], vel[N_DOFS];
+  for (int i = 0; i < N_DOFS; i++) {
+    dof[i] = d->qpos[p[P_DOF_QPOS + i]];
+    vel[i] = d->qvel[p[P_DOF_QVEL + i]];
+  }
+  const double phase = (double)k / (double)p[P_N_STEPS];
+  r[T_P] = fmax(0.0, 1.0 - per_joint_norm(dof, ref_dof, start) / w[W_MAX_POSE_DEV]); /* eq. 7 */
+  r[T_V] = fmax(0.0, 1.0 - per_joint_norm(vel, ref_vel, start) / w[W_MAX_VEL_DEV]);  /* eq. 8 */
+  double tip_err = 0.0;
+  for (int i = 0; i < N_TIPS; i++) {
+    const double* a = out + O_TIPS + 3 * i;
+    const double* b = ref_tips + 3 * i;
+    tip_err += sqrt((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]) + (a[2] - b[2]) * (a[2] - b[2]));
+  }
+  r[T_E] = fmax(0.0, 1.0 - tip_err / (w[W_POSE_TOLERANCE] * w[W_FINGER_LENGTH_SUM])); /* eq. 9 */
+  const double size = w[W_OBJECT_SIZE];
+  double far = 0.0;
+  int n_free = 0;
+  for (int i = 0; i < N_TIPS; i++) {
+    if (out[O_TOUCHING + i] > 0.5) continue;
+    far += clamp(out[O_TIP_DIST + i], 0.0, size);
+    n_free++;
+  }
+  r[T_RHO] = -far / (N_TIPS * size);                        /* eq. 11 */
+  r[T_C] = -fmin(out[O_CENTROID], size) / size;              /* eq. 13 */
+  r[T_A] = phase >= w[W_HANG_PHASE] ? -w[W_HANG_PENALTY] * n_free : 0.0; /* eq. 12 */
+  r[T_IMITATION] = w[W_P] * r[T_P] + w[W_V] * r[T_V] + w[W_E] * r[T_E];           /* eq. 6 */
+  r[T_ADAPTIVE] = w[W_RHO] * r[T_RHO] + w[W_C] * r[T_C] + w[W_A] * r[T_A];        /* eq. 10 */
+  r[T_W_IMITATION] = w[W_IMITATION];
+  r[T_W_ADAPTIVE] = w[W_RAMP] > 0.5 ? w[W_ADAPTIVE] * fmin(phase / w[W_PHI_TRANS], 1.0) : w[W_ADAPTIVE]; /* eq. 5 */
+  double drift = 0.0;
+  if (k >= p[P_LIFT_STEP]) { /* r_h: the object's drift in the palm frame since lift start */
+    const mjtNum* o = d->xpos + 3 * p[P_OBJECT_BODY];
+    const mjtNum* palm = d->xpos + 3 * p[P_PALM];
+    double rel[3] = {o[0] - palm[0], o[1] - palm[1], o[2] - palm[2]};
+    if (k == p[P_LIFT_STEP] || drift_state[3] == 0.0) {
+      memcpy(drift_state, rel, sizeof(rel));
+      drift_state[3] = 1.0;
+    }
+    double e0 = rel[0] - drift_state[0], e1 = rel[1] - drift_state[1], e2 = rel[2] - drift_state[2];
+    drift = sqrt(e0 * e0 + e1 * e1 + e2 * e2);
+  }
+  r[T_H] = -fmin(drift, w[W_DRIFT_CAP]) / w[W_DRIFT_CAP];
+  r[T_W_HOLD] = w[W_HOLD];
+  r[T_PEN] = -fmin(fmax(out[O_PENETRATION] - w[W_PEN_FREE], 0.0), w[W_PEN_SPAN]) / w[W_PEN_SPAN];
+  r[T_W_PEN] = w[W_PEN];
+  r[T_TOTAL] = r[T_W_IMITATION] * r[T_IMITATION] + r[T_W_ADAPTIVE] * r[T_ADAPTIVE] + w[W_HOLD] * r[T_H] +
+               w[W_PEN] * r[T_PEN]; /* eq. 4, plus the terms beyond the paper */
 }
 
 static const int64_t* plan_arg(PyObject* const* args, Py_ssize_t nargs, long* t, int* flag, const char* name) {
@@ -234,14 +360,15 @@ static int bad_state_warnings(const mjData* d) {
 /* env.step's physics for control step t -> t + 1: the plan's action buffer (20 DoF
  * velocities, rad/s) clipped into the finger servos, the wrist's targets for step t + 1,
  * SUBSTEPS physics steps (the GIL released, as mujoco.mj_step does), the divergence check of
- * env._check_divergence, then sense_observe. Returns 0; 1 if the action is not finite
+ * env._check_divergence, then sense_observe and, with ``reward`` true and the plan holding a
+ * reward, reward_terms of step t + 1. Returns 0; 1 if the action is not finite
  * (nothing was changed); 2 if the simulation diverged; 3 if MuJoCo raised a fatal error
  * (fatal_message() has it). */
 static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
   (void)self;
   long t;
-  int unused;
-  const int64_t* p = plan_arg(args, nargs, &t, &unused, "advance");
+  int reward;
+  const int64_t* p = plan_arg(args, nargs, &t, &reward, "advance");
   if (p == NULL) return NULL;
   const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
   mjData* d = (mjData*)(intptr_t)p[P_DATA];
@@ -275,6 +402,7 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
   }
   if (diverged) return PyLong_FromLong(2);
   sense_observe(p, t + 1, 0);
+  if (reward && p[P_REWARD] != 0) reward_terms(p, t + 1);
   return PyLong_FromLong(0);
 }
 
@@ -331,7 +459,19 @@ static PyObject* layout(PyObject* self, PyObject* unused) {
       {"finger_act_start", P_FINGER_ACT_START}, {"wrist_act_start", P_WRIST_ACT_START},
       {"substeps", P_SUBSTEPS}, {"tip_geom", P_TIP_GEOM}, {"joint_body", P_JOINT_BODY},
       {"dof_qpos", P_DOF_QPOS}, {"dof_qvel", P_DOF_QVEL}, {"angle_idx", P_ANGLE_IDX},
-      {"rate_idx", P_RATE_IDX}, {"plan_size", P_SIZE}, {"out_joint_pos", O_JOINT_POS},
+      {"rate_idx", P_RATE_IDX}, {"joint_start", P_JOINT_START}, {"general", P_GENERAL},
+      {"palm_geom", P_PALM_GEOM}, {"off_object_extents", P_OFF_EXTENTS},
+      {"off_object_axes", P_OFF_AXES}, {"off_up", P_OFF_UP}, {"off_approach_axis", P_OFF_APPROACH},
+      {"off_palm_to_surface", P_OFF_PALM_SURFACE}, {"general_size", G_SIZE},
+      {"reward", P_REWARD}, {"ref_dof", P_REF_DOF}, {"ref_vel", P_REF_VEL},
+      {"ref_tips", P_REF_TIPS}, {"terms", P_TERMS}, {"drift", P_DRIFT},
+      {"lift_step", P_LIFT_STEP}, {"reward_size", W_SIZE}, {"n_terms", T_SIZE},
+      {"term_r_p", T_P}, {"term_r_v", T_V}, {"term_r_e", T_E}, {"term_r_rho", T_RHO},
+      {"term_r_c", T_C}, {"term_r_a", T_A}, {"term_imitation", T_IMITATION},
+      {"term_adaptive", T_ADAPTIVE}, {"term_w_imitation", T_W_IMITATION},
+      {"term_w_adaptive", T_W_ADAPTIVE}, {"term_r_h", T_H}, {"term_w_hold", T_W_HOLD},
+      {"term_r_pen", T_PEN}, {"term_w_pen", T_W_PEN}, {"term_total", T_TOTAL},
+      {"plan_size", P_SIZE}, {"out_joint_pos", O_JOINT_POS},
       {"out_tips", O_TIPS}, {"out_tip_vec", O_TIP_VEC}, {"out_tip_distance", O_TIP_DIST},
       {"out_touching", O_TOUCHING}, {"out_centroid", O_CENTROID},
       {"out_penetration", O_PENETRATION}, {"out_size", O_SIZE}, {"reals_size", R_DISTMAX + 1},
@@ -356,7 +496,7 @@ static PyMethodDef methods[] = {
     {"sense", (PyCFunction)(void (*)(void))sense, METH_FASTCALL,
      "sense(plan_address, t, first): env.sense and env.observe of control step t into the plan's buffers."},
     {"advance", (PyCFunction)(void (*)(void))advance, METH_FASTCALL,
-     "advance(plan_address, t, unused): env.step's physics and checks, then sense; 0, 1 (bad action), 2 (diverged) or 3 (MuJoCo error)."},
+     "advance(plan_address, t, reward): env.step's physics and checks, then sense (and the reward); 0, 1 (bad action), 2 (diverged) or 3 (MuJoCo error)."},
     {"replay", (PyCFunction)(void (*)(void))replay, METH_FASTCALL,
      "replay(plan_address, actions_address, n): the physics of n control steps alone (the benchmark's floor); 0 or 3."},
     {"fatal_message", fatal_message, METH_NOARGS,

@@ -26,7 +26,7 @@ from .joints import DOF_EULER_SLOT, DOF_LOWER, DOF_UPPER, FINGERS, N_DOFS, N_JOI
 from .metrics import phase_grid
 from .objects import ObjectSpec
 from .reference import Reference, load_default_reference
-from .reward import SETTINGS, RewardInputs, RewardSetting, reward_terms
+from .reward import JOINT_START, SETTINGS, TERM_NAMES, RewardInputs, RewardSetting, kernel_reals, reward_terms
 from .scene import Scene, build_scene
 from .wrist import wrist_offsets
 
@@ -209,13 +209,16 @@ class Kernel:
     MjData and buffers, and the scene's indices, in the layout the extension reports. It
     keeps every array it points at alive for as long as the episode's state holds it."""
 
-    __slots__ = ("_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_sense")
+    __slots__ = (
+        "_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_sense", "_terms"
+    )  # fmt: skip
 
     def __init__(self, state: EnvState) -> None:
         lay = _LAYOUT
         sc, d = state.scene, state.data
         self._out = np.zeros(lay["out_size"])
-        self._obs = np.zeros(obs_mod.OBS_SIZE)
+        self._obs = np.zeros(state.layout.size)
+        self._terms = np.zeros(lay["n_terms"])
         self._action = np.zeros(N_DOFS)
         prev = np.zeros(N_JOINTS * 3)
         pair_tip = np.ascontiguousarray(sc.pair_tip, dtype=np.int64)
@@ -228,6 +231,16 @@ class Kernel:
             raise RuntimeError(
                 f"the compiled step expects {lay['reals_size']} reals, env.py has {reals.size}"
             )
+        g = state.general
+        general = np.zeros(lay["general_size"]) if g is None else np.concatenate([g.extents, g.approach])
+        ref = state.reference
+        ref_dof = np.ascontiguousarray(ref.dof, dtype=np.float64)
+        ref_vel = np.ascontiguousarray(ref.velocity, dtype=np.float64)
+        ref_tips = np.ascontiguousarray(state.ref_tips, dtype=np.float64)
+        weights = kernel_reals(state.setting, sc.obj.size, state.finger_length)
+        drift = np.zeros(4)
+        if weights.size != lay["reward_size"] or general.size != lay["general_size"]:
+            raise RuntimeError("the compiled step was built for other reward or general layouts")
         plan = np.zeros(lay["plan_size"], dtype=np.int64)
         scalars = {
             "model": sc.model._address,
@@ -252,6 +265,16 @@ class Kernel:
             "substeps": SUBSTEPS,
             "obs_size": obs_mod.OBS_SIZE,
             **{f"off_{f}": _S[f].start for f in _KERNEL_OFFSETS},
+            "general": 0 if g is None else general.ctypes.data,
+            "palm_geom": 0 if g is None else g.palm_geom,
+            **{f"off_{f}": _G[f].start for f in _KERNEL_GENERAL_OFFSETS},
+            "reward": weights.ctypes.data,
+            "ref_dof": ref_dof.ctypes.data,
+            "ref_vel": ref_vel.ctypes.data,
+            "ref_tips": ref_tips.ctypes.data,
+            "terms": self._terms.ctypes.data,
+            "drift": drift.ctypes.data,
+            "lift_step": _lift_step(ref.timeline.lift_start, ref.n_steps),
         }
         for key, value in scalars.items():
             plan[lay[key]] = value
@@ -262,9 +285,13 @@ class Kernel:
             ("dof_qvel", sc.dof_qvel),
             ("angle_idx", _ANGLE_IDX),
             ("rate_idx", _RATE_IDX),
+            ("joint_start", JOINT_START),
         ):
             plan[lay[key] : lay[key] + len(values)] = values
-        self._keep = (plan, prev, pair_tip, pair_hand, tip_mass, wrist, reals, sc.model, d)
+        self._keep = (
+            plan, prev, pair_tip, pair_hand, tip_mass, wrist, reals, general, ref_dof, ref_vel,
+            ref_tips, weights, drift, sc.model, d,
+        )  # fmt: skip
         self._addr = plan.ctypes.data
         self._n_steps = state.reference.n_steps
         self._sense, self._advance = _KERNEL.sense, _KERNEL.advance
@@ -283,13 +310,18 @@ class Kernel:
         self._sense(self._addr, t, first)
         return self.result()
 
-    def advance(self, action: np.ndarray, t: int) -> int:
+    def advance(self, action: np.ndarray, t: int, reward: bool = False) -> int:
         """env.step's servo targets, physics and divergence check from step ``t``, then
-        sense and observe: 0, or 1 (a non-finite action; nothing changed), 2 (diverged) or
-        3 (MuJoCo raised a fatal error: ``fatal_message``)."""
+        sense and observe (and with ``reward``, the reward: ``terms``): 0, or 1 (a
+        non-finite action; nothing changed), 2 (diverged) or 3 (MuJoCo raised a fatal
+        error: ``fatal_message``)."""
         self._action[:] = action
-        code: int = self._advance(self._addr, t, False)
+        code: int = self._advance(self._addr, t, reward)
         return code
+
+    def terms(self) -> dict[str, float]:
+        """The reward terms of the last ``advance`` with ``reward``, as reward.reward_terms."""
+        return dict(zip(TERM_NAMES, self._terms.tolist(), strict=True))
 
     def replay(self, actions: np.ndarray) -> None:
         """The physics alone of ``len(actions)`` control steps from step 0, stepped exactly as
@@ -335,8 +367,12 @@ _KERNEL_OFFSETS = (
     "joint_vel",
     "tip_to_surface",
 )
+# The general layout's fields the compiled step writes (after the paper layout's).
+_KERNEL_GENERAL_OFFSETS = ("object_extents", "object_axes", "up", "approach_axis", "palm_to_surface")
 _KERNEL = _load_kernel()
 _LAYOUT: dict[str, int] = _KERNEL.layout()  # read once
+if tuple(sorted(TERM_NAMES, key=lambda k: _LAYOUT[f"term_{k}"])) != TERM_NAMES:
+    raise ImportError("mimicgrasp.core._step orders the reward terms otherwise: reinstall the project")
 _O_JOINT_POS = slice(_LAYOUT["out_joint_pos"], _LAYOUT["out_joint_pos"] + 3 * N_JOINTS)
 _O_TIPS = slice(_LAYOUT["out_tips"], _LAYOUT["out_tips"] + 3 * len(FINGERS))
 _O_TIP_VEC = slice(_LAYOUT["out_tip_vec"], _LAYOUT["out_tip_vec"] + 3 * len(FINGERS))
@@ -483,13 +519,13 @@ def reset(
         if not Kernel.fits(scene):
             raise RuntimeError("the scene's servos are not laid out as the compiled step writes them")
         state.kernel = Kernel(state)
-        s, obs = state.kernel.sense(0, first=True)
+        s, obs = state.kernel.sense(0, first=True)  # in the policy's layout
     else:
         s = sense(scene, d)
-        obs = observe(state, s, np.zeros((N_JOINTS, 3)))
+        obs = _observed(state, observe(state, s, np.zeros((N_JOINTS, 3))))
     state.prev_joint_pos = s.joint_pos
     state.sensed = s
-    return state, _observed(state, obs)
+    return state, obs
 
 
 def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepResult:
@@ -503,16 +539,23 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         raise InvalidInputError(f"the episode ended at step {ref.n_steps}; call reset")
     a = np.asarray(action, dtype=np.float64)
     sc, d = state.scene, state.data
-    if state.kernel is not None and a.shape == (N_DOFS,):
-        code = state.kernel.advance(a, state.t)
+    kernel = state.kernel if a.shape == (N_DOFS,) else None
+    if kernel is not None:
+        code = kernel.advance(a, state.t, reward)
         if code == 1:
             raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
         if code == 2:
             _check_divergence(d, state.t, -1)  # raises, with the message of the numpy path
         if code == 3:
-            raise _simulation_failed(state.t, state.kernel.fatal_message())
+            raise _simulation_failed(state.t, kernel.fatal_message())
         state.t += 1
-        s, obs = state.kernel.result()
+        s, obs = kernel.result()  # in the policy's layout
+        state.prev_joint_pos = s.joint_pos
+        state.sensed = s
+        if not reward:
+            return StepResult(obs, 0.0, {}, s, state.done)
+        terms = kernel.terms()
+        return StepResult(obs, terms["total"], terms, s, state.done)
     else:
         if a.shape != (N_DOFS,) or not np.isfinite(a).all():
             raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
@@ -527,10 +570,9 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         state.t += 1
         s = sense(sc, d)
         joint_vel = (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * sc.model.opt.timestep)
-        obs = observe(state, s, joint_vel)
+        obs = _observed(state, observe(state, s, joint_vel))
     state.prev_joint_pos = s.joint_pos
     state.sensed = s
-    obs = _observed(state, obs)
     if not reward:
         return StepResult(obs, 0.0, {}, s, state.done)
     k = state.t

@@ -85,12 +85,12 @@ PAPER_SETTINGS: tuple[str, ...] = ("imitation", "adaptation", "deepmimic", "ours
 WEIGHTS = RewardWeights()
 
 # Start of each joint's DoFs in the 20-vector, for per-joint norms by np.add.reduceat.
-_JOINT_START = np.cumsum([0] + [len(j.dofs) for j in JOINTS[:-1]])
+JOINT_START = np.cumsum([0] + [len(j.dofs) for j in JOINTS[:-1]])
 
 
 def _per_joint_norm(dev: np.ndarray) -> float:
     """sum_i ||dev||^i over the 15 joints, for dev float [20]."""
-    return float(np.sum(np.sqrt(np.add.reduceat(dev * dev, _JOINT_START))))
+    return float(np.sum(np.sqrt(np.add.reduceat(dev * dev, JOINT_START))))
 
 
 # The per-DoF deviation at which a frame stops matching in eq. 15: 20 DoFs each off by
@@ -193,3 +193,20 @@ TERM_RANGES: dict[str, tuple[float, float]] = {
     "w_pen": (0.0, 1.0),
     "total": (-3.0, 1.0),
 }
+TERM_NAMES: tuple[str, ...] = tuple(TERM_RANGES)  # reward_terms' keys, in order
+
+
+def kernel_reals(
+    setting: RewardSetting, object_size: float, finger_length: np.ndarray, w: RewardWeights = WEIGHTS
+) -> np.ndarray:
+    """float [22]: what the compiled reward (_step.c, its W_* layout) reads of one episode:
+    the weights, the setting, the normalisers, the object's size and the hand's reach."""
+    return np.array(
+        [
+            w.w_p, w.w_v, w.w_e, w.w_rho, w.w_c, w.w_a, w.phi_trans, w.hang_phase, w.hang_penalty,
+            w.hold_drift_cap, w.pen_free, w.pen_span,
+            setting.w_imitation, setting.w_adaptive, float(setting.adaptive_schedule == "ramp"),
+            setting.w_hold, setting.w_pen,
+            MAX_POSE_DEV, MAX_VEL_DEV, POSE_TOLERANCE_RAD, object_size, float(np.sum(finger_length)),
+        ]
+    )  # fmt: skip

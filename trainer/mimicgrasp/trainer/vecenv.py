@@ -31,14 +31,14 @@ from mimicgrasp.core.objects import MESH, SIZED_SHAPES, ObjectSpec
 from mimicgrasp.core.observation import Layout, layout_named
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.reference import Reference, load_default_reference
-from mimicgrasp.core.reward import TERM_RANGES
+from mimicgrasp.core.reward import TERM_NAMES, TERM_RANGES
 from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
 
 from .config import TaskConfig, episode_setting
 
-# Every term reward.reward_terms returns (TERM_RANGES holds one range per term; a test keeps
-# them equal), logged as reward/<name>: none missing from the log.
-TERM_NAMES = tuple(TERM_RANGES)
+# Every term reward.reward_terms returns (reward.TERM_NAMES; a test keeps TERM_RANGES equal
+# to them) is logged as reward/<name>: none missing from the log.
+
 # The reward of the step at which an episode's physics broke: the lowest a step can earn.
 FAILURE_REWARD = TERM_RANGES["total"][0]
 
