@@ -194,3 +194,35 @@ def test_a_chain_trains_its_stages_exports_one_network_and_evaluates_it(tmp_path
     card = (folder / "smoke-chain.md").read_text()
     assert "one network, trained by `mimicgrasp-train smoke-chain` in 2 stages" in card
     assert "preset `smoke-distil`" in card and "preset `smoke-general`" in card
+
+
+def test_critic_warmup_freezes_the_actor_and_fixed_std_holds(tmp_path: Path) -> None:
+    """critic_warmup: the first updates move the critic alone; ppo.fixed_std: the action
+    noise stays at its value, whatever the loss says."""
+    import math
+
+    import torch
+
+    from mimicgrasp.trainer.train import build_model, seed_everything
+
+    cfg = replace(
+        PRESETS["smoke"][1],
+        out_dir=str(tmp_path),
+        total_steps=4 * 180,
+        critic_warmup=1,
+        ppo=replace(PRESETS["smoke"][1].ppo, fixed_std=0.05),
+    )
+    seed_everything(cfg.seed)
+    before = build_model(cfg).state_dict()  # train() builds the same network from the seed
+    run = train(cfg)
+    after = torch.load(run / "checkpoint.pt", weights_only=True)["model"]
+    actor = [k for k in before if k.startswith("actor.")]
+    critic = [k for k in before if k.startswith("critic.")]
+    assert actor and critic
+    assert all(torch.equal(before[k], after[k]) for k in actor)
+    assert not all(torch.equal(before[k], after[k]) for k in critic)
+    assert torch.allclose(after["log_std"], torch.full_like(after["log_std"], math.log(0.05)))
+    # Past the warm-up the actor learns.
+    run2 = train(replace(cfg, name="learns", critic_warmup=0))
+    moved = torch.load(run2 / "checkpoint.pt", weights_only=True)["model"]
+    assert not all(torch.equal(before[k], moved[k]) for k in actor)

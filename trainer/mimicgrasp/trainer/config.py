@@ -110,6 +110,10 @@ class PPOConfig:
     """Stop an update's epochs early past this approximate KL."""
     reward_scale: float = 0.1
     """Rewards are multiplied by this for learning (returns of about 10, not 100)."""
+    fixed_std: float = 0.0
+    """When above 0: the action distribution's standard deviation (normalised units), fixed
+    for the whole stage instead of learned from init_log_std (and set over the one a stage
+    started from an earlier one carries)."""
 
 
 @dataclass(frozen=True)
@@ -166,6 +170,10 @@ class TrainConfig:
     distillation stage; it falls linearly to 0 at the last."""
     teacher_buffer: int = 8
     """Updates of labelled states the distillation regresses on (DAgger's aggregate, bounded)."""
+    critic_warmup: int = 0
+    """PPO updates at the start of the stage in which only the critic learns, the actor
+    frozen: a stage started from a distillation inherits a critic of returns under the
+    teacher's actions, whose advantages would first move the actor at random."""
     torch_threads: int = 0
     """Torch intra-op threads while learning, when the workers wait for the learner (0: every
     core this process may use, 1.6x one on 2 cores); collection runs torch on one thread,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import platform
 import random
 import time
@@ -25,12 +26,12 @@ from mimicgrasp.core.observation import is_prefix, layout_named
 from mimicgrasp.core.parallel import available_cores
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
-from mimicgrasp.core.reward import SETTINGS
+from mimicgrasp.core.reward import SETTINGS, TERM_NAMES
 
 from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint, load_teacher, teacher_path
 from .model import ActorCritic
 from .ppo import gae, ppo_loss
-from .vecenv import TERM_NAMES, VecEnv
+from .vecenv import VecEnv
 from .version import code_version
 
 
@@ -124,8 +125,14 @@ def collect(
 
 
 def learn(
-    model: ActorCritic, opt: torch.optim.Optimizer, buf: Rollout, last_obs: np.ndarray, cfg: TrainConfig
+    model: ActorCritic,
+    opt: torch.optim.Optimizer,
+    buf: Rollout,
+    last_obs: np.ndarray,
+    cfg: TrainConfig,
+    actor: bool = True,
 ) -> dict[str, float]:
+    """A PPO update; ``actor=False``: the critic's loss alone (TrainConfig.critic_warmup)."""
     p = cfg.ppo
     with torch.no_grad():
         last_value = model.value(torch.as_tensor(last_obs))
@@ -156,6 +163,8 @@ def learn(
                 p.value_coef,
                 p.entropy_coef,
             )
+            if not actor:
+                loss = p.value_coef * 0.5 * (value - flat["ret"][idx]).square().mean()
             opt.zero_grad()
             loss.backward()
             # Clipped apart: the value loss's large early gradients would otherwise use up
@@ -163,7 +172,7 @@ def learn(
             torch.nn.utils.clip_grad_norm_([*model.actor.parameters(), model.log_std], p.max_grad_norm)
             torch.nn.utils.clip_grad_norm_(model.critic.parameters(), p.max_grad_norm)
             opt.step()
-        if stats["loss/approx_kl"] > p.target_kl:
+        if actor and stats["loss/approx_kl"] > p.target_kl:
             break
     stats["policy/std"] = float(model.log_std.detach().exp().mean())
     return stats
@@ -276,6 +285,9 @@ def train(cfg: TrainConfig) -> Path:
                 f"stage first ({first}), or pass --init-from ''"
             )
         model.load_state_dict(torch.load(init, weights_only=True)["model"])
+    if cfg.ppo.fixed_std > 0:
+        model.log_std.data.fill_(math.log(cfg.ppo.fixed_std))
+        model.log_std.requires_grad_(False)
     if cfg.resume:
         ck = torch.load(cfg.resume, weights_only=True)  # tensors and numbers only: no pickled code
         model.load_state_dict(ck["model"])
@@ -301,7 +313,7 @@ def train(cfg: TrainConfig) -> Path:
             obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale, teacher)
             torch.set_num_threads(learn_threads)  # learning: the workers wait
             if teacher is None:
-                stats = learn(model, opt, buf, obs, cfg)
+                stats = learn(model, opt, buf, obs, cfg, actor=update >= cfg.critic_warmup)
             else:
                 stats = imitate(model, opt, buf, memory, cfg)
             model.norm.update(buf.obs)  # frozen during an update, refreshed between them
