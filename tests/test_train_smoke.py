@@ -226,3 +226,40 @@ def test_critic_warmup_freezes_the_actor_and_fixed_std_holds(tmp_path: Path) -> 
     run2 = train(replace(cfg, name="learns", critic_warmup=0))
     moved = torch.load(run2 / "checkpoint.pt", weights_only=True)["model"]
     assert not all(torch.equal(before[k], moved[k]) for k in actor)
+
+
+def test_self_imitation_keeps_the_steps_of_whole_successful_episodes() -> None:
+    """successful_rows: every step of an environment whose episode spans the update and
+    held within the penetration bound; none of a failed, dropped or restarted one."""
+    import torch
+
+    from mimicgrasp.trainer.train import SELF_IMITATION_PEN_MM, Rollout, successful_rows
+
+    T, N = 6, 4
+    buf = Rollout(T, N, 3, N_DOFS)
+    buf.done[-1] = 1.0
+    buf.done[2, 3] = 1.0  # env 3 failed mid-update and restarted: its episode is not whole
+    episodes = [
+        {"env": 0.0, "hold_success": 1.0, "max_penetration_mm": 1.0},
+        {"env": 1.0, "hold_success": 0.0, "max_penetration_mm": 1.0},  # dropped
+        {"env": 2.0, "hold_success": 1.0, "max_penetration_mm": SELF_IMITATION_PEN_MM + 0.5},
+        {"env": 3.0, "hold_success": 1.0, "max_penetration_mm": 1.0},
+    ]
+    rows = successful_rows(buf, episodes)
+    assert rows.shape == (T, N)
+    assert torch.equal(rows[:, 0], torch.ones(T, dtype=torch.bool))
+    assert not rows[:, 1:].any()
+
+
+def test_a_self_imitation_stage_runs_and_logs(tmp_path: Path) -> None:
+    cfg = replace(
+        PRESETS["smoke"][1],
+        out_dir=str(tmp_path),
+        total_steps=2 * 4 * 180,
+        self_imitation=True,
+        ppo=replace(PRESETS["smoke"][1].ppo, fixed_std=0.05),
+    )
+    run = train(cfg)
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    assert len(rows) == 2 and all(abs(float(r["policy/std"]) - 0.05) < 1e-6 for r in rows)
+    assert all(float(r["distil/memory"]) >= 0 for r in rows)

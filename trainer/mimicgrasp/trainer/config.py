@@ -170,6 +170,11 @@ class TrainConfig:
     distillation stage; it falls linearly to 0 at the last."""
     teacher_buffer: int = 8
     """Updates of labelled states the distillation regresses on (DAgger's aggregate, bounded)."""
+    self_imitation: bool = False
+    """Instead of PPO, the actor's mean regresses the actions its own noisy episodes took
+    where they succeeded (held through the lift, penetration within
+    train.SELF_IMITATION_PEN_MM; filtered behaviour cloning over the last teacher_buffer
+    updates), the critic their returns; the noise is ppo.fixed_std (or the learned std)."""
     critic_warmup: int = 0
     """PPO updates at the start of the stage in which only the critic learns, the actor
     frozen: a stage started from a distillation inherits a critic of returns under the

@@ -178,22 +178,44 @@ def learn(
     return stats
 
 
+# The penetration (mm) within which a self-imitation stage's episode counts as a success.
+SELF_IMITATION_PEN_MM = 2.0
+
+
+def successful_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Tensor:
+    """bool [T, N]: the steps of the environments whose whole episode in ``buf`` (it began
+    at the update's first step and ended at its last) held and stayed within
+    SELF_IMITATION_PEN_MM."""
+    T, N = buf.done.shape
+    whole = (buf.done[:-1].sum(0) == 0) & (buf.done[-1] > 0)
+    good = torch.zeros(N, dtype=torch.bool)
+    for e in episodes:
+        if e["hold_success"] > 0.5 and e["max_penetration_mm"] <= SELF_IMITATION_PEN_MM:
+            good[int(e["env"])] = True
+    return (whole & good).expand(T, N)
+
+
 def imitate(
     model: ActorCritic,
     opt: torch.optim.Optimizer,
     buf: Rollout,
     memory: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
     cfg: TrainConfig,
+    rows: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """A distillation update (DAgger): ``buf``'s labelled states join ``memory`` (the last
     cfg.teacher_buffer updates); the actor's mean regresses the teacher's actions and the
     critic the episodes' discounted returns (episodes end together, so nothing bootstraps)."""
     p = cfg.ppo
     _, ret = gae(buf.reward, buf.value, buf.done, torch.zeros(buf.reward.shape[1]), p.gamma, 1.0)
-    memory.append((buf.obs.flatten(0, 1).clone(), buf.target.flatten(0, 1).clone(), ret.flatten()))
+    keep = torch.ones(buf.done.shape, dtype=torch.bool) if rows is None else rows
+    memory.append((buf.obs[keep].clone(), buf.target[keep].clone(), ret[keep]))
     del memory[: -cfg.teacher_buffer]
     obs, target, returns = (torch.cat(parts) for parts in zip(*memory, strict=True))
     size = buf.obs.shape[0] * buf.obs.shape[1] // p.minibatches
+    std = float(model.log_std.detach().exp().mean())
+    if obs.shape[0] < size:  # too few successes yet: nothing to learn from
+        return {"distil/memory": float(obs.shape[0]), "policy/std": std}
     stats: dict[str, float] = {}
     for _ in range(p.epochs):
         perm = torch.randperm(obs.shape[0])
@@ -312,7 +334,10 @@ def train(cfg: TrainConfig) -> Path:
             torch.set_num_threads(1)  # collection: the workers have the cores
             obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale, teacher)
             torch.set_num_threads(learn_threads)  # learning: the workers wait
-            if teacher is None:
+            if cfg.self_imitation:
+                buf.target.copy_(buf.u)  # the actions taken, regressed where they succeeded
+                stats = imitate(model, opt, buf, memory, cfg, successful_rows(buf, episodes))
+            elif teacher is None:
                 stats = learn(model, opt, buf, obs, cfg, actor=update >= cfg.critic_warmup)
             else:
                 stats = imitate(model, opt, buf, memory, cfg)

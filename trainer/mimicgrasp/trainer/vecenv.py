@@ -190,6 +190,7 @@ class _Shard:
         obj, _ = self.specs[i]
         m = episode_metrics(traj, obj, self.ref)
         return {
+            "env": float(i),  # which environment (of the VecEnv's, once it has offset it)
             "return": float(np.sum(traj.terms["total"])),
             "sim": m.sim,
             "eta": m.eta,
@@ -268,6 +269,9 @@ class VecEnv:
         for c, (a, b) in zip(self._conns, self._bounds, strict=True):
             c.send(("step", actions[a:b]))
         parts: list[Batch] = self._receive()
+        for p, (a, _) in zip(parts, self._bounds, strict=True):
+            for e in p.episodes:
+                e["env"] += a
         return Batch(
             obs=np.concatenate([p.obs for p in parts]),
             reward=np.concatenate([p.reward for p in parts]),
