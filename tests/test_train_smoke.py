@@ -263,3 +263,28 @@ def test_a_self_imitation_stage_runs_and_logs(tmp_path: Path) -> None:
     rows = list(csv.DictReader((run / "log.csv").open()))
     assert len(rows) == 2 and all(abs(float(r["policy/std"]) - 0.05) < 1e-6 for r in rows)
     assert all(float(r["distil/memory"]) >= 0 for r in rows)
+
+
+def test_self_imitation_beside_a_teacher_regresses_both_labels() -> None:
+    """With ``own`` rows, a distillation update's memory holds every state with the
+    teacher's label and the successful states again with the student's own actions."""
+    import torch
+
+    from mimicgrasp.trainer.train import Rollout, build_model, imitate
+
+    cfg = replace(PRESETS["smoke"][1], teacher_buffer=4)
+    model = build_model(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    T, N = 8, 4
+    buf = Rollout(T, N, model.layout.size, N_DOFS)
+    buf.obs.normal_()
+    buf.u.fill_(0.5)  # the student's actions
+    buf.target.fill_(-0.5)  # the teacher's labels
+    buf.done[-1] = 1.0
+    own = torch.zeros(T, N, dtype=torch.bool)
+    own[:, 1] = True
+    memory: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    stats = imitate(model, opt, buf, memory, cfg, own=own)
+    obs, target, _ = memory[0]
+    assert obs.shape[0] == T * N + T and stats["distil/memory"] == T * N + T
+    assert int((target == -0.5).all(1).sum()) == T * N and int((target == 0.5).all(1).sum()) == T

@@ -174,7 +174,9 @@ class TrainConfig:
     """Instead of PPO, the actor's mean regresses the actions its own noisy episodes took
     where they succeeded (held through the lift, penetration within
     train.SELF_IMITATION_PEN_MM; filtered behaviour cloning over the last teacher_buffer
-    updates), the critic their returns; the noise is ppo.fixed_std (or the learned std)."""
+    updates), the critic their returns; the noise is ppo.fixed_std (or the learned std).
+    With a teacher, the teacher's labels of every state are regressed as well (DAgger), the
+    successful episodes' own actions beside them."""
     critic_warmup: int = 0
     """PPO updates at the start of the stage in which only the critic learns, the actor
     frozen: a stage started from a distillation inherits a critic of returns under the

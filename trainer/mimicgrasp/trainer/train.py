@@ -202,14 +202,21 @@ def imitate(
     memory: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
     cfg: TrainConfig,
     rows: torch.Tensor | None = None,
+    own: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """A distillation update (DAgger): ``buf``'s labelled states join ``memory`` (the last
     cfg.teacher_buffer updates); the actor's mean regresses the teacher's actions and the
-    critic the episodes' discounted returns (episodes end together, so nothing bootstraps)."""
+    critic the episodes' discounted returns (episodes end together, so nothing bootstraps).
+    ``rows`` (bool [T, N]): only those states join; ``own`` (bool [T, N]): those states
+    join a second time, labelled with the actions the student took (self-imitation beside a
+    teacher)."""
     p = cfg.ppo
     _, ret = gae(buf.reward, buf.value, buf.done, torch.zeros(buf.reward.shape[1]), p.gamma, 1.0)
     keep = torch.ones(buf.done.shape, dtype=torch.bool) if rows is None else rows
-    memory.append((buf.obs[keep].clone(), buf.target[keep].clone(), ret[keep]))
+    parts = [(buf.obs[keep], buf.target[keep], ret[keep])]
+    if own is not None:
+        parts.append((buf.obs[own], buf.u[own], ret[own]))
+    memory.append(tuple(torch.cat(field).clone() for field in zip(*parts, strict=True)))  # type: ignore[arg-type]
     del memory[: -cfg.teacher_buffer]
     obs, target, returns = (torch.cat(parts) for parts in zip(*memory, strict=True))
     size = buf.obs.shape[0] * buf.obs.shape[1] // p.minibatches
@@ -334,9 +341,11 @@ def train(cfg: TrainConfig) -> Path:
             torch.set_num_threads(1)  # collection: the workers have the cores
             obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale, teacher)
             torch.set_num_threads(learn_threads)  # learning: the workers wait
-            if cfg.self_imitation:
+            if cfg.self_imitation and teacher is None:
                 buf.target.copy_(buf.u)  # the actions taken, regressed where they succeeded
                 stats = imitate(model, opt, buf, memory, cfg, successful_rows(buf, episodes))
+            elif cfg.self_imitation:  # the teacher's labels everywhere, its own where it held
+                stats = imitate(model, opt, buf, memory, cfg, own=successful_rows(buf, episodes))
             elif teacher is None:
                 stats = learn(model, opt, buf, obs, cfg, actor=update >= cfg.critic_warmup)
             else:
