@@ -550,12 +550,6 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
             raise _simulation_failed(state.t, kernel.fatal_message())
         state.t += 1
         s, obs = kernel.result()  # in the policy's layout
-        state.prev_joint_pos = s.joint_pos
-        state.sensed = s
-        if not reward:
-            return StepResult(obs, 0.0, {}, s, state.done)
-        terms = kernel.terms()
-        return StepResult(obs, terms["total"], terms, s, state.done)
     else:
         if a.shape != (N_DOFS,) or not np.isfinite(a).all():
             raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
@@ -575,6 +569,14 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     state.sensed = s
     if not reward:
         return StepResult(obs, 0.0, {}, s, state.done)
+    terms = kernel.terms() if kernel is not None else _reward(state, s)
+    return StepResult(obs, terms["total"], terms, s, state.done)
+
+
+def _reward(state: EnvState, s: Sensed) -> dict[str, float]:
+    """reward.reward_terms of the step just taken, its inputs gathered in numpy: the
+    definition the compiled step's reward is checked against."""
+    sc, d, ref = state.scene, state.data, state.reference
     k = state.t
     # r_h: the object's drift in the palm frame since lift start, read as metrics.py reads
     # slip (the palm only translates, so world differences are palm-frame differences).
@@ -585,7 +587,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         if k == k_lift or state.lift_rel is None:
             state.lift_rel = rel
         drift = float(np.linalg.norm(rel - state.lift_rel))
-    terms = reward_terms(
+    return reward_terms(
         RewardInputs(
             phase=state.phase,
             dof=d.qpos[sc.dof_qpos],
@@ -604,7 +606,6 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         ),
         state.setting,
     )
-    return StepResult(obs, terms["total"], terms, s, state.done)
 
 
 @functools.lru_cache(maxsize=16)

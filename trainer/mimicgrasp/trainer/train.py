@@ -213,10 +213,12 @@ def imitate(
     p = cfg.ppo
     _, ret = gae(buf.reward, buf.value, buf.done, torch.zeros(buf.reward.shape[1]), p.gamma, 1.0)
     keep = torch.ones(buf.done.shape, dtype=torch.bool) if rows is None else rows
-    parts = [(buf.obs[keep], buf.target[keep], ret[keep])]
+    states, labels, rets = [buf.obs[keep]], [buf.target[keep]], [ret[keep]]
     if own is not None:
-        parts.append((buf.obs[own], buf.u[own], ret[own]))
-    memory.append(tuple(torch.cat(field).clone() for field in zip(*parts, strict=True)))  # type: ignore[arg-type]
+        states.append(buf.obs[own])
+        labels.append(buf.u[own])
+        rets.append(ret[own])
+    memory.append((torch.cat(states), torch.cat(labels), torch.cat(rets)))  # (new tensors)
     del memory[: -cfg.teacher_buffer]
     obs, target, returns = (torch.cat(parts) for parts in zip(*memory, strict=True))
     size = buf.obs.shape[0] * buf.obs.shape[1] // p.minibatches

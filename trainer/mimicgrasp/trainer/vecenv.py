@@ -36,9 +36,8 @@ from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
 
 from .config import TaskConfig, episode_setting
 
-# Every term reward.reward_terms returns (reward.TERM_NAMES; a test keeps TERM_RANGES equal
-# to them) is logged as reward/<name>: none missing from the log.
-
+# A step's terms are reward.TERM_NAMES' (a test keeps TERM_RANGES equal to what
+# reward_terms returns), logged as reward/<name>: none missing from the log.
 # The reward of the step at which an episode's physics broke: the lowest a step can earn.
 FAILURE_REWARD = TERM_RANGES["total"][0]
 
