@@ -207,10 +207,13 @@ def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) 
     results = asyncio.run(run())
     codes = sorted(r.status_code for _, _, r in results)
     assert set(codes) <= {200, 503} and codes.count(200) >= 2 and 503 in codes
+    # The last admitted request waited for the one before it; a refusal waits for none (an
+    # absolute bound flaked at 0.36 s on a loaded 2-core machine).
+    waited = max(elapsed for _, elapsed, r in results if r.status_code == 200)
     for _, elapsed, r in results:
         if r.status_code == 503:
             assert r.headers["retry-after"] == "1" and r.json()["status"] == 503
-            assert elapsed < 0.1  # refused at once, not after a wait
+            assert elapsed < waited / 2  # refused at once, not after a wait
         else:
             assert r.json()["metrics"]["sim"] >= 0.0  # complete, parseable
 
