@@ -10,11 +10,12 @@ import pytest
 
 from mimicgrasp.core import env
 from mimicgrasp.core.baselines import CurlUntilContactPolicy
-from mimicgrasp.core.errors import SimulationFailed
+from mimicgrasp.core.errors import InvalidInputError, SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.reward import TERM_NAMES
 from mimicgrasp.core.rollout import rollout
 
 from .conftest import starve_arena
@@ -68,16 +69,48 @@ def test_a_step_result_is_not_overwritten_by_the_next_step() -> None:
 
 
 def test_the_numpy_reference_gives_the_same_episode(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same episode, stepped and recorded by the compiled step (its record rows) and by
+    numpy (EpisodeRecorder.add): every trajectory field, observation and reward term."""
     obj = ObjectSpec("cube", 0.75)
-    compiled = rollout(CurlUntilContactPolicy(), obj, seed=4)
+    compiled = rollout(CurlUntilContactPolicy(), obj, seed=4, record_obs=True)
     monkeypatch.setattr(env, "NUMPY_REFERENCE", True)
     state, _ = env.reset(np.random.default_rng(0), obj)
     assert state.kernel is None and not env.kernel_available()
-    numpy_only = rollout(CurlUntilContactPolicy(), obj, seed=4)
-    assert np.allclose(compiled.trajectory.dof, numpy_only.trajectory.dof, rtol=0, atol=1e-9)
+    numpy_only = rollout(CurlUntilContactPolicy(), obj, seed=4, record_obs=True)
+    a, b = compiled.trajectory, numpy_only.trajectory
+    for name in (
+        "time",
+        "dof",
+        "palm_pos",
+        "object_pos",
+        "object_quat",
+        "centroid_distance",
+        "penetration",
+        "obs",
+    ):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape and x.shape[0] == compiled.reference.n_steps + 1, name
+        assert np.allclose(x, y, rtol=0, atol=1e-9), name
+    assert np.array_equal(a.touching, b.touching) and a.touching.any()
+    assert list(a.terms) == list(b.terms) == list(TERM_NAMES)
+    for name in TERM_NAMES:
+        assert a.terms[name].shape == (compiled.reference.n_steps,), name
+        assert np.allclose(a.terms[name], b.terms[name], rtol=0, atol=1e-9), name
     assert compiled.metrics.hold_success == numpy_only.metrics.hold_success
     assert compiled.metrics.sim == pytest.approx(numpy_only.metrics.sim, abs=1e-9)
-    assert np.allclose(compiled.trajectory.terms["total"], numpy_only.trajectory.terms["total"], atol=1e-9)
+    assert compiled.episode_return == pytest.approx(numpy_only.episode_return, abs=1e-9)
+
+
+def test_a_record_of_another_shape_is_refused() -> None:
+    state, _ = env.reset(np.random.default_rng(0), ObjectSpec())
+    n1 = state.reference.n_steps + 1
+    assert state.kernel is not None
+    with pytest.raises(InvalidInputError, match="float64"):
+        state.kernel.record(np.zeros((n1 - 1, env.RECORD_SIZE)))
+    with pytest.raises(InvalidInputError, match="float64"):
+        state.kernel.record(np.zeros((n1, env.RECORD_SIZE), dtype=np.float32))
+    with pytest.raises(InvalidInputError, match="float64"):
+        state.kernel.record(np.zeros((n1, env.RECORD_SIZE)), np.zeros((n1, 3)))
 
 
 def test_a_bad_action_changes_nothing_in_the_compiled_step() -> None:

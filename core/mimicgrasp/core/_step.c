@@ -8,7 +8,9 @@
  * its bare physics (docs/RELIABILITY.md "Performance").
  *
  * Two functions: sense(plan_address, t, first), and advance(plan_address, t, reward), which
- * is env.step's physics and checks followed by sense and, when asked, the reward. `plan` is an int64 array that env.Kernel
+ * is env.step's physics and checks followed by sense and, when asked, the reward. Both
+ * write the control step's row of the episode's record when the plan has one
+ * (rollout.EpisodeRecorder.bind). `plan` is an int64 array that env.Kernel
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
  * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
  * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.
@@ -48,6 +50,9 @@ enum {
    * velocity [n + 1, 20], fingertips [n + 1, 5, 3]), the terms out (T_* below), the hold
    * term's state (the object minus the palm at lift start, then 1 once set), the lift's step */
   P_REWARD, P_REF_DOF, P_REF_VEL, P_REF_TIPS, P_TERMS, P_DRIFT, P_LIFT_STEP,
+  /* the episode's record (0: none): one row of K_SIZE doubles per control step 0..n (K_*
+   * below), and the observations [n + 1, P_RECORD_OBS_SIZE] (0: not kept) */
+  P_RECORD, P_RECORD_OBS, P_RECORD_OBS_SIZE,
   P_TIP_GEOM,                              /* 5 */
   P_JOINT_BODY = P_TIP_GEOM + N_TIPS,      /* 15 */
   P_DOF_QPOS = P_JOINT_BODY + N_JOINTS,    /* 20 */
@@ -84,6 +89,20 @@ enum {
   O_CENTROID = O_TOUCHING + N_TIPS,    /* 1 */
   O_PENETRATION,                       /* 1 */
   O_SIZE
+};
+
+/* record row layout (doubles): what rollout.EpisodeRecorder keeps of a control step, world
+ * frame; the terms only after a step with the reward */
+enum {
+  K_DOF = 0,                   /* 20, rad */
+  K_PALM = K_DOF + N_DOFS,     /* 3, m */
+  K_OBJECT_POS = K_PALM + 3,   /* 3, m */
+  K_OBJECT_QUAT = K_OBJECT_POS + 3, /* 4 (w, x, y, z) */
+  K_TOUCHING = K_OBJECT_QUAT + 4,   /* 5, 0 or 1 */
+  K_CENTROID = K_TOUCHING + N_TIPS, /* 1, m */
+  K_PENETRATION,                    /* 1, m */
+  K_TERMS,                          /* T_SIZE */
+  K_SIZE = K_TERMS + T_SIZE
 };
 
 /* reals layout (doubles): tip_mass_sum, scale, joint-velocity interval (s), the action
@@ -288,6 +307,29 @@ static void reward_terms(const int64_t* p, long k) {
                w[W_PEN] * r[T_PEN]; /* eq. 4, plus the terms beyond the paper */
 }
 
+/* Row t of the plan's record (if it has one) from control step t's state and sensing, and
+ * its terms when the reward of step t was just computed. */
+static void record(const int64_t* p, long t, int with_terms) {
+  double* row = (double*)(intptr_t)p[P_RECORD];
+  if (row == NULL) return;
+  row += (int64_t)K_SIZE * t;
+  const mjData* d = (const mjData*)(intptr_t)p[P_DATA];
+  const double* out = (const double*)(intptr_t)p[P_OUT];
+  for (int i = 0; i < N_DOFS; i++) row[K_DOF + i] = d->qpos[p[P_DOF_QPOS + i]];
+  memcpy(row + K_PALM, d->xpos + 3 * p[P_PALM], sizeof(double) * 3);
+  memcpy(row + K_OBJECT_POS, d->xpos + 3 * p[P_OBJECT_BODY], sizeof(double) * 3);
+  memcpy(row + K_OBJECT_QUAT, d->xquat + 4 * p[P_OBJECT_BODY], sizeof(double) * 4);
+  memcpy(row + K_TOUCHING, out + O_TOUCHING, sizeof(double) * N_TIPS);
+  row[K_CENTROID] = out[O_CENTROID];
+  row[K_PENETRATION] = out[O_PENETRATION];
+  if (with_terms) memcpy(row + K_TERMS, (const double*)(intptr_t)p[P_TERMS], sizeof(double) * T_SIZE);
+  double* obs = (double*)(intptr_t)p[P_RECORD_OBS];
+  if (obs != NULL) {
+    const int64_t size = p[P_RECORD_OBS_SIZE];
+    memcpy(obs + size * t, (const double*)(intptr_t)p[P_OBS], sizeof(double) * (size_t)size);
+  }
+}
+
 static const int64_t* plan_arg(PyObject* const* args, Py_ssize_t nargs, long* t, int* flag, const char* name) {
   if (nargs != 3) {
     PyErr_Format(PyExc_TypeError, "%s(plan_address, t, flag) takes 3 arguments", name);
@@ -311,6 +353,7 @@ static PyObject* sense(PyObject* self, PyObject* const* args, Py_ssize_t nargs) 
   const int64_t* p = plan_arg(args, nargs, &t, &first, "sense");
   if (p == NULL) return NULL;
   sense_observe(p, t, first);
+  record(p, t, 0);
   Py_RETURN_NONE;
 }
 
@@ -402,7 +445,9 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
   }
   if (diverged) return PyLong_FromLong(2);
   sense_observe(p, t + 1, 0);
-  if (reward && p[P_REWARD] != 0) reward_terms(p, t + 1);
+  const int with_terms = reward && p[P_REWARD] != 0;
+  if (with_terms) reward_terms(p, t + 1);
+  record(p, t + 1, with_terms);
   return PyLong_FromLong(0);
 }
 
@@ -466,6 +511,11 @@ static PyObject* layout(PyObject* self, PyObject* unused) {
       {"reward", P_REWARD}, {"ref_dof", P_REF_DOF}, {"ref_vel", P_REF_VEL},
       {"ref_tips", P_REF_TIPS}, {"terms", P_TERMS}, {"drift", P_DRIFT},
       {"lift_step", P_LIFT_STEP}, {"reward_size", W_SIZE}, {"n_terms", T_SIZE},
+      {"record", P_RECORD}, {"record_obs", P_RECORD_OBS}, {"record_obs_size", P_RECORD_OBS_SIZE},
+      {"record_dof", K_DOF}, {"record_palm", K_PALM}, {"record_object_pos", K_OBJECT_POS},
+      {"record_object_quat", K_OBJECT_QUAT}, {"record_touching", K_TOUCHING},
+      {"record_centroid", K_CENTROID}, {"record_penetration", K_PENETRATION},
+      {"record_terms", K_TERMS}, {"record_size", K_SIZE},
       {"term_r_p", T_P}, {"term_r_v", T_V}, {"term_r_e", T_E}, {"term_r_rho", T_RHO},
       {"term_r_c", T_C}, {"term_r_a", T_A}, {"term_imitation", T_IMITATION},
       {"term_adaptive", T_ADAPTIVE}, {"term_w_imitation", T_W_IMITATION},

@@ -50,7 +50,7 @@ class EnvState:
     finger_length: np.ndarray = field(default_factory=lambda: np.zeros(len(FINGERS)))
     lift_rel: np.ndarray | None = None  # object minus palm position at lift start (reward r_h)
     wrist: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # wrist_offsets, per step
-    sensed: Sensed | None = None  # what the last reset or step measured
+    sensed: Sensed | None = None  # what reset (or a numpy step) measured; None after a compiled step
     kernel: Kernel | None = None  # the compiled sense + observe, where it is built
     layout: obs_mod.Layout = obs_mod.PAPER  # what the observation holds (observation.LAYOUTS)
     general: GeneralFrame | None = None  # the general layout's per-episode constants
@@ -96,13 +96,37 @@ class GeneralFrame:
     palm_geom: int
 
 
-@dataclass(slots=True)
-class StepResult:  # read-only by convention, as Sensed
-    obs: np.ndarray  # float64 [state.layout.size]
+class StepResult:
+    """What one env.step returns; read-only by convention, as Sensed. obs: float64
+    [state.layout.size]; terms: reward.TERM_NAMES -> float (empty without the reward).
+    ``sensed`` is built when first read from the step's copy of the compiled step's output
+    (most callers never read it: the recorder has what it needs)."""
+
+    __slots__ = ("_raw", "_sensed", "done", "obs", "reward", "terms")
+    obs: np.ndarray
     reward: float
     terms: dict[str, float]
-    sensed: Sensed
     done: bool
+    _sensed: Sensed | None
+    _raw: np.ndarray | None
+
+    def __init__(
+        self,
+        obs: np.ndarray,
+        reward: float,
+        terms: dict[str, float],
+        sensed: Sensed | np.ndarray,
+        done: bool,
+    ) -> None:
+        """``sensed``: a Sensed, or the compiled step's output buffer (a copy it may keep)."""
+        self.obs, self.reward, self.terms, self.done = obs, reward, terms, done
+        self._sensed, self._raw = (sensed, None) if isinstance(sensed, Sensed) else (None, sensed)
+
+    @property
+    def sensed(self) -> Sensed:
+        if self._sensed is None:
+            self._sensed = _sensed_of(cast(np.ndarray, self._raw))
+        return self._sensed
 
 
 def reference_tips(scene: Scene, ref: Reference) -> np.ndarray:
@@ -115,11 +139,13 @@ def _reference_tips(scene: Scene, name: str, dof_bytes: bytes) -> np.ndarray:
     del name  # part of the cache key only
     dof = np.frombuffer(dof_bytes).reshape(-1, N_DOFS)
     d = mujoco.MjData(scene.model)
-    out = np.empty((dof.shape[0], len(FINGERS), 3))
+    world = np.empty((dof.shape[0], len(FINGERS), 3))
     for k, q in enumerate(dof):
         d.qpos[scene.dof_qpos] = q
         mujoco.mj_kinematics(scene.model, d)
-        out[k] = to_hand_frame(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
+        world[k] = d.geom_xpos[scene.tip_geom]
+    # The fingers' DoFs do not move the palm: one transform takes every frame to its frame.
+    out = to_hand_frame(d, scene.palm_body, world.reshape(-1, 3)).reshape(world.shape)
     out.setflags(write=False)
     return out
 
@@ -210,7 +236,8 @@ class Kernel:
     keeps every array it points at alive for as long as the episode's state holds it."""
 
     __slots__ = (
-        "_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_sense", "_terms"
+        "_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_plan", "_sense",
+        "_terms",
     )  # fmt: skip
 
     def __init__(self, state: EnvState) -> None:
@@ -288,10 +315,11 @@ class Kernel:
             ("joint_start", JOINT_START),
         ):
             plan[lay[key] : lay[key] + len(values)] = values
-        self._keep = (
+        self._keep: tuple[object, ...] = (
             plan, prev, pair_tip, pair_hand, tip_mass, wrist, reals, general, ref_dof, ref_vel,
             ref_tips, weights, drift, sc.model, d,
         )  # fmt: skip
+        self._plan = plan
         self._addr = plan.ctypes.data
         self._n_steps = state.reference.n_steps
         self._sense, self._advance = _KERNEL.sense, _KERNEL.advance
@@ -323,6 +351,23 @@ class Kernel:
         """The reward terms of the last ``advance`` with ``reward``, as reward.reward_terms."""
         return dict(zip(TERM_NAMES, self._terms.tolist(), strict=True))
 
+    def record(self, rows: np.ndarray, obs: np.ndarray | None = None) -> None:
+        """From now on, every ``sense`` and ``advance`` of control step t writes row t of
+        ``rows`` (float64 [n + 1, RECORD_SIZE], laid out as RECORD) and, given ``obs``
+        (float64 [n + 1, layout size]), its row t: the episode's record, kept as the step
+        runs (rollout.EpisodeRecorder). The kernel keeps both arrays alive."""
+        n1 = self._n_steps + 1
+        want = [(rows, (n1, RECORD_SIZE)), *([] if obs is None else [(obs, (n1, self._obs.size))])]
+        for a, shape in want:
+            if a.shape != shape or a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
+                raise InvalidInputError(
+                    f"a record must be writable C-ordered float64 {shape}, got {a.dtype} {a.shape}"
+                )
+        self._plan[_LAYOUT["record"]] = rows.ctypes.data
+        self._plan[_LAYOUT["record_obs"]] = 0 if obs is None else obs.ctypes.data
+        self._plan[_LAYOUT["record_obs_size"]] = self._obs.size
+        self._keep = (*self._keep, rows, obs)
+
     def replay(self, actions: np.ndarray) -> None:
         """The physics alone of ``len(actions)`` control steps from step 0, stepped exactly as
         ``advance`` steps it (float [n, 20] rad/s, within bounds): the benchmark's floor."""
@@ -342,19 +387,26 @@ class Kernel:
 
     def result(self) -> tuple[Sensed, np.ndarray]:
         """What the last sense or advance measured, and the observation."""
-        o = self._out.copy()  # the Sensed outlives this step; the buffer does not
-        return (
-            Sensed(
-                joint_pos=o[_O_JOINT_POS].reshape(N_JOINTS, 3),
-                tips=o[_O_TIPS].reshape(len(FINGERS), 3),
-                tip_vec=o[_O_TIP_VEC].reshape(len(FINGERS), 3),
-                tip_distance=o[_O_TIP_DIST],
-                touching=o[_O_TOUCHING] > 0.5,
-                centroid_distance=float(o[_O_CENTROID]),
-                penetration=float(o[_O_PEN]),
-            ),
-            self._obs.copy(),
-        )
+        raw, obs = self.raw_result()
+        return _sensed_of(raw), obs
+
+    def raw_result(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the last sense or advance's output buffer (``_sensed_of`` reads it) and
+        of the observation: they outlive the step; the buffers do not."""
+        return self._out.copy(), self._obs.copy()
+
+
+def _sensed_of(o: np.ndarray) -> Sensed:
+    """The Sensed of a copy of the compiled step's output buffer."""
+    return Sensed(
+        joint_pos=o[_O_JOINT_POS].reshape(N_JOINTS, 3),
+        tips=o[_O_TIPS].reshape(len(FINGERS), 3),
+        tip_vec=o[_O_TIP_VEC].reshape(len(FINGERS), 3),
+        tip_distance=o[_O_TIP_DIST],
+        touching=o[_O_TOUCHING] > 0.5,
+        centroid_distance=float(o[_O_CENTROID]),
+        penetration=float(o[_O_PEN]),
+    )
 
 
 # The observation fields whose offsets the plan carries (as off_<field>).
@@ -379,6 +431,24 @@ _O_TIP_VEC = slice(_LAYOUT["out_tip_vec"], _LAYOUT["out_tip_vec"] + 3 * len(FING
 _O_TIP_DIST = slice(_LAYOUT["out_tip_distance"], _LAYOUT["out_tip_distance"] + len(FINGERS))
 _O_TOUCHING = slice(_LAYOUT["out_touching"], _LAYOUT["out_touching"] + len(FINGERS))
 _O_CENTROID, _O_PEN = _LAYOUT["out_centroid"], _LAYOUT["out_penetration"]
+
+
+def _record_layout() -> dict[str, slice]:
+    widths = {"dof": N_DOFS, "palm": 3, "object_pos": 3, "object_quat": 4, "touching": len(FINGERS)}
+    widths |= {"centroid": 1, "penetration": 1, "terms": len(TERM_NAMES)}
+    out = {k: slice(_LAYOUT[f"record_{k}"], _LAYOUT[f"record_{k}"] + n) for k, n in widths.items()}
+    if sum(widths.values()) != _LAYOUT["record_size"] or out["terms"].stop != _LAYOUT["record_size"]:
+        raise ImportError("mimicgrasp.core._step lays out the record otherwise: reinstall the project")
+    return out
+
+
+# One row of an episode's record per control step (rollout.EpisodeRecorder; the compiled
+# step writes it as it runs, Kernel.record): the DoFs (rad), the palm's and the object's
+# positions (m, world), the object's quaternion (w, x, y, z), the fingertips touching (0 or
+# 1), the centroid distance and the penetration (m), and the step's reward terms
+# (reward.TERM_NAMES' order; zero where the step had no reward).
+RECORD: dict[str, slice] = _record_layout()
+RECORD_SIZE: int = _LAYOUT["record_size"]
 
 
 def kernel_available() -> bool:
@@ -549,7 +619,12 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         if code == 3:
             raise _simulation_failed(state.t, kernel.fatal_message())
         state.t += 1
-        s, obs = kernel.result()  # in the policy's layout
+        raw, obs = kernel.raw_result()  # in the policy's layout
+        state.sensed = None  # the step's Sensed is built when read (StepResult.sensed)
+        if not reward:
+            return StepResult(obs, 0.0, {}, raw, state.done)
+        terms = kernel.terms()
+        return StepResult(obs, terms["total"], terms, raw, state.done)
     else:
         if a.shape != (N_DOFS,) or not np.isfinite(a).all():
             raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
@@ -569,7 +644,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     state.sensed = s
     if not reward:
         return StepResult(obs, 0.0, {}, s, state.done)
-    terms = kernel.terms() if kernel is not None else _reward(state, s)
+    terms = _reward(state, s)
     return StepResult(obs, terms["total"], terms, s, state.done)
 
 

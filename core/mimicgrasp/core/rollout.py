@@ -17,11 +17,12 @@ from .approach import Approach
 from .config import CONTROL_DT_S
 from .errors import InvalidInputError, PolicyOutputError, RolloutTimeout
 from .hand import HandSpec
-from .joints import FINGERS, N_DOFS
+from .joints import N_DOFS
 from .metrics import GraspMetrics, TrajectoryView, grasp_metrics, phase_grid
 from .objects import ObjectSpec
 from .observation import PAPER, Layout
 from .reference import Reference, load_default_reference
+from .reward import TERM_NAMES
 from .wrist import LIFT_HEIGHT_M
 
 
@@ -77,55 +78,76 @@ class RolloutResult:
 
 
 class EpisodeRecorder:
-    """Collects one episode step by step, into arrays sized for it up front, and turns it
-    into a Trajectory and its metrics. The rollout below and the trainer's batched workers
-    both record through it."""
+    """Collects one episode step by step, into one row a control step (env.RECORD, sized
+    for the episode up front), and turns it into a Trajectory and its metrics. The rollout
+    below and the trainer's batched workers both record through it. ``bind`` lets the
+    compiled step write the rows as it runs; otherwise ``add`` writes them from numpy."""
 
     def __init__(self, n_steps: int, record_obs: bool = False, layout: Layout = PAPER) -> None:
         n1 = n_steps + 1
         self.k = 0
-        self.dof = np.empty((n1, N_DOFS))
-        self.palm = np.empty((n1, 3))
-        self.opos = np.empty((n1, 3))
-        self.oquat = np.empty((n1, 4))
-        self.touch = np.empty((n1, len(FINGERS)), dtype=bool)
-        self.dc = np.empty(n1)
-        self.pen = np.empty(n1)
-        self.terms: dict[str, list[float]] = {}
-        self.obs: np.ndarray | None = np.empty((n1, layout.size)) if record_obs else None
+        self.rows = np.zeros((n1, env.RECORD_SIZE))
+        self.obs: np.ndarray | None = np.zeros((n1, layout.size)) if record_obs else None
+        self.with_terms = False
+        self._bound = False
+
+    def bind(self, state: env.EnvState) -> None:
+        """From the next step on, the compiled step writes the rows (env.Kernel.record);
+        nothing changes where the step runs in numpy. Call it after ``add`` of the row the
+        episode is at."""
+        if state.kernel is not None:
+            state.kernel.record(self.rows, self.obs)
+            self._bound = True
 
     def add(self, state: env.EnvState, sensed: env.Sensed, obs: np.ndarray) -> None:
         d, sc, k = state.data, state.scene, self.k
-        if k >= self.dof.shape[0]:
-            raise InvalidInputError(f"the recorder holds {self.dof.shape[0]} rows; the episode is longer")
-        self.dof[k] = d.qpos[sc.dof_qpos]
-        self.palm[k] = d.xpos[sc.palm_body]
-        self.opos[k] = d.xpos[sc.object_body]
-        self.oquat[k] = d.xquat[sc.object_body]
-        self.touch[k] = sensed.touching
-        self.dc[k] = sensed.centroid_distance
-        self.pen[k] = sensed.penetration
+        if k >= self.rows.shape[0]:
+            raise InvalidInputError(f"the recorder holds {self.rows.shape[0]} rows; the episode is longer")
+        row, f = self.rows[k], env.RECORD
+        row[f["dof"]] = d.qpos[sc.dof_qpos]
+        row[f["palm"]] = d.xpos[sc.palm_body]
+        row[f["object_pos"]] = d.xpos[sc.object_body]
+        row[f["object_quat"]] = d.xquat[sc.object_body]
+        row[f["touching"]] = sensed.touching
+        row[f["centroid"]] = sensed.centroid_distance
+        row[f["penetration"]] = sensed.penetration
         if self.obs is not None:
             self.obs[k] = obs
         self.k = k + 1
 
     def add_step(self, state: env.EnvState, res: env.StepResult) -> None:
-        self.add(state, res.sensed, res.obs)
-        for key, v in res.terms.items():
-            self.terms.setdefault(key, []).append(v)
+        """The step that ``env.step`` just took (to step ``state.t``)."""
+        if self._bound:  # the compiled step wrote row state.t
+            if state.t != self.k:
+                raise InvalidInputError(f"the recorder is at row {self.k}, the episode at step {state.t}")
+            self.k = state.t + 1
+        else:
+            self.add(state, res.sensed, res.obs)
+            if res.terms:
+                self.rows[self.k - 1, env.RECORD["terms"]] = [res.terms[n] for n in TERM_NAMES]
+        self.with_terms = self.with_terms or bool(res.terms)
+
+    def last_terms(self) -> np.ndarray:
+        """float [len(TERM_NAMES)], a view: the reward terms of the last step recorded."""
+        return self.rows[self.k - 1, env.RECORD["terms"]]
 
     def trajectory(self) -> Trajectory:
-        n1 = self.k
+        n1, rows, f = self.k, self.rows[: self.k], env.RECORD
+
+        def column(name: str) -> np.ndarray:
+            return np.ascontiguousarray(rows[:, f[name]])
+
+        terms = rows[1:, f["terms"]]  # steps 1..n
         return Trajectory(
             time=np.arange(n1) * CONTROL_DT_S,
-            dof=self.dof[:n1],
-            palm_pos=self.palm[:n1],
-            object_pos=self.opos[:n1],
-            object_quat=self.oquat[:n1],
-            touching=self.touch[:n1],
-            centroid_distance=self.dc[:n1],
-            penetration=self.pen[:n1],
-            terms={key: np.array(v) for key, v in self.terms.items()},
+            dof=column("dof"),
+            palm_pos=column("palm"),
+            object_pos=column("object_pos"),
+            object_quat=column("object_quat"),
+            touching=rows[:, f["touching"]] > 0.5,
+            centroid_distance=column("centroid")[:, 0],
+            penetration=column("penetration")[:, 0],
+            terms={n: terms[:, i].copy() for i, n in enumerate(TERM_NAMES)} if self.with_terms else {},
             obs=None if self.obs is None else self.obs[:n1],
         )
 
@@ -158,6 +180,7 @@ def rollout(
     state, obs = env.reset(rng, obj, hand, ref, setting, init_noise, approach, layout)
     rec = EpisodeRecorder(ref.n_steps, record_obs, layout)
     rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
+    rec.bind(state)
     policy.reset()
     while not state.done:
         if deadline is not None and state.t % 10 == 0 and time.monotonic() > deadline:

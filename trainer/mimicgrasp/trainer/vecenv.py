@@ -144,6 +144,7 @@ class _Shard:
         )
         rec = EpisodeRecorder(state.reference.n_steps)
         rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
+        rec.bind(state)
         if i < len(self.states):
             self.states[i], self.recorders[i], self.specs[i] = state, rec, (obj, hand)
         else:
@@ -174,9 +175,10 @@ class _Shard:
                 failures += 1
                 obs[i] = self._start(i)
                 continue
-            self.recorders[i].add_step(state, res)
+            rec = self.recorders[i]
+            rec.add_step(state, res)
             reward[i] = res.reward
-            terms[i] = [res.terms[k] for k in TERM_NAMES]
+            terms[i] = rec.last_terms()
             obs[i] = res.obs
             if res.done:
                 done[i] = True
