@@ -221,11 +221,11 @@ def _side_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
             n = float(np.linalg.norm(p))
             if n >= AXIS_MIN_PROJECTION:
                 p = p / n
-                if p[2] < -_SNAP or (abs(p[2]) <= _SNAP and np.cross(z_h, p)[2] < 0):
+                if p[2] < -_SNAP or (abs(p[2]) <= _SNAP and _cross(z_h, p)[2] < 0):
                     p = -p  # thumb up, or fingers up when the axis is horizontal
                 rolls.append(p)
         for x_h in rolls:
-            roll = math.atan2(float(np.cross(up, x_h) @ z_h), float(x_h @ up))
+            roll = math.atan2(float(_cross(up, x_h) @ z_h), float(x_h @ up))
             roll = 0.0 if abs(roll) < _SNAP else roll
             for seat in SEATS:
                 a = _general(obj, hand, "side", x_h, z_h, az, roll, raise_for_table=True, seat=seat)
@@ -250,7 +250,7 @@ def _general(
     object placed in the hand as wrist.grasp_centre places it from above; None where the
     hand cannot clear the table."""
     x_h = x_h / np.linalg.norm(x_h)
-    r = np.column_stack([x_h, np.cross(z_h, x_h), z_h])
+    r = np.column_stack([x_h, _cross(z_h, x_h), z_h])
     half_along = _support(obj, z_h)
     pre = _preshape(obj, 2.0 * _support(obj, r[:, 1]))
     if pre == "pinch":
@@ -313,11 +313,22 @@ def _preshape(obj: ObjectSpec, closing_width: float) -> Literal["pinch", "wrap"]
     return "pinch" if factor < PINCH_BELOW_SCALE else "wrap"
 
 
+@functools.lru_cache(maxsize=256)
 def _own_axes(obj: ObjectSpec) -> np.ndarray:
-    """float [3, 3]: columns the object's own x, y, z axes in the world at rest."""
+    """float [3, 3], read-only: columns the object's own x, y, z axes in the world at rest."""
     r = np.zeros(9)
     mujoco.mju_quat2Mat(r, np.asarray(obj.rest_quat, dtype=np.float64))
+    r.setflags(write=False)  # cached, shared by threads
     return r.reshape(3, 3)
+
+
+@functools.lru_cache(maxsize=64)
+def _hull_cloud(obj: ObjectSpec) -> np.ndarray:
+    """float [k, 3] m, read-only: every hull point of a mesh form, in its own frame (the
+    planner reads its support along tens of directions)."""
+    points = np.concatenate(obj.hull_points())
+    points.setflags(write=False)
+    return points
 
 
 def _principal_axes(obj: ObjectSpec) -> list[np.ndarray]:
@@ -338,7 +349,7 @@ def _support(obj: ObjectSpec, n: np.ndarray) -> float:
     u = _own_axes(obj).T @ n
     t = obj.geom_type
     if t == mujoco.mjtGeom.mjGEOM_MESH:  # half the extent of its hulls' points along n
-        along = np.concatenate(obj.hull_points()) @ u
+        along = _hull_cloud(obj) @ u
         return float(along.max() - along.min()) / 2.0
     g = obj.geom_size
     if t == mujoco.mjtGeom.mjGEOM_SPHERE:
@@ -357,23 +368,29 @@ def _support(obj: ObjectSpec, n: np.ndarray) -> float:
 def _probe(hand: HandSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The hand's geoms over the default reference's poses (every ``TABLE_PROBE_STRIDE``-th
     frame and the last), in the hand frame, by forward kinematics of the hand alone: centres
-    [F, G, 3], rotations [F, G, 3, 3], MuJoCo sizes [G, 3] and types [G]."""
+    [F, G, 3], the rotations' columns [F, G, 3 (column), 3 (component)] (each geom's axes),
+    its MuJoCo sizes [G, 3] and the masks of its boxes and capsules [G] (the rest are
+    spheres)."""
     spec = mujoco.MjSpec()
     add_hand(spec.worldbody, hand)
     m = spec.compile()
     d = mujoco.MjData(m)
+    if not np.isin(m.geom_type, _PROBED_TYPES).all():
+        raise ValueError("the hand has a geom type the table probe does not know")
     adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in DOF_NAMES])
     palm = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "palm")
     dof = load_default_reference().dof
     frames = sorted({*range(0, dof.shape[0], TABLE_PROBE_STRIDE), dof.shape[0] - 1})
-    centres, rots = [], []
+    centres, axes = [], []
     for k in frames:
         d.qpos[adr] = dof[k]
         mujoco.mj_kinematics(m, d)
         to_hand = d.xmat[palm].reshape(3, 3)
         centres.append((d.geom_xpos - d.xpos[palm]) @ to_hand)
-        rots.append(np.einsum("ji,gjk->gik", to_hand, d.geom_xmat.reshape(-1, 3, 3)))
-    out = (np.array(centres), np.array(rots), m.geom_size.copy(), m.geom_type.copy())
+        axes.append(np.einsum("ji,gjk->gki", to_hand, d.geom_xmat.reshape(-1, 3, 3)))
+    boxes = m.geom_type == mujoco.mjtGeom.mjGEOM_BOX
+    capsules = m.geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE
+    out = (np.array(centres), np.ascontiguousarray(axes), m.geom_size.copy(), np.stack([boxes, capsules]))
     for a in out:
         a.setflags(write=False)  # cached, shared by threads
     return out
@@ -383,24 +400,27 @@ def lowest_hand_point(hand: HandSpec, quat: tuple[float, ...], palm: tuple[float
     """m: the lowest point of any hand geom above the table top (negative: below it) with the
     palm origin at ``palm`` turned by ``quat`` (w, x, y, z), over the default reference's poses
     (``_probe``): each geom's support in world -Z, in closed form (sphere, capsule, box)."""
-    centres, rots, size, gtype = _probe(hand)
+    centres, axes, size, (boxes, capsules) = _probe(hand)
     r = np.zeros(9)
     mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=np.float64))
     up = r.reshape(3, 3)[2]  # world z in the hand frame's components
     height = centres @ up  # [F, G]
-    u = np.einsum("i,fgik->fgk", up, rots)  # world z in each geom's frame
+    u = axes @ up  # [F, G, 3]: world z in each geom's frame
     below = np.where(
-        gtype == mujoco.mjtGeom.mjGEOM_BOX,
+        boxes,
         np.sum(np.abs(u) * size, axis=-1),
-        np.where(
-            gtype == mujoco.mjtGeom.mjGEOM_CAPSULE, np.abs(u[..., 2]) * size[:, 1] + size[:, 0], size[:, 0]
-        ),
+        np.where(capsules, np.abs(u[..., 2]) * size[:, 1] + size[:, 0], size[:, 0]),
     )
-    if not np.isin(
-        gtype, (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE)
-    ).all():
-        raise ValueError("the hand has a geom type the table probe does not know")
     return float(palm[2] + np.min(height - below))
+
+
+# The hand's geom types whose support lowest_hand_point knows in closed form.
+_PROBED_TYPES = (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (numpy's cross costs tens of microseconds on 3 values)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _floats(v: object) -> tuple[float, ...]:

@@ -15,6 +15,7 @@ World frame: Z up, metres; the table top is the plane z = 0.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, get_args
@@ -276,10 +277,11 @@ class ObjectSpec:
         fill = asset.volume / float(np.prod(asset.extents))
         return next(name for name, least in MESH_FAMILY_FILL if fill >= least)
 
-    @property
+    @functools.cached_property
     def half_height(self) -> float:
         """Height of the centre above the table when resting (m): half the vertical extent of
-        the oriented shape, exact for each primitive (an ellipsoid's by its support function)."""
+        the oriented shape, exact for each primitive (an ellipsoid's by its support function).
+        Computed once (the planner reads it hundreds of times; a field change is a new spec)."""
         if self.paper_form and self.orientation is None:
             return self.size_at_scale / 2.0
         r = np.zeros(9)
