@@ -10,7 +10,7 @@ import pytest
 
 from mimicgrasp.core import env
 from mimicgrasp.core.baselines import CurlUntilContactPolicy
-from mimicgrasp.core.errors import InvalidInputError, SimulationFailed
+from mimicgrasp.core.errors import InvalidInputError, PolicyOutputError, SimulationFailed
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
@@ -251,3 +251,24 @@ def test_compiled_general_fields_and_reward_equal_the_numpy_definition(
         touched += int(rc.sensed.touching.any())
         drifted += int(rc.terms["r_h"] < 0.0)
     assert touched > 20 and drifted > 10, "the test needs steps in contact and after the lift"
+
+
+@pytest.mark.parametrize("numpy_reference", [False, True])
+@pytest.mark.parametrize("bad", [np.full(N_DOFS, np.nan), np.zeros(3), np.zeros((1, N_DOFS))])
+def test_a_bad_policy_output_is_a_policy_error_on_both_paths(
+    monkeypatch: pytest.MonkeyPatch, numpy_reference: bool, bad: np.ndarray
+) -> None:
+    """The step checks the action (the rollout does not check it twice): a policy's
+    non-finite or misshapen output is a PolicyOutputError naming the step, not a client's
+    InvalidInputError."""
+    monkeypatch.setattr(env, "NUMPY_REFERENCE", numpy_reference)
+
+    class Bad:
+        def reset(self) -> None:
+            return None
+
+        def act(self, obs: np.ndarray) -> np.ndarray:
+            return bad
+
+    with pytest.raises(PolicyOutputError, match="misshapen actions at control step 1: expected 20"):
+        rollout(Bad(), ObjectSpec())

@@ -188,12 +188,13 @@ def rollout(
                 f"the rollout passed its time limit at control step {state.t} of {ref.n_steps}"
             )
         action = policy.act(obs)
-        if np.shape(action) != (N_DOFS,) or not np.isfinite(action).all():
+        try:
+            res = env.step(state, action, reward=reward)  # it checks the action's shape and values
+        except InvalidInputError as exc:  # the state is unchanged
             raise PolicyOutputError(
                 f"the policy produced non-finite or misshapen actions at control step {state.t + 1}: "
                 f"expected {N_DOFS} finite velocities, got {np.asarray(action)!r}"
-            )
-        res = env.step(state, action, reward=reward)
+            ) from exc
         obs = res.obs
         rec.add_step(state, res)
     traj = rec.trajectory()
