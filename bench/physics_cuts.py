@@ -69,6 +69,19 @@ def _geom(name: str, **values: float) -> Cut:
     return apply
 
 
+def _table_condim3(m: mujoco.MjModel) -> None:
+    """The object's contact with the table at condim 3 (no torsional friction), its others
+    at the object's condim 4: the table takes precedence over the object (priority 2 > 1)
+    with the object's own contact parameters, so only the condim differs."""
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
+    m.geom_priority[table] = m.geom_priority[obj] + 1
+    m.geom_condim[table] = 3
+    m.geom_solref[table] = m.geom_solref[obj]
+    m.geom_solimp[table] = m.geom_solimp[obj]
+    m.geom_friction[table] = m.geom_friction[obj]
+
+
 def _sleep(m: mujoco.MjModel) -> None:
     m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
 
@@ -116,6 +129,7 @@ CUTS: dict[str, Cut] = {
     "current + ls_tolerance 0.1": _opt(ls_tolerance=0.1),
     "current + impratio 5": _opt(impratio=5.0),
     "current + no hand-table contact": _geom("table", conaffinity=2),
+    "current + table contact condim 3": _table_condim3,
 }
 
 

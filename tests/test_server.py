@@ -213,7 +213,11 @@ def test_overload_is_503_with_retry_after_and_the_bound_holds(policy_dir: Path) 
     for _, elapsed, r in results:
         if r.status_code == 503:
             assert r.headers["retry-after"] == "1" and r.json()["status"] == 503
-            assert elapsed < waited / 2  # refused at once, not after a wait
+            assert elapsed < waited / 2, (
+                elapsed,
+                waited,
+                sorted((round(e, 3), r.status_code) for _, e, r in results),
+            )
         else:
             assert r.json()["metrics"]["sim"] >= 0.0  # complete, parseable
 
