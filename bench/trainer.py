@@ -1,8 +1,9 @@
 """Trainer throughput, side by side in one run on this machine:
 
-- the raw simulation ceiling: the same batched stepping (the default's 32 environments, 2 worker
-  processes) with a constant action, no policy;
-- the same batch stepped by threads in one process, and in one process alone (why workers);
+- the raw simulation ceiling: the same batched stepping (the default's 32 environments in 2
+  shards, each stepped by a thread, as the trainer steps them) with a constant action, no
+  policy;
+- the same batch stepped in one thread alone (what the second thread adds);
 - MimicGrasp's PPO end to end (collection + learning) on the same environments;
 - Stable-Baselines3 PPO on the same environment (a gymnasium wrapper of the core), same
   network, same batch, SubprocVecEnv (one process per environment, SB3's multi-core way).
@@ -26,7 +27,6 @@ import subprocess  # this interpreter on this project's own code  # nosec B404
 import sys
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -57,19 +57,15 @@ def ceiling(updates: int) -> float:
         return updates * T * NUM_ENVS / (time.perf_counter() - t0)
 
 
-def in_process(updates: int, threads: int) -> float:
+def one_thread(updates: int) -> float:
     cfg = PRESETS["ours"][1]
     seeds = np.random.SeedSequence(0).spawn(NUM_ENVS)
-    layout = layout_named(cfg.obs_layout)
-    parts = np.array_split(np.array(seeds), threads)
-    shards = [_Shard(list(part), cfg.task, cfg.setting, layout) for part in parts]
-    for s in shards:
-        s.reset()
-    action = np.full((NUM_ENVS // threads, N_DOFS), 0.3)
+    shard = _Shard(seeds, cfg.task, cfg.setting, layout_named(cfg.obs_layout))
+    shard.reset()
+    action = np.full((NUM_ENVS, N_DOFS), 0.3)
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(threads) as pool:
-        for _ in range(updates * T):
-            list(pool.map(lambda s: s.step(action[: len(s.states)]), shards))
+    for _ in range(updates * T):
+        shard.step(action)
     return updates * T * NUM_ENVS / (time.perf_counter() - t0)
 
 
@@ -160,7 +156,8 @@ def sb3(updates: int) -> float:
     return rate
 
 
-CEILING = "ceiling (2 worker processes, constant action)"
+CEILING = "ceiling (the trainer's 2 workers, constant action)"
+ONE = "1 thread, constant action"
 OURS = "MimicGrasp PPO, collection + learning"
 SB3 = "Stable-Baselines3 PPO, SubprocVecEnv"
 
@@ -171,23 +168,20 @@ def measure(updates: int) -> dict[str, float]:
     torch.set_num_threads(1)
     return {
         CEILING: ceiling(updates),
-        "1 process, constant action": in_process(updates, 1),
-        "2 threads, constant action": in_process(updates, 2),
+        ONE: one_thread(updates),
         OURS: ours(updates),
         SB3: sb3(updates),
     }
 
 
 def report(rates: dict[str, float]) -> list[str]:
-    one = rates["1 process, constant action"]
     lines = [f"{name:48s} {rate:8.0f} env-steps/s" for name, rate in rates.items()]
     return [
         f"{NUM_ENVS} environments, {T}-step episodes",
         *lines,
         f"MimicGrasp PPO / SB3 PPO: {rates[OURS] / rates[SB3]:.2f}x",
         f"MimicGrasp PPO / simulation ceiling: {rates[OURS] / rates[CEILING]:.0%}",
-        f"2 threads / 1 process: {rates['2 threads, constant action'] / one:.2f}x;"
-        f" 2 processes / 1 process: {rates[CEILING] / one:.2f}x",
+        f"2 worker threads / 1 thread: {rates[CEILING] / rates[ONE]:.2f}x",
     ]
 
 

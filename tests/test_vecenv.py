@@ -102,8 +102,7 @@ def test_a_task_can_reward_pinched_and_large_objects_with_their_own_settings() -
 
     with VecEnv(8, 0, task, "ours-grip", seed=0) as vec:
         vec.reset()
-        shard = vec._local
-        assert shard is not None
+        (shard,) = vec._shards
         by_setting = {st.setting.name for st in shard.states}
         for st, (obj, _) in zip(shard.states, shard.specs, strict=True):
             assert st.setting is SETTINGS[episode_setting(task, "ours-grip", obj.scale)]

@@ -400,9 +400,32 @@ static int bad_state_warnings(const mjData* d) {
          d->warning[mjWARN_BADQACC].number;
 }
 
+/* advance()'s work after its action check, without the GIL: 0, 2 (diverged) or 3 (fatal). */
+static int step_sense_record(const int64_t* p, long t, int reward) {
+  const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
+  mjData* d = (mjData*)(intptr_t)p[P_DATA];
+  const double* reals = (const double*)(intptr_t)p[P_REALS];
+  int before = bad_state_warnings(d);
+  if (guarded_steps(m, d, p[P_SUBSTEPS])) return 3;
+  int diverged = bad_state_warnings(d) > before;
+  const double max_qvel = reals[R_MAX_QVEL];
+  for (int i = 0; i < m->nv && !diverged; i++) {
+    if (!(d->qvel[i] <= max_qvel && d->qvel[i] >= -max_qvel)) diverged = 1; /* NaN too */
+  }
+  for (int i = 0; i < m->nq && !diverged; i++) {
+    if (!isfinite(d->qpos[i])) diverged = 1;
+  }
+  if (diverged) return 2;
+  sense_observe(p, t + 1, 0);
+  const int with_terms = reward && p[P_REWARD] != 0;
+  if (with_terms) reward_terms(p, t + 1);
+  record(p, t + 1, with_terms);
+  return 0;
+}
+
 /* env.step's physics for control step t -> t + 1: the plan's action buffer (20 DoF
  * velocities, rad/s) clipped into the finger servos, the wrist's targets for step t + 1,
- * SUBSTEPS physics steps (the GIL released, as mujoco.mj_step does), the divergence check of
+ * SUBSTEPS physics steps, the divergence check of
  * env._check_divergence, then sense_observe and, with ``reward`` true and the plan holding a
  * reward, reward_terms of step t + 1. Returns 0; 1 if the action is not finite
  * (nothing was changed); 2 if the simulation diverged; 3 if MuJoCo raised a fatal error
@@ -413,7 +436,6 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
   int reward;
   const int64_t* p = plan_arg(args, nargs, &t, &reward, "advance");
   if (p == NULL) return NULL;
-  const mjModel* m = (const mjModel*)(intptr_t)p[P_MODEL];
   mjData* d = (mjData*)(intptr_t)p[P_DATA];
   const double* action = (const double*)(intptr_t)p[P_ACTION];
   const double* wrist = (const double*)(intptr_t)p[P_WRIST];
@@ -428,27 +450,12 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
     ctrl[i] = a < -bound ? -bound : (a > bound ? bound : a);
   }
   for (int j = 0; j < 3; j++) d->ctrl[p[P_WRIST_ACT_START] + j] = wrist[3 * (t + 1) + j];
-  int before = bad_state_warnings(d);
-  const int64_t substeps = p[P_SUBSTEPS];
-  int failed;
+  int code;
+  /* Nothing below touches a Python object: the GIL is released for all of it. */
   Py_BEGIN_ALLOW_THREADS
-  failed = guarded_steps(m, d, substeps);
+  code = step_sense_record(p, t, reward);
   Py_END_ALLOW_THREADS
-  if (failed) return PyLong_FromLong(3);
-  int diverged = bad_state_warnings(d) > before;
-  const double max_qvel = reals[R_MAX_QVEL];
-  for (int i = 0; i < m->nv && !diverged; i++) {
-    if (!(d->qvel[i] <= max_qvel && d->qvel[i] >= -max_qvel)) diverged = 1; /* NaN too */
-  }
-  for (int i = 0; i < m->nq && !diverged; i++) {
-    if (!isfinite(d->qpos[i])) diverged = 1;
-  }
-  if (diverged) return PyLong_FromLong(2);
-  sense_observe(p, t + 1, 0);
-  const int with_terms = reward && p[P_REWARD] != 0;
-  if (with_terms) reward_terms(p, t + 1);
-  record(p, t + 1, with_terms);
-  return PyLong_FromLong(0);
+  return PyLong_FromLong(code);
 }
 
 /* The physics floor of the benchmark (bench/server.py): env.step's servo targets and

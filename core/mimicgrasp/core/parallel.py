@@ -5,7 +5,7 @@ threads never speed it up; worse, OpenBLAS keeps its idle threads spinning for a
 each threaded call, and on a 2-core machine that spinning takes the core another worker
 process or rollout thread needs (measured: two server workers went from 1.1x to 1.5x the
 throughput of one once BLAS kept to one thread). Parallelism lives across rollouts: server
-requests, trainer worker processes.
+requests, the trainer's environment shards.
 """
 
 from __future__ import annotations

@@ -132,7 +132,7 @@ class TrainConfig:
     num_envs: int = 32
     """Parallel environments; each update collects one full episode from each."""
     num_workers: int = 2
-    """Worker processes stepping the environments (0: step them in the main process)."""
+    """Threads stepping the environments, a shard each (0 or 1: the trainer's own thread)."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes: with input and output, the paper's 4-layer network."""
     obs_layout: str = "paper"

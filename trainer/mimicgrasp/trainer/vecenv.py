@@ -1,23 +1,25 @@
 """Batched environments over the shared core (``mimicgrasp.core.env``), never a copy of it.
 
-Environments are split over worker processes: MuJoCo releases the GIL, but the core's
-per-step Python (sensing, observation, reward) does not, so threads top out early on these
-2 cores, and processes do not (bench/trainer.py measures both). Episodes have a fixed length,
-so every environment finishes together: one update collects exactly one episode from each.
+Environments are split into shards, each stepped by a thread of the trainer's process: the
+compiled step (physics, sensing, observation, reward and the episode's record) runs without
+the GIL, and what is left between steps is a few microseconds of Python, so threads use the
+cores without the pipes and copies of worker processes (bench/trainer.py measures both).
+Episodes have a fixed length, so every environment finishes together: one update collects
+exactly one episode from each.
 
 An episode whose physics breaks (``SimulationDiverged``, or MuJoCo's own fatal error,
 ``SimulationFailed``) ends there: that step is terminal with the lowest reward a step can
 have, the environment starts its next episode, and the batch counts the failure. A failure
-therefore costs one episode, not the run. Any other error in a worker process comes back to
-the trainer with the worker's traceback.
+therefore costs one episode, not the run. Any other error in a shard reaches the trainer as
+a RuntimeError naming the shard, with its traceback.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import traceback
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
@@ -29,7 +31,6 @@ from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import MESH, SIZED_SHAPES, ObjectSpec
 from mimicgrasp.core.observation import Layout, layout_named
-from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.reference import Reference, load_default_reference
 from mimicgrasp.core.reward import TERM_NAMES, TERM_RANGES
 from mimicgrasp.core.rollout import EpisodeRecorder, episode_metrics
@@ -201,27 +202,12 @@ class _Shard:
         }
 
 
-def _worker(
-    conn: Connection, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str, layout: str
-) -> None:
-    one_blas_thread()  # the two workers must not steal each other's core (core/parallel.py)
-    shard = _Shard(seeds, task, setting, layout_named(layout))
-    while True:
-        cmd, payload = conn.recv()
-        if cmd not in ("reset", "step"):
-            conn.close()
-            return
-        try:
-            conn.send(("ok", shard.reset() if cmd == "reset" else shard.step(payload)))
-        except Exception:  # any error: to the trainer, with its traceback, then stop
-            conn.send(("error", traceback.format_exc()))
-            conn.close()
-            return
-
-
 class VecEnv:
-    """``num_envs`` environments over ``num_workers`` processes (0: in this process), their
-    observations of ``layout`` (observation.LAYOUTS)."""
+    """``num_envs`` environments in ``num_workers`` shards, each stepped by a thread of this
+    process (0 or 1: all in the calling thread), their observations of ``layout``
+    (observation.LAYOUTS). The compiled step releases the GIL for the physics, the sensing,
+    the reward and the record (env.Kernel.advance), so the shards' steps run in parallel;
+    what holds the GIL is the Python between them (docs/DESIGN.md "Physics cost")."""
 
     def __init__(
         self,
@@ -235,41 +221,23 @@ class VecEnv:
         seeds = np.random.SeedSequence(seed).spawn(num_envs)
         self.num_envs = num_envs
         self.n_steps = load_default_reference().n_steps
-        self._local: _Shard | None = None
-        self._conns: list[Connection] = []
-        self._procs: list[Any] = []
-        self._bounds: list[tuple[int, int]] = []
-        if num_workers <= 0:
-            self._local = _Shard(seeds, task, setting, layout_named(layout))
-            return
-        ctx = mp.get_context("spawn")
-        splits = np.array_split(np.arange(num_envs), num_workers)
-        for part in splits:
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(
-                target=_worker, args=(child, [seeds[i] for i in part], task, setting, layout), daemon=True
-            )
-            proc.start()
-            child.close()
-            self._conns.append(parent)
-            self._procs.append(proc)
-            self._bounds.append((int(part[0]), int(part[-1]) + 1))
+        splits = np.array_split(np.arange(num_envs), max(1, num_workers))
+        lay = layout_named(layout)
+        self._shards = [_Shard([seeds[i] for i in part], task, setting, lay) for part in splits]
+        self._bounds = [(int(part[0]), int(part[-1]) + 1) for part in splits]
+        n = len(self._shards)
+        self._pool = ThreadPoolExecutor(n, thread_name_prefix="vecenv") if n > 1 else None
 
     def reset(self) -> np.ndarray:
-        if self._local is not None:
-            return self._local.reset()
-        for c in self._conns:
-            c.send(("reset", None))
-        return np.concatenate(self._receive())
+        return np.concatenate(self._run(lambda shard, _: shard.reset(), [None] * len(self._shards)))
 
     def step(self, actions: np.ndarray) -> Batch:
         if actions.shape != (self.num_envs, N_DOFS):
             raise ValueError(f"expected actions of shape ({self.num_envs}, {N_DOFS}), got {actions.shape}")
-        if self._local is not None:
-            return self._local.step(actions)
-        for c, (a, b) in zip(self._conns, self._bounds, strict=True):
-            c.send(("step", actions[a:b]))
-        parts: list[Batch] = self._receive()
+        split = [actions[a:b] for a, b in self._bounds]
+        parts: list[Batch] = self._run(lambda shard, a: shard.step(a), split)
+        if len(parts) == 1:
+            return parts[0]
         for p, (a, _) in zip(parts, self._bounds, strict=True):
             for e in p.episodes:
                 e["env"] += a
@@ -282,26 +250,26 @@ class VecEnv:
             failures=sum(p.failures for p in parts),
         )
 
-    def _receive(self) -> list[Any]:
-        """Every worker's answer, in order; a worker's error raised here with its traceback."""
-        answers = [c.recv() for c in self._conns]
-        for k, (status, payload) in enumerate(answers):
-            if status == "error":
-                raise RuntimeError(f"environment worker {k} failed:\n{payload}")
-        return [payload for _, payload in answers]
+    def _run(self, work: Callable[[_Shard, Any], Any], args: list[Any]) -> list[Any]:
+        """``work`` on every shard (in the pool's threads), results in order; the first
+        shard's error raised as a RuntimeError naming it, with its traceback."""
+        if self._pool is None:
+            futures = None
+        else:
+            futures = [self._pool.submit(work, shard, a) for shard, a in zip(self._shards, args, strict=True)]
+        out = []
+        for k, (shard, a) in enumerate(zip(self._shards, args, strict=True)):
+            try:
+                out.append(work(shard, a) if futures is None else futures[k].result())
+            except Exception as exc:  # any error: to the trainer, naming the shard
+                detail = "".join(traceback.format_exception(exc))
+                raise RuntimeError(f"environment worker {k} failed:\n{detail}") from exc
+        return out
 
     def close(self) -> None:
-        for c in self._conns:
-            try:
-                c.send(("close", None))
-                c.close()
-            except (BrokenPipeError, OSError):
-                pass
-        for p in self._procs:
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
-        self._conns, self._procs = [], []
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
     def __enter__(self) -> VecEnv:
         return self
