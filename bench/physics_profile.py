@@ -109,13 +109,9 @@ def profile_cell(policy: OnnxPolicy, obj: ObjectSpec, seed: int = 0) -> CellProf
             out.pairs[ph].update(tuple(sorted(p)) for p in pairs)
         # Back to the environment: sense and observe as env.step does.
         state.t += 1
-        if state.kernel is not None:  # in the policy's own layout, as env.step gives it
-            s, obs = state.kernel.sense(state.t)
-        else:
-            s = env.sense(sc, d)
-            obs = env.observe(state, s, (s.joint_pos - state.prev_joint_pos) / (SUBSTEPS * out.dt))
-            obs = env._observed(state, obs)
-        state.prev_joint_pos = s.joint_pos
+        if state.kernel is None:
+            raise RuntimeError("the profile senses through the compiled step; env.NUMPY_REFERENCE is set")
+        _, obs = state.kernel.sense(state.t)  # in the policy's own layout, as env.step gives it
     return out
 
 
