@@ -10,7 +10,7 @@
  * Two functions: sense(plan_address, t, first), and advance(plan_address, t, reward), which
  * is env.step's physics and checks followed by sense and, when asked, the reward. Both
  * write the control step's row of the episode's record when the plan has one
- * (rollout.EpisodeRecorder.bind). `plan` is an int64 array that env.Kernel
+ * (rollout.EpisodeRecorder.begin). `plan` is an int64 array that env.Kernel
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
  * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
  * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.

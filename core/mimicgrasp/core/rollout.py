@@ -80,8 +80,8 @@ class RolloutResult:
 class EpisodeRecorder:
     """Collects one episode step by step, into one row a control step (env.RECORD, sized
     for the episode up front), and turns it into a Trajectory and its metrics. The rollout
-    below and the trainer's batched workers both record through it. ``bind`` lets the
-    compiled step write the rows as it runs; otherwise ``add`` writes them from numpy."""
+    below and the trainer's batched workers both record through it. After ``begin``, the
+    compiled step writes the rows as it runs; otherwise ``add`` writes them from numpy."""
 
     def __init__(self, n_steps: int, record_obs: bool = False, layout: Layout = PAPER) -> None:
         n1 = n_steps + 1
@@ -91,10 +91,10 @@ class EpisodeRecorder:
         self.with_terms = False
         self._bound = False
 
-    def bind(self, state: env.EnvState) -> None:
-        """From the next step on, the compiled step writes the rows (env.Kernel.record);
-        nothing changes where the step runs in numpy. Call it after ``add`` of the row the
-        episode is at."""
+    def begin(self, state: env.EnvState, obs: np.ndarray) -> None:
+        """Row 0 from what ``env.reset`` measured; from the next step on, the compiled step
+        writes the rows (env.Kernel.record), or ``add_step`` does where it runs in numpy."""
+        self.add(state, state.sensed or env.sense(state.scene, state.data), obs)
         if state.kernel is not None:
             state.kernel.record(self.rows, self.obs)
             self._bound = True
@@ -179,8 +179,7 @@ def rollout(
     rng = np.random.default_rng(seed)
     state, obs = env.reset(rng, obj, hand, ref, setting, init_noise, approach, layout)
     rec = EpisodeRecorder(ref.n_steps, record_obs, layout)
-    rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
-    rec.bind(state)
+    rec.begin(state, obs)
     policy.reset()
     while not state.done:
         if deadline is not None and state.t % 10 == 0 and time.monotonic() > deadline:

@@ -144,8 +144,7 @@ class _Shard:
             self.rngs[i], obj, hand, self.ref, setting, approach=approach, layout=self.layout
         )
         rec = EpisodeRecorder(state.reference.n_steps)
-        rec.add(state, state.sensed or env.sense(state.scene, state.data), obs)
-        rec.bind(state)
+        rec.begin(state, obs)
         if i < len(self.states):
             self.states[i], self.recorders[i], self.specs[i] = state, rec, (obj, hand)
         else:
@@ -253,14 +252,12 @@ class VecEnv:
     def _run(self, work: Callable[[_Shard, Any], Any], args: list[Any]) -> list[Any]:
         """``work`` on every shard (in the pool's threads), results in order; the first
         shard's error raised as a RuntimeError naming it, with its traceback."""
-        if self._pool is None:
-            futures = None
-        else:
-            futures = [self._pool.submit(work, shard, a) for shard, a in zip(self._shards, args, strict=True)]
+        pool, jobs = self._pool, list(zip(self._shards, args, strict=True))
+        futures = [pool.submit(work, *job) for job in jobs] if pool is not None else []
         out = []
-        for k, (shard, a) in enumerate(zip(self._shards, args, strict=True)):
+        for k, job in enumerate(jobs):
             try:
-                out.append(work(shard, a) if futures is None else futures[k].result())
+                out.append(futures[k].result() if futures else work(*job))
             except Exception as exc:  # any error: to the trainer, naming the shard
                 detail = "".join(traceback.format_exception(exc))
                 raise RuntimeError(f"environment worker {k} failed:\n{detail}") from exc
