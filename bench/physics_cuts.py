@@ -130,6 +130,10 @@ CUTS: dict[str, Cut] = {
     "current + impratio 5": _opt(impratio=5.0),
     "current + no hand-table contact": _geom("table", conaffinity=2),
     "current + table contact condim 3": _table_condim3,
+    "current + object condim 3": _geom("object", condim=3),
+    "current + impratio 3": _opt(impratio=3.0),
+    "current + PGS solver": _opt(solver=int(mujoco.mjtSolver.mjSOL_PGS)),
+    "current + iterations 4": _opt(iterations=4),
 }
 
 

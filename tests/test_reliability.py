@@ -186,7 +186,15 @@ def test_a_diverging_simulation_is_a_domain_error_never_a_200(
             env._check_divergence(state.data, state.t, env._bad_state_warnings(state.data))
         return real_step(state, action, **kw)
 
+    real_run = env.run
+
+    def diverging_run(state: env.EnvState, net: object, n: int, **kw: bool) -> int:
+        if state.t == 60:  # the compiled loop takes 10 steps at a time: the same moment
+            state.data.qvel[:] = 1e9
+        return real_run(state, net, n, **kw)  # type: ignore[arg-type]
+
     monkeypatch.setattr(env, "step", diverging)
+    monkeypatch.setattr(env, "run", diverging_run)
     r = nan_client.post("/grasp", json={**GRASP, "seed": 99})
     assert r.status_code == 500 and r.json()["title"] == "Simulation diverged"
     assert "control step 61" in r.json()["detail"]
@@ -216,6 +224,7 @@ def test_a_diverged_rollout_says_do_not_retry(
         raise SimulationDiverged("qvel past the bound at control step 3")
 
     monkeypatch.setattr(env, "step", diverged)
+    monkeypatch.setattr(env, "run", diverged)
     r = nan_client.post("/grasp", json={**GRASP, "seed": 97})
     assert r.status_code == 500 and r.headers["x-should-retry"] == "false"
     assert r.json()["title"] == "Simulation diverged"

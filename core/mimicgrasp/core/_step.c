@@ -8,7 +8,8 @@
  * its bare physics (docs/RELIABILITY.md "Performance").
  *
  * Two functions: sense(plan_address, t, first), and advance(plan_address, t, reward), which
- * is env.step's physics and checks followed by sense and, when asked, the reward. Both
+ * is env.step's physics and checks followed by sense and, when asked, the reward; and the
+ * policy network of policy.PolicyNet (net_act), and run(), the closed loop of both. All
  * write the control step's row of the episode's record when the plan has one
  * (rollout.EpisodeRecorder.begin). `plan` is an int64 array that env.Kernel
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
@@ -425,23 +426,17 @@ static int step_sense_record(const int64_t* p, long t, int reward) {
 
 /* env.step's physics for control step t -> t + 1: the plan's action buffer (20 DoF
  * velocities, rad/s) clipped into the finger servos, the wrist's targets for step t + 1,
- * SUBSTEPS physics steps, the divergence check of
- * env._check_divergence, then sense_observe and, with ``reward`` true and the plan holding a
- * reward, reward_terms of step t + 1. Returns 0; 1 if the action is not finite
- * (nothing was changed); 2 if the simulation diverged; 3 if MuJoCo raised a fatal error
- * (fatal_message() has it). */
-static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
-  (void)self;
-  long t;
-  int reward;
-  const int64_t* p = plan_arg(args, nargs, &t, &reward, "advance");
-  if (p == NULL) return NULL;
+ * SUBSTEPS physics steps, the divergence check of env._check_divergence, then sense_observe
+ * and, with ``reward`` true and the plan holding a reward, reward_terms of step t + 1.
+ * 0; 1 if the action is not finite (nothing was changed); 2 if the simulation diverged; 3
+ * if MuJoCo raised a fatal error (fatal_message() has it). Touches no Python object. */
+static int act_step(const int64_t* p, long t, int reward) {
   mjData* d = (mjData*)(intptr_t)p[P_DATA];
   const double* action = (const double*)(intptr_t)p[P_ACTION];
   const double* wrist = (const double*)(intptr_t)p[P_WRIST];
   const double* reals = (const double*)(intptr_t)p[P_REALS];
   for (int i = 0; i < N_DOFS; i++) {
-    if (!isfinite(action[i])) return PyLong_FromLong(1);
+    if (!isfinite(action[i])) return 1;
   }
   const double bound = reals[R_MAX_DOF_SPEED];
   mjtNum* ctrl = d->ctrl + p[P_FINGER_ACT_START];
@@ -450,12 +445,183 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
     ctrl[i] = a < -bound ? -bound : (a > bound ? bound : a);
   }
   for (int j = 0; j < 3; j++) d->ctrl[p[P_WRIST_ACT_START] + j] = wrist[3 * (t + 1) + j];
+  return step_sense_record(p, t, reward);
+}
+
+/* advance(plan_address, t, reward): act_step without the GIL. */
+static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  long t;
+  int reward;
+  const int64_t* p = plan_arg(args, nargs, &t, &reward, "advance");
+  if (p == NULL) return NULL;
   int code;
-  /* Nothing below touches a Python object: the GIL is released for all of it. */
   Py_BEGIN_ALLOW_THREADS
-  code = step_sense_record(p, t, reward);
+  code = act_step(p, t, reward);
   Py_END_ALLOW_THREADS
   return PyLong_FromLong(code);
+}
+
+/* The policy network (policy.PolicyNet): the graph trainer/export.py writes, computed in
+ * float32 as onnxruntime computes it: the observation normaliser clip((x - mean) / std), a
+ * tanh MLP, and the action head clip(ref[clip(round(x[phase] * scale))] + k u, +/- bound).
+ * policy.PolicyNet checks every network against onnxruntime when it loads (to 1e-4 rad/s;
+ * the order of the float32 sums differs). Net plan: int64 entries N_* below, one NL_*
+ * block per layer; its reals are float32 NR_*. Read-only while it runs: one net may run in
+ * several threads at once (the scratch is on the stack). */
+enum { N_IN = 0, N_OUT, N_LAYERS, N_MEAN, N_STD, N_REALS, N_REF, N_REF_ROWS, N_LAYER0 };
+enum { NL_W = 0, NL_B, NL_IN, NL_OUT, NL_SIZE }; /* W transposed: float32 [in, out] */
+enum {
+  NR_CLIP_LO = 0, NR_CLIP_HI, NR_PHASE_INDEX, NR_PHASE_SCALE, NR_STEP_LO, NR_STEP_HI, NR_SCALE,
+  NR_BOUND_LO, NR_BOUND_HI, NR_SIZE
+};
+#define NET_MAX_LAYERS 8
+#define NET_MAX_WIDTH 1024
+#define NET_SIZE (N_LAYER0 + NET_MAX_LAYERS * NL_SIZE)
+
+static inline float clipf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* y[j0 .. j0 + T) = b + x[in] W^T for a tile of T outputs held in registers, each y[j]
+ * summed input by input in order: the loop over the tile vectorises without reassociating
+ * any sum, so every vector width gives the same bits. */
+#define DENSE_TILE(T)                                                                      \
+  static inline void dense_tile_##T(const float* restrict wt, const float* restrict b,    \
+                                    const float* restrict x, float* restrict y, int64_t in, \
+                                    int64_t out, int64_t j0) {                             \
+    float acc[T];                                                                          \
+    for (int jj = 0; jj < T; jj++) acc[jj] = b[j0 + jj];                                   \
+    for (int64_t i = 0; i < in; i++) {                                                     \
+      const float xi = x[i];                                                               \
+      const float* restrict row = wt + i * out + j0;                                       \
+      for (int jj = 0; jj < T; jj++) acc[jj] += row[jj] * xi;                              \
+    }                                                                                      \
+    for (int jj = 0; jj < T; jj++) y[j0 + jj] = acc[jj];                                   \
+  }
+DENSE_TILE(32)
+DENSE_TILE(4)
+
+/* y[out] = b + x[in] W^T (W transposed: float32 [in, out]). target_clones: AVX2 where the
+ * CPU has it (the same bits: no fused multiply-add, -ffp-contract=off), SSE2 elsewhere. */
+__attribute__((optimize("O3"), target_clones("avx2", "default"))) static void dense(
+    const float* restrict wt, const float* restrict b, const float* restrict x, float* restrict y,
+    int64_t in, int64_t out) {
+  int64_t j0 = 0;
+  for (; j0 + 32 <= out; j0 += 32) dense_tile_32(wt, b, x, y, in, out, j0);
+  for (; j0 + 4 <= out; j0 += 4) dense_tile_4(wt, b, x, y, in, out, j0);
+  for (; j0 < out; j0++) {
+    float acc = b[j0];
+    for (int64_t i = 0; i < in; i++) acc += wt[i * out + j0] * x[i];
+    y[j0] = acc;
+  }
+}
+
+/* y = tanh(y), elementwise, to 1.4e-7 absolute (tests/test_net.py; libm's tanhf took 27 ns a
+ * value here, as long as the rest of the network): (e - 1) / (e + 1) with e = exp(2x),
+ * 2^k times a degree-6 polynomial of the remainder, |x| clamped to 9 (tanh 9 is 1 in
+ * float32). Vectorises as dense does, with the same bits at every width. */
+__attribute__((optimize("O3"), target_clones("avx2", "default"))) static void tanh_inplace(
+    float* restrict y, int64_t n) {
+  for (int64_t j = 0; j < n; j++) {
+    const float x = clipf(y[j], -9.0f, 9.0f);
+    const float v = 2.0f * x;
+    const float k = (v * 1.44269504088896341f + 12582912.0f) - 12582912.0f; /* round(v / ln 2) */
+    const float r = (v - k * 0.693145751953125f) - k * 1.428606765330187e-06f; /* v - k ln 2 */
+    float p = 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    const int32_t bits = ((int32_t)k + 127) << 23; /* 2^k, |k| <= 26 */
+    float two_k;
+    memcpy(&two_k, &bits, sizeof two_k);
+    const float e = p * two_k;
+    y[j] = (e - 1.0f) / (e + 1.0f);
+  }
+}
+
+/* obs (float64 [N_IN]) -> action (float64 [N_OUT], rad/s). */
+static void net_forward(const int64_t* n, const double* obs, double* action) {
+  const float* r = (const float*)(intptr_t)n[N_REALS];
+  const float* mean = (const float*)(intptr_t)n[N_MEAN];
+  const float* std = (const float*)(intptr_t)n[N_STD];
+  float a[NET_MAX_WIDTH], b[NET_MAX_WIDTH];
+  float *x = a, *y = b;
+  const int64_t in = n[N_IN], layers = n[N_LAYERS];
+  for (int64_t i = 0; i < in; i++) x[i] = clipf(((float)obs[i] - mean[i]) / std[i], r[NR_CLIP_LO], r[NR_CLIP_HI]);
+  for (int64_t l = 0; l < layers; l++) {
+    const int64_t* L = n + N_LAYER0 + NL_SIZE * l;
+    dense((const float*)(intptr_t)L[NL_W], (const float*)(intptr_t)L[NL_B], x, y, L[NL_IN], L[NL_OUT]);
+    if (l + 1 < layers) tanh_inplace(y, L[NL_OUT]);
+    float* swap = x;
+    x = y;
+    y = swap;
+  }
+  /* the head: the reference's velocity at the phase's control step, plus the scaled output */
+  const float phase = (float)obs[(int64_t)r[NR_PHASE_INDEX]] * r[NR_PHASE_SCALE];
+  float step = clipf(nearbyintf(phase), r[NR_STEP_LO], r[NR_STEP_HI]);
+  int64_t k = isfinite(step) ? (int64_t)step : 0;
+  k = k < 0 ? 0 : (k >= n[N_REF_ROWS] ? n[N_REF_ROWS] - 1 : k); /* in bounds whatever the input */
+  const int64_t out = n[N_OUT];
+  const float* ref = (const float*)(intptr_t)n[N_REF] + k * out;
+  for (int64_t j = 0; j < out; j++) {
+    action[j] = (double)clipf(ref[j] + x[j] * r[NR_SCALE], r[NR_BOUND_LO], r[NR_BOUND_HI]);
+  }
+}
+
+static const int64_t* address_arg(PyObject* arg, const char* name) {
+  const int64_t* p = (const int64_t*)PyLong_AsVoidPtr(arg);
+  if (p == NULL && !PyErr_Occurred()) PyErr_Format(PyExc_ValueError, "%s: null address", name);
+  return p;
+}
+
+/* net_act(net_address, obs_address, action_address, batch): net_forward over ``batch``
+ * rows (float64 [batch, N_IN] -> float64 [batch, N_OUT]). */
+static PyObject* net_act(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 4) {
+    PyErr_SetString(PyExc_TypeError, "net_act(net_address, obs_address, action_address, batch) takes 4 arguments");
+    return NULL;
+  }
+  const int64_t* n = address_arg(args[0], "net_act");
+  const double* obs = (const double*)address_arg(args[1], "net_act");
+  double* action = (double*)address_arg(args[2], "net_act");
+  const long batch = PyLong_AsLong(args[3]);
+  if (n == NULL || obs == NULL || action == NULL || PyErr_Occurred()) return NULL;
+  Py_BEGIN_ALLOW_THREADS
+  for (long i = 0; i < batch; i++) net_forward(n, obs + n[N_IN] * i, action + n[N_OUT] * i);
+  Py_END_ALLOW_THREADS
+  Py_RETURN_NONE;
+}
+
+/* run(plan_address, net_address, t, n, reward): the closed loop for up to n control steps
+ * from step t, without the GIL: the net's action from the plan's observation, then
+ * act_step. (code, steps taken): code 0 after n steps, or act_step's code at the step that
+ * stopped (1: the net's action was not finite), that step not counted. env.Kernel.run
+ * checks that the net reads the episode's observation layout. */
+static PyObject* run(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 5) {
+    PyErr_SetString(PyExc_TypeError, "run(plan_address, net_address, t, n, reward) takes 5 arguments");
+    return NULL;
+  }
+  const int64_t* p = address_arg(args[0], "run");
+  const int64_t* net = address_arg(args[1], "run");
+  const long t0 = PyLong_AsLong(args[2]);
+  const long n = PyLong_AsLong(args[3]);
+  const int reward = PyObject_IsTrue(args[4]);
+  if (p == NULL || net == NULL || PyErr_Occurred()) return NULL;
+  int code = 0;
+  long k = 0;
+  Py_BEGIN_ALLOW_THREADS
+  for (; k < n; k++) {
+    net_forward(net, (const double*)(intptr_t)p[P_OBS], (double*)(intptr_t)p[P_ACTION]);
+    code = act_step(p, t0 + k, reward);
+    if (code != 0) break;
+  }
+  Py_END_ALLOW_THREADS
+  return Py_BuildValue("(il)", code, k);
 }
 
 /* The physics floor of the benchmark (bench/server.py): env.step's servo targets and
@@ -534,6 +700,15 @@ static PyObject* layout(PyObject* self, PyObject* unused) {
       {"out_penetration", O_PENETRATION}, {"out_size", O_SIZE}, {"reals_size", R_DISTMAX + 1},
       {"mj_version", mjVERSION_HEADER}, {"n_tips", N_TIPS}, {"n_joints", N_JOINTS},
       {"n_dofs", N_DOFS},
+      {"net_in", N_IN}, {"net_out", N_OUT}, {"net_layers", N_LAYERS}, {"net_mean", N_MEAN},
+      {"net_std", N_STD}, {"net_reals", N_REALS}, {"net_ref", N_REF}, {"net_ref_rows", N_REF_ROWS},
+      {"net_layer0", N_LAYER0}, {"net_layer_w", NL_W}, {"net_layer_b", NL_B}, {"net_layer_in", NL_IN},
+      {"net_layer_out", NL_OUT}, {"net_layer_size", NL_SIZE}, {"net_size", NET_SIZE},
+      {"net_max_layers", NET_MAX_LAYERS}, {"net_max_width", NET_MAX_WIDTH},
+      {"net_clip_lo", NR_CLIP_LO}, {"net_clip_hi", NR_CLIP_HI}, {"net_phase_index", NR_PHASE_INDEX},
+      {"net_phase_scale", NR_PHASE_SCALE}, {"net_step_lo", NR_STEP_LO}, {"net_step_hi", NR_STEP_HI},
+      {"net_scale", NR_SCALE}, {"net_bound_lo", NR_BOUND_LO}, {"net_bound_hi", NR_BOUND_HI},
+      {"net_reals_size", NR_SIZE},
   };
   PyObject* out = PyDict_New();
   if (out == NULL) return NULL;
@@ -556,6 +731,10 @@ static PyMethodDef methods[] = {
      "advance(plan_address, t, reward): env.step's physics and checks, then sense (and the reward); 0, 1 (bad action), 2 (diverged) or 3 (MuJoCo error)."},
     {"replay", (PyCFunction)(void (*)(void))replay, METH_FASTCALL,
      "replay(plan_address, actions_address, n): the physics of n control steps alone (the benchmark's floor); 0 or 3."},
+    {"net_act", (PyCFunction)(void (*)(void))net_act, METH_FASTCALL,
+     "net_act(net_address, obs_address, action_address, batch): the policy network on batch observations."},
+    {"run", (PyCFunction)(void (*)(void))run, METH_FASTCALL,
+     "run(plan_address, net_address, t, n, reward): the closed loop with the policy network for up to n control steps; (code, steps)."},
     {"fatal_message", fatal_message, METH_NOARGS,
      "The last MuJoCo fatal error this thread's guarded physics met."},
     {"layout", layout, METH_NOARGS, "The plan and output layouts this module was built with."},

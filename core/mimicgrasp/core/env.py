@@ -12,7 +12,7 @@ import functools
 import math
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import mujoco
 import numpy as np
@@ -29,6 +29,9 @@ from .reference import Reference, load_default_reference
 from .reward import JOINT_START, SETTINGS, TERM_NAMES, RewardInputs, RewardSetting, kernel_reals, reward_terms
 from .scene import Scene, build_scene
 from .wrist import wrist_offsets
+
+if TYPE_CHECKING:
+    from .net import PolicyNet
 
 INIT_NOISE_RAD = 0.02  # uniform +/- noise on the initial finger pose (about 1 degree)
 _SLOT_ROWS = np.array([s[0] for s in DOF_EULER_SLOT])
@@ -236,8 +239,8 @@ class Kernel:
     keeps every array it points at alive for as long as the episode's state holds it."""
 
     __slots__ = (
-        "_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_plan", "_sense",
-        "_terms",
+        "_action", "_addr", "_advance", "_keep", "_n_steps", "_obs", "_out", "_plan", "_run",
+        "_sense", "_terms",
     )  # fmt: skip
 
     def __init__(self, state: EnvState) -> None:
@@ -322,7 +325,7 @@ class Kernel:
         self._plan = plan
         self._addr = plan.ctypes.data
         self._n_steps = state.reference.n_steps
-        self._sense, self._advance = _KERNEL.sense, _KERNEL.advance
+        self._sense, self._advance, self._run = _KERNEL.sense, _KERNEL.advance, _KERNEL.run
 
     @staticmethod
     def fits(scene: Scene) -> bool:
@@ -346,6 +349,18 @@ class Kernel:
         self._action[:] = action
         code: int = self._advance(self._addr, t, reward)
         return code
+
+    def run(self, net_address: int, t: int, n: int, reward: bool = False) -> tuple[int, int]:
+        """The closed loop for up to ``n`` control steps from step ``t``: the policy network
+        at ``net_address`` (net.PolicyNet, on this episode's observation layout) acts on each
+        step's observation, then ``advance``'s work. (code, steps taken): code 0 after ``n``
+        steps, else ``advance``'s code at the step that stopped, that step not taken."""
+        code, taken = self._run(self._addr, net_address, t, n, reward)
+        return int(code), int(taken)
+
+    def action(self) -> np.ndarray:
+        """A copy of the last action ``advance`` or ``run`` was given (rad/s, float [20])."""
+        return self._action.copy()
 
     def terms(self) -> dict[str, float]:
         """The reward terms of the last ``advance`` with ``reward``, as reward.reward_terms."""
@@ -646,6 +661,37 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         return StepResult(obs, 0.0, {}, s, state.done)
     terms = _reward(state, s)
     return StepResult(obs, terms["total"], terms, s, state.done)
+
+
+def run(state: EnvState, net: PolicyNet, n: int, *, reward: bool = True) -> int:
+    """``n`` control steps (at most to the episode's end) of the closed loop in the compiled
+    step, ``net`` acting on each observation: the steps ``env.step`` takes with the actions
+    ``net.act`` gives, bit for bit, without returning to Python between them. The steps
+    taken; ``env.step``'s errors for the step that stopped, the steps before it kept (their
+    record rows written). Needs the compiled step and a net on the episode's layout."""
+    if state.kernel is None:
+        raise InvalidInputError("env.run needs the compiled step (env.Kernel): this episode runs in numpy")
+    if net.in_size != state.layout.size or net.out_size != N_DOFS:
+        raise InvalidInputError(
+            f"the policy network maps {net.in_size} -> {net.out_size} values; this episode "
+            f"observes {state.layout.size} and acts on {N_DOFS}"
+        )
+    ref = state.reference
+    n = min(n, ref.n_steps - state.t)
+    if n <= 0:
+        raise InvalidInputError(f"the episode ended at step {ref.n_steps}; call reset")
+    code, taken = state.kernel.run(net.address, state.t, n, reward)
+    state.t += taken
+    state.sensed = None
+    if code == 1:
+        raise InvalidInputError(
+            f"action must be {N_DOFS} finite velocities (rad/s), got {state.kernel.action()!r}"
+        )
+    if code == 2:
+        _check_divergence(state.data, state.t, -1)
+    if code == 3:
+        raise _simulation_failed(state.t, state.kernel.fatal_message())
+    return taken
 
 
 def _reward(state: EnvState, s: Sensed) -> dict[str, float]:

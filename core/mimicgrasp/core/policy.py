@@ -15,16 +15,19 @@ import stat
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .config import CONTROL_DT_S, SUBSTEPS, TIMESTEP_S
-from .errors import MimicGraspError
+from .errors import InvalidInputError, MimicGraspError
 from .hand import MAX_DOF_SPEED
 from .joints import DOF_NAMES, JOINT_NAMES, N_DOFS
 from .observation import LAYOUT_BY_HASH, LAYOUTS, PAPER, Layout
 from .reference import Reference, load_default_reference
+
+if TYPE_CHECKING:
+    from .net import PolicyNet
 
 FORMAT = "mimicgrasp-policy/1"
 PREFIX = "mimicgrasp."
@@ -184,6 +187,8 @@ class OnnxPolicy:
         expected = {k: v for k, v in core_contract(reference, self.layout).items() if k not in unchecked}
         _check_contract(p.name, found, expected)
         self._check_io(p.name)
+        # The exporter's graph runs in the compiled step (net.py), checked against onnxruntime.
+        self.net = _compiled_net(p.name, data, self._session)
         # The file name is the policy's name (what requests use); the metadata keeps the run's.
         self.info = PolicyInfo(p.stem, str(p), sha, found, digest_recorded=want is not None)
         self._ort = ort
@@ -208,6 +213,8 @@ class OnnxPolicy:
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         """float [B, layout.size] -> float64 [B, 20] rad/s."""
+        if self.net is not None:
+            return self.net.act(np.asarray(obs, dtype=np.float64).reshape(-1, self.layout.size))
         x = np.ascontiguousarray(obs, dtype=np.float32).reshape(-1, self.layout.size)
         out: Any = self._session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
         return np.asarray(out, dtype=np.float64)
@@ -218,7 +225,10 @@ class OnnxPolicy:
         One observation per control step is the closed loop's hot path, so it runs through
         an I/O binding onto preallocated buffers (9 us of the 25 a step in session.run's
         argument handling). The buffers belong to the calling thread: the server runs
-        rollouts of one policy in several threads."""
+        rollouts of one policy in several threads. The exporter's graph runs compiled
+        (``net``), and the rollout runs it inside the compiled closed loop."""
+        if self.net is not None:
+            return self.net.act(obs)
         bound = getattr(self._local, "bound", None)
         if bound is None:
             bound = self._local.bound = self._bind()
@@ -234,6 +244,33 @@ class OnnxPolicy:
         binding.bind_ortvalue_input(INPUT_NAME, self._ort.OrtValue.ortvalue_from_numpy(x))
         binding.bind_ortvalue_output(OUTPUT_NAME, self._ort.OrtValue.ortvalue_from_numpy(out))
         return x, out, binding
+
+
+def _compiled_net(name: str, data: bytes, session: Any) -> PolicyNet | None:
+    """The policy's network in the compiled step if its graph is the exporter's (None for
+    any other: onnxruntime runs it), checked against onnxruntime on net.probes."""
+    import onnx
+
+    from .net import PARITY_RAD_S, PolicyNet, compile_graph, probes
+
+    graph = compile_graph(onnx.load_from_string(data), INPUT_NAME, OUTPUT_NAME)
+    if graph is None:
+        return None
+    try:
+        net = PolicyNet(graph)
+    except InvalidInputError as exc:
+        raise PolicyLoadError(f"policy {name!r}: {exc}") from exc
+    x = probes(graph)
+    want = np.asarray(session.run([OUTPUT_NAME], {INPUT_NAME: x})[0], dtype=np.float64)
+    got = net.act(x.astype(np.float64))
+    both_nan = np.isnan(got) & np.isnan(want)  # a NaN answer is the same answer (it fails later)
+    err = float(np.max(np.abs(got - want), initial=0.0, where=~both_nan))
+    if not err <= PARITY_RAD_S:  # one NaN alone too
+        raise PolicyLoadError(
+            f"policy {name!r}: its compiled network differs from onnxruntime by {err:.3g} rad/s "
+            f"(at most {PARITY_RAD_S} expected)"
+        )
+    return net
 
 
 def _layout_of(name: str, found: dict[str, str]) -> Layout:

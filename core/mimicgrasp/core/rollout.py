@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -24,6 +24,13 @@ from .observation import PAPER, Layout
 from .reference import Reference, load_default_reference
 from .reward import TERM_NAMES
 from .wrist import LIFT_HEIGHT_M
+
+if TYPE_CHECKING:
+    from .net import PolicyNet
+
+# The rollout's deadline is checked every CHECK_EVERY control steps (the compiled closed
+# loop runs that many at a time).
+CHECK_EVERY = 10
 
 
 class Policy(Protocol):
@@ -127,6 +134,18 @@ class EpisodeRecorder:
                 self.rows[self.k - 1, env.RECORD["terms"]] = [res.terms[n] for n in TERM_NAMES]
         self.with_terms = self.with_terms or bool(res.terms)
 
+    @property
+    def bound(self) -> bool:
+        """Whether the compiled step writes the rows (``begin`` with a kernel)."""
+        return self._bound
+
+    def caught_up(self, state: env.EnvState, reward: bool) -> None:
+        """After ``env.run`` took steps to ``state.t``: the compiled step wrote their rows."""
+        if not self._bound:
+            raise InvalidInputError("env.run records through the compiled step: call begin with a kernel")
+        self.k = state.t + 1
+        self.with_terms = self.with_terms or reward
+
     def last_terms(self) -> np.ndarray:
         """float [len(TERM_NAMES)], a view: the reward terms of the last step recorded."""
         return self.rows[self.k - 1, env.RECORD["terms"]]
@@ -181,15 +200,24 @@ def rollout(
     rec = EpisodeRecorder(ref.n_steps, record_obs, layout)
     rec.begin(state, obs)
     policy.reset()
+    net: PolicyNet | None = getattr(policy, "net", None)
+    compiled = net is not None and state.kernel is not None and rec.bound
     while not state.done:
-        if deadline is not None and state.t % 10 == 0 and time.monotonic() > deadline:
+        if deadline is not None and state.t % CHECK_EVERY == 0 and time.monotonic() > deadline:
             raise RolloutTimeout(
                 f"the rollout passed its time limit at control step {state.t} of {ref.n_steps}"
             )
-        action = policy.act(obs)
+        action = None
         try:
+            if compiled and net is not None:  # the closed loop in C: the steps of the loop below
+                env.run(state, net, CHECK_EVERY - state.t % CHECK_EVERY, reward=reward)
+                rec.caught_up(state, reward)
+                continue
+            action = policy.act(obs)
             res = env.step(state, action, reward=reward)  # it checks the action's shape and values
-        except InvalidInputError as exc:  # the state is unchanged
+        except InvalidInputError as exc:  # the step is not taken; the steps before it are recorded
+            if action is None and state.kernel is not None:
+                action = state.kernel.action()  # what the network gave
             raise PolicyOutputError(
                 f"the policy produced non-finite or misshapen actions at control step {state.t + 1}: "
                 f"expected {N_DOFS} finite velocities, got {np.asarray(action)!r}"
