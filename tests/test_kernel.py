@@ -272,3 +272,78 @@ def test_a_bad_policy_output_is_a_policy_error_on_both_paths(
 
     with pytest.raises(PolicyOutputError, match="misshapen actions at control step 1: expected 20"):
         rollout(Bad(), ObjectSpec())
+
+
+def test_a_batch_of_steps_is_each_episodes_own_step() -> None:
+    """env.step_batch (the trainer's shards, one call for many episodes) steps each episode
+    exactly as env.step does: the observation, the terms and the record, bit for bit; an
+    episode that diverges is coded 2 and the others step on."""
+    from mimicgrasp.core.errors import SimulationDiverged
+    from mimicgrasp.core.rollout import EpisodeRecorder
+
+    cells = [ObjectSpec("sphere", 0.75), ObjectSpec("cube", 0.5), ObjectSpec("cylinder", 1.2, yaw=0.3)]
+    hands = [HandSpec(), HandSpec.from_scale(0.8), HandSpec.from_scale((1.2, 0.9, 1.0, 0.8, 1.1))]
+
+    def episodes() -> tuple[list[env.EnvState], list[EpisodeRecorder]]:
+        states, recs = [], []
+        for k, (obj, hand) in enumerate(zip(cells, hands, strict=True)):
+            state, obs = env.reset(np.random.default_rng(k), obj, hand)
+            rec = EpisodeRecorder(state.reference.n_steps)
+            rec.begin(state, obs)
+            states.append(state)
+            recs.append(rec)
+        return states, recs
+
+    batch, batch_recs = episodes()
+    alone, alone_recs = episodes()
+    rng = np.random.default_rng(7)
+    obs = np.empty((3, batch[0].layout.size), dtype=np.float32)
+    terms = np.empty((3, len(TERM_NAMES)), dtype=np.float32)
+    live = [0, 1, 2]
+    for t in range(30):
+        actions = rng.normal(0.0, 2.0, size=(3, N_DOFS))
+        if t == 20:  # blow one episode up, in both copies
+            batch[1].data.qvel[:] = alone[1].data.qvel[:] = 1e9
+        codes = env.step_batch([batch[i] for i in live], actions[live], obs[: len(live)], terms[: len(live)])
+        for k, i in enumerate(live):
+            if t == 20 and i == 1:
+                assert codes[k] == 2 and batch[i].t == 20
+                with pytest.raises(SimulationDiverged):
+                    env.step(alone[i], actions[i])
+                continue
+            assert codes[k] == 0
+            res = env.step(alone[i], actions[i])
+            batch_recs[i].caught_up(batch[i], True)
+            alone_recs[i].add_step(alone[i], res)
+            assert batch[i].t == alone[i].t == t + 1
+            assert np.array_equal(obs[k], res.obs.astype(np.float32))
+            assert np.array_equal(terms[k], np.array([res.terms[n] for n in TERM_NAMES], dtype=np.float32))
+        if t == 20:
+            live = [0, 2]  # the trainer resets a diverged episode
+    for i in (0, 2):
+        assert np.array_equal(batch_recs[i].rows, alone_recs[i].rows)
+    with pytest.raises(InvalidInputError, match=r"finite velocities"):
+        env.step_batch(batch[:1], np.full((1, N_DOFS), np.nan), obs[:1], terms[:1])
+    with pytest.raises(InvalidInputError, match=r"\[2, 20\] actions"):
+        env.step_batch(batch[:2], np.zeros((3, N_DOFS)), obs[:2], terms[:2])
+    with pytest.raises(InvalidInputError, match="float32"):
+        env.step_batch(batch[:1], np.zeros((1, N_DOFS)), obs[:1].astype(np.float64), terms[:1])
+
+
+def test_the_reference_fingertips_are_mujocos_kinematics_frame_by_frame() -> None:
+    import mujoco
+
+    from mimicgrasp.core.hand import to_hand_frame
+    from mimicgrasp.core.reference import load_default_reference
+    from mimicgrasp.core.scene import build_scene
+
+    ref = load_default_reference()
+    scene = build_scene(HandSpec.from_scale((1.2, 0.9, 1.0, 0.8, 1.1)), ObjectSpec("cube", 0.8))
+    got = env.reference_tips(scene, ref)
+    d = mujoco.MjData(scene.model)
+    for k in (0, 60, 120, ref.n_steps):
+        d.qpos[scene.dof_qpos] = ref.dof[k]
+        mujoco.mj_kinematics(scene.model, d)
+        want = to_hand_frame(d, scene.palm_body, d.geom_xpos[scene.tip_geom])
+        assert np.allclose(got[k], want, rtol=0, atol=1e-12), k
+    assert got.shape == (ref.n_steps + 1, 5, 3) and np.ptp(got[:, 1, 2]) > 0.01  # the tips move

@@ -462,6 +462,83 @@ static PyObject* advance(PyObject* self, PyObject* const* args, Py_ssize_t nargs
   return PyLong_FromLong(code);
 }
 
+/* kinematics_tips(model, data, dof_qpos, dofs, n, tip_geom, out): for each of n DoF rows
+ * (float64 [n, 20], written at the int64 qpos addresses dof_qpos [20]), mj_kinematics and
+ * the 5 geoms tip_geom's (int64 [5]) world positions into out (float64 [n, 5, 3]); without
+ * the GIL. env.reference_tips: the reference's fingertips on one hand. */
+static PyObject* kinematics_tips(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 7) {
+    PyErr_SetString(PyExc_TypeError, "kinematics_tips(model, data, dof_qpos, dofs, n, tip_geom, out) takes 7 arguments");
+    return NULL;
+  }
+  const mjModel* m = (const mjModel*)PyLong_AsVoidPtr(args[0]);
+  mjData* d = (mjData*)PyLong_AsVoidPtr(args[1]);
+  const int64_t* qadr = (const int64_t*)PyLong_AsVoidPtr(args[2]);
+  const double* dofs = (const double*)PyLong_AsVoidPtr(args[3]);
+  const long n = PyLong_AsLong(args[4]);
+  const int64_t* tips = (const int64_t*)PyLong_AsVoidPtr(args[5]);
+  double* out = (double*)PyLong_AsVoidPtr(args[6]);
+  if (PyErr_Occurred()) return NULL;
+  if (m == NULL || d == NULL || qadr == NULL || dofs == NULL || tips == NULL || out == NULL) {
+    PyErr_SetString(PyExc_ValueError, "kinematics_tips: null address");
+    return NULL;
+  }
+  Py_BEGIN_ALLOW_THREADS
+  for (long k = 0; k < n; k++) {
+    for (int i = 0; i < N_DOFS; i++) d->qpos[qadr[i]] = dofs[N_DOFS * k + i];
+    mj_kinematics(m, d);
+    for (int f = 0; f < N_TIPS; f++) memcpy(out + 3 * (N_TIPS * k + f), d->geom_xpos + 3 * tips[f], sizeof(double) * 3);
+  }
+  Py_END_ALLOW_THREADS
+  Py_RETURN_NONE;
+}
+
+/* advance_batch(plans, n, actions, ts, reward, codes, obs, obs_size, terms): advance for n
+ * episodes in one call without the GIL (the trainer's shard of environments): episode i's
+ * plan at plans[i] (int64 addresses), its action row i of actions (float64 [n, 20]), its
+ * step ts[i]; codes[i] (int64) is advance's code and, where it is 0, row i of obs (float32
+ * [n, obs_size]) is the step's observation and, with reward, row i of terms (float32 [n,
+ * T_SIZE]) its reward terms. */
+static PyObject* advance_batch(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 9) {
+    PyErr_SetString(PyExc_TypeError,
+                    "advance_batch(plans, n, actions, ts, reward, codes, obs, obs_size, terms) takes 9 arguments");
+    return NULL;
+  }
+  const int64_t* plans = (const int64_t*)PyLong_AsVoidPtr(args[0]);
+  const long n = PyLong_AsLong(args[1]);
+  const double* actions = (const double*)PyLong_AsVoidPtr(args[2]);
+  const int64_t* ts = (const int64_t*)PyLong_AsVoidPtr(args[3]);
+  const int reward = PyObject_IsTrue(args[4]);
+  int64_t* codes = (int64_t*)PyLong_AsVoidPtr(args[5]);
+  float* obs = (float*)PyLong_AsVoidPtr(args[6]);
+  const long obs_size = PyLong_AsLong(args[7]);
+  float* terms = (float*)PyLong_AsVoidPtr(args[8]);
+  if (PyErr_Occurred()) return NULL;
+  if (plans == NULL || actions == NULL || ts == NULL || codes == NULL || obs == NULL || terms == NULL) {
+    PyErr_SetString(PyExc_ValueError, "advance_batch: null address");
+    return NULL;
+  }
+  Py_BEGIN_ALLOW_THREADS
+  for (long i = 0; i < n; i++) {
+    const int64_t* p = (const int64_t*)(intptr_t)plans[i];
+    memcpy((double*)(intptr_t)p[P_ACTION], actions + N_DOFS * i, sizeof(double) * N_DOFS);
+    const int code = act_step(p, (long)ts[i], reward);
+    codes[i] = code;
+    if (code != 0) continue;
+    const double* o = (const double*)(intptr_t)p[P_OBS];
+    for (long k = 0; k < obs_size; k++) obs[obs_size * i + k] = (float)o[k];
+    if (reward && p[P_REWARD] != 0) {
+      const double* r = (const double*)(intptr_t)p[P_TERMS];
+      for (int k = 0; k < T_SIZE; k++) terms[T_SIZE * i + k] = (float)r[k];
+    }
+  }
+  Py_END_ALLOW_THREADS
+  Py_RETURN_NONE;
+}
+
 /* The policy network (policy.PolicyNet): the graph trainer/export.py writes, computed in
  * float32 as onnxruntime computes it: the observation normaliser clip((x - mean) / std), a
  * tanh MLP, and the action head clip(ref[clip(round(x[phase] * scale))] + k u, +/- bound).
@@ -731,6 +808,10 @@ static PyMethodDef methods[] = {
      "advance(plan_address, t, reward): env.step's physics and checks, then sense (and the reward); 0, 1 (bad action), 2 (diverged) or 3 (MuJoCo error)."},
     {"replay", (PyCFunction)(void (*)(void))replay, METH_FASTCALL,
      "replay(plan_address, actions_address, n): the physics of n control steps alone (the benchmark's floor); 0 or 3."},
+    {"kinematics_tips", (PyCFunction)(void (*)(void))kinematics_tips, METH_FASTCALL,
+     "kinematics_tips(model, data, dof_qpos, dofs, n, tip_geom, out): fingertips of n DoF rows by mj_kinematics."},
+    {"advance_batch", (PyCFunction)(void (*)(void))advance_batch, METH_FASTCALL,
+     "advance_batch(plans, n, actions, ts, reward, codes, obs, obs_size, terms): advance for n episodes in one call."},
     {"net_act", (PyCFunction)(void (*)(void))net_act, METH_FASTCALL,
      "net_act(net_address, obs_address, action_address, batch): the policy network on batch observations."},
     {"run", (PyCFunction)(void (*)(void))run, METH_FASTCALL,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import TYPE_CHECKING, cast
@@ -140,13 +141,20 @@ def reference_tips(scene: Scene, ref: Reference) -> np.ndarray:
 @functools.lru_cache(maxsize=256)
 def _reference_tips(scene: Scene, name: str, dof_bytes: bytes) -> np.ndarray:
     del name  # part of the cache key only
-    dof = np.frombuffer(dof_bytes).reshape(-1, N_DOFS)
+    dof = np.ascontiguousarray(np.frombuffer(dof_bytes).reshape(-1, N_DOFS))
     d = mujoco.MjData(scene.model)
     world = np.empty((dof.shape[0], len(FINGERS), 3))
-    for k, q in enumerate(dof):
-        d.qpos[scene.dof_qpos] = q
-        mujoco.mj_kinematics(scene.model, d)
-        world[k] = d.geom_xpos[scene.tip_geom]
+    qpos = np.ascontiguousarray(scene.dof_qpos, dtype=np.int64)
+    tips = np.ascontiguousarray(scene.tip_geom, dtype=np.int64)
+    if qpos.shape != (N_DOFS,) or tips.shape != (len(FINGERS),):
+        raise RuntimeError(
+            f"a scene has {N_DOFS} DoFs and {len(FINGERS)} fingertips, got {qpos.shape} and {tips.shape}"
+        )
+    # mj_kinematics frame by frame, in the compiled step (a Python loop took 2-3 ms a hand)
+    _KERNEL.kinematics_tips(
+        scene.model._address, d._address, qpos.ctypes.data, dof.ctypes.data, dof.shape[0],
+        tips.ctypes.data, world.ctypes.data,
+    )  # fmt: skip
     # The fingers' DoFs do not move the palm: one transform takes every frame to its frame.
     out = to_hand_frame(d, scene.palm_body, world.reshape(-1, 3)).reshape(world.shape)
     out.setflags(write=False)
@@ -349,6 +357,11 @@ class Kernel:
         self._action[:] = action
         code: int = self._advance(self._addr, t, reward)
         return code
+
+    @property
+    def address(self) -> int:
+        """The plan's address (for _step's calls; valid while this kernel lives)."""
+        return self._addr
 
     def run(self, net_address: int, t: int, n: int, reward: bool = False) -> tuple[int, int]:
         """The closed loop for up to ``n`` control steps from step ``t``: the policy network
@@ -661,6 +674,51 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         return StepResult(obs, 0.0, {}, s, state.done)
     terms = _reward(state, s)
     return StepResult(obs, terms["total"], terms, s, state.done)
+
+
+def step_batch(
+    states: Sequence[EnvState], actions: np.ndarray, obs: np.ndarray, terms: np.ndarray
+) -> np.ndarray:
+    """``env.step`` with the reward for each of ``states`` (one episode each, all with the
+    compiled step and one observation layout) with its row of ``actions`` (float [n, 20]
+    rad/s), in one call without the GIL: the trainer's shards of environments. Writes row i
+    of ``obs`` (float32 [n, layout size]) and of ``terms`` (float32 [n, len(TERM_NAMES)])
+    where episode i stepped, and returns each episode's code (int64 [n]): 0 (stepped,
+    ``state.t`` advanced, its record row written), 2 (diverged) or 3 (the physics failed):
+    that episode is to be reset. A non-finite action raises InvalidInputError, as
+    ``env.step`` does; the episodes before it in the batch have stepped."""
+    n = len(states)
+    a = np.ascontiguousarray(actions, dtype=np.float64)
+    size = states[0].layout.size if n else 0
+    if a.shape != (n, N_DOFS) or obs.shape != (n, size) or terms.shape != (n, len(TERM_NAMES)):
+        raise InvalidInputError(
+            f"step_batch takes [{n}, {N_DOFS}] actions into [{n}, {size}] observations and "
+            f"[{n}, {len(TERM_NAMES)}] terms, got {a.shape}, {obs.shape} and {terms.shape}"
+        )
+    for out in (obs, terms):
+        if out.dtype != np.float32 or not out.flags.c_contiguous or not out.flags.writeable:
+            raise InvalidInputError(f"step_batch writes C-ordered float32 arrays, got {out.dtype}")
+    plans = np.empty(n, dtype=np.int64)
+    ts = np.empty(n, dtype=np.int64)
+    for i, s in enumerate(states):
+        if s.kernel is None or s.layout.size != size or s.t >= s.reference.n_steps:
+            raise InvalidInputError(
+                f"step_batch: episode {i} has no compiled step, another layout or has ended"
+            )
+        plans[i], ts[i] = s.kernel.address, s.t
+    codes = np.zeros(n, dtype=np.int64)
+    _KERNEL.advance_batch(
+        plans.ctypes.data, n, a.ctypes.data, ts.ctypes.data, True, codes.ctypes.data,
+        obs.ctypes.data, size, terms.ctypes.data,
+    )  # fmt: skip
+    for i, s in enumerate(states):
+        if codes[i] == 0:
+            s.t += 1
+            s.sensed = None
+    bad = np.flatnonzero(codes == 1)
+    if bad.size:
+        raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a[bad[0]]!r}")
+    return codes
 
 
 def run(state: EnvState, net: PolicyNet, n: int, *, reward: bool = True) -> int:

@@ -26,7 +26,7 @@ import numpy as np
 
 from mimicgrasp.core import env
 from mimicgrasp.core.approach import Approach, plan
-from mimicgrasp.core.errors import InvalidObjectError, SimulationDiverged, SimulationFailed
+from mimicgrasp.core.errors import InvalidObjectError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import MESH, SIZED_SHAPES, ObjectSpec
@@ -122,6 +122,9 @@ class Batch:
     failures: int = 0  # episodes whose physics broke at this step (done, not in ``episodes``)
 
 
+_TOTAL = TERM_NAMES.index("total")
+
+
 class _Shard:
     """The environments one process steps."""
 
@@ -160,31 +163,25 @@ class _Shard:
     def step(self, actions: np.ndarray) -> Batch:
         n = len(self.states)
         obs = np.empty((n, self.layout.size), dtype=np.float32)
-        reward = np.empty(n, dtype=np.float32)
         done = np.zeros(n, dtype=bool)
         terms = np.empty((n, len(TERM_NAMES)), dtype=np.float32)
         episodes: list[dict[str, float]] = []
         failures = 0
+        codes = env.step_batch(self.states, actions, obs, terms)  # one call, the GIL released
         for i, state in enumerate(self.states):
-            try:
-                res = env.step(state, actions[i])
-            except (SimulationDiverged, SimulationFailed):
-                reward[i], done[i] = FAILURE_REWARD, True
+            if codes[i] != 0:  # diverged or failed: a failure, and a new episode
+                done[i] = True
                 terms[i] = 0.0
-                terms[i, TERM_NAMES.index("total")] = FAILURE_REWARD
+                terms[i, _TOTAL] = FAILURE_REWARD
                 failures += 1
                 obs[i] = self._start(i)
                 continue
-            rec = self.recorders[i]
-            rec.add_step(state, res)
-            reward[i] = res.reward
-            terms[i] = rec.last_terms()
-            obs[i] = res.obs
-            if res.done:
+            self.recorders[i].caught_up(state, True)
+            if state.done:
                 done[i] = True
                 episodes.append(self._summary(i))
                 obs[i] = self._start(i)  # the next episode's first observation
-        return Batch(obs, reward, done, terms, episodes, failures)
+        return Batch(obs, terms[:, _TOTAL].copy(), done, terms, episodes, failures)
 
     def _summary(self, i: int) -> dict[str, float]:
         traj = self.recorders[i].trajectory()
