@@ -22,7 +22,15 @@ from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import candidate_rank, rollout
 from mimicgrasp.core.scene import build_scene
-from mimicgrasp.core.wrist import PALM_DOWN_QUAT, WRIST_AXES, wrist_offsets, wrist_start
+from mimicgrasp.core.wrist import (
+    PALM_DOWN_QUAT,
+    WRAP_RADIUS_M,
+    WRIST_AXES,
+    finger_reach,
+    wrist_grasp_pos,
+    wrist_offsets,
+    wrist_start,
+)
 from mimicgrasp.server.app import create_app
 from mimicgrasp.server.settings import Settings
 
@@ -71,17 +79,53 @@ def test_the_roll_follows_a_lying_capsule(yaw: float) -> None:
     assert -math.pi / 2 < best.roll <= math.pi / 2
 
 
-def test_the_paper_forms_keep_todays_approach() -> None:
+def test_the_paper_forms_keep_todays_approach_but_large_cubes_go_over_an_edge() -> None:
     """From above, palm down, world-aligned, for every paper cell, hand and size: auto's first
-    choice and top's."""
+    choice and top's; a cube whose faces are at least OVER_EDGE_SPAN of the wrap's width
+    from above at 45 degrees to its faces, at today's height and centre."""
+    over = 0
     for shape in SHAPES:
         for scale in (0.25, 0.3, 0.474, 0.475, 0.75, 1.0, 1.2, 1.5):
             for hand in HAND_PRESETS.values():
                 obj = ObjectSpec(shape, scale)
+                span = 2.0 * WRAP_RADIUS_M * finger_reach(hand)
+                large_cube = shape == "cube" and obj.size >= ap.OVER_EDGE_SPAN * span
                 for kind in ("auto", "top"):
                     a = ap.plan(obj, hand, kind)[0]
-                    assert a.legacy and a.quat == PALM_DOWN_QUAT, (shape, scale, kind)
-                    np.testing.assert_array_equal(a.start, wrist_start(obj, hand))
+                    if not large_cube:
+                        assert a.legacy and a.quat == PALM_DOWN_QUAT, (shape, scale, kind)
+                        np.testing.assert_array_equal(a.start, wrist_start(obj, hand))
+                        continue
+                    over += 1
+                    assert a.kind == "top" and not a.legacy, (scale, kind)
+                    assert abs(abs(a.roll) - math.pi / 4) < 1e-9
+                    assert np.allclose(a.rotation[:, 2], [0.0, 0.0, -1.0])  # palm down
+                    # the object where today's grasp holds it, in the hand's frame
+                    today = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])  # palm down
+                    centre_today = today.T @ (obj.rest_pos - np.array(wrist_grasp_pos(obj, hand)))
+                    centre = a.rotation.T @ (obj.rest_pos - np.array(a.grasp_pos))
+                    assert np.allclose(centre, centre_today, atol=1e-9), (scale, centre, centre_today)
+    assert over > 10
+    assert ap.over_edge_rolls(ObjectSpec("cube", 1.2, yaw=0.3), HAND) == pytest.approx(
+        (0.3 - math.pi / 4, 0.3 + math.pi / 4)
+    )
+    assert ap.over_edge_rolls(ObjectSpec("box", size_xyz=(0.12, 0.05, 0.04)), HAND) == ()  # one narrow face
+    assert ap.over_edge_rolls(ObjectSpec("sphere", 1.5), HAND) == ()
+
+
+def test_a_large_cube_over_an_edge_is_the_cube_turned_under_todays_hand() -> None:
+    """The hand turned -45 degrees over a cube is physically the cube turned +45 degrees under
+    today's palm-down hand: the same grasp, up to rounding (the scene's frames differ)."""
+    policy = OnnxPolicy(Path(__file__).resolve().parents[1] / "policies" / "default.onnx")
+    turned_hand = rollout(policy, ObjectSpec("cube", 1.2), seed=4, reward=False)
+    assert turned_hand.approach is not None and turned_hand.approach.roll == pytest.approx(-math.pi / 4)
+    cube = ObjectSpec("cube", 1.2, yaw=math.pi / 4)
+    assert ap.top(cube, HAND).legacy  # its faces at 45 degrees to today's hand already
+    turned_cube = rollout(policy, cube, seed=4, reward=False)
+    a, b = turned_hand.metrics, turned_cube.metrics
+    assert a.hold_success and b.hold_success
+    assert a.sim == pytest.approx(b.sim, abs=0.1)
+    assert a.lift_mm == pytest.approx(b.lift_mm, abs=5.0)
 
 
 def _todays_model(hand: HandSpec, obj: ObjectSpec) -> mujoco.MjModel:
@@ -337,3 +381,18 @@ def test_the_sdk_takes_approach_and_candidates() -> None:
         GraspClient.build_request("sphere", 0.5, candidates=9)
     with pytest.raises(LocalValidationError, match="approach"):
         GraspClient.build_request("sphere", 0.5, approach="diagonal")
+
+
+def test_an_explicit_palm_down_approach_of_a_large_cube_is_kept() -> None:
+    """env.reset builds the scene of the approach it is given: today's palm-down pose where
+    top would turn the hand over the cube's edge."""
+    cube = ObjectSpec("cube", 1.2)
+    square = ap.Approach(
+        "top", "wrap", PALM_DOWN_QUAT, tuple(float(v) for v in wrist_grasp_pos(cube, HAND)), (0.0, 0.0, -1.0)
+    )
+    assert square.legacy and not ap.top(cube, HAND).legacy
+    state, _ = env.reset(np.random.default_rng(0), cube, HAND, approach=square)
+    assert state.scene.approach == square
+    turned, _ = env.reset(np.random.default_rng(0), cube, HAND)
+    assert turned.scene.approach == ap.top(cube, HAND)
+    assert not np.allclose(state.scene.model.body_quat[1:], turned.scene.model.body_quat[1:])

@@ -100,3 +100,13 @@ def test_default_policy_holds_what_the_retargeted_hands_dropped(hand: str, shape
     res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec(shape, scale), HAND_PRESETS[hand], seed=0)
     assert res.metrics.hold_success
     assert res.metrics.max_penetration_mm <= 2.0
+
+
+def test_default_policy_holds_the_large_cube_over_an_edge() -> None:
+    """The 9.6 cm cube (lambda 1.2): square to its faces the default held it in 1 of 10
+    episodes; from above over an edge (approach.over_edge_rolls) it lifts and holds it."""
+    res = rollout(OnnxPolicy(POLICIES / "default.onnx"), ObjectSpec("cube", 1.2), seed=0)
+    assert res.approach is not None and abs(abs(res.approach.roll) - 0.7853981633974483) < 1e-9
+    assert res.metrics.hold_success and res.metrics.lift_mm > 60.0  # of the 100 mm lift
+    assert res.metrics.max_penetration_mm <= 2.0
+    assert res.metrics.sim >= 0.7

@@ -58,6 +58,11 @@ W_DEPTH = 1.0  # its extent along the approach past the wrap's span is out of th
 W_FIT = 0.25  # its width along the fingers against the pre-shape's design width
 W_ALIGN = 1.0  # the palm and hand X along the object's principal axes (square to a face)
 SIDE_COST = 0.05  # the shipped policies learnt from above; a side grasp holds by friction
+# A box standing on a face, both horizontal widths at least this share of the wrap's design
+# width (2 WRAP_RADIUS_M finger_reach: 7.5 cm for the standard hand), is grasped from above
+# over its edges (over_edge_rolls).
+OVER_EDGE_SPAN = 0.9
+_AXIS_SNAP = 1e-6  # a principal axis this close to horizontal is horizontal
 # A side approach rises until the reference's motion keeps every hand geom this far above
 # the table, but the palm's centre line may rise at most to this far below the object's top.
 SIDE_MIN_GRIP_M = 0.005
@@ -125,10 +130,45 @@ class Approach:
 
 
 def top(obj: ObjectSpec, hand: HandSpec) -> Approach:
-    """Today's approach from above, palm down and world-aligned (wrist.py), bit for bit."""
+    """The approach from above: today's, palm down and world-aligned (wrist.py), bit for bit;
+    a large box over its edges (``over_edge_rolls``), turned by the roll nearest today's."""
+    over = over_edge_rolls(obj, hand)
+    roll = min(over, key=abs) if over else 0.0
+    if roll != 0.0:  # (at roll 0 the rule's pose is today's)
+        return _general(obj, hand, "top", _top_x(roll), _DOWN, 0.0, roll, raise_for_table=False)  # type: ignore[return-value]
     pre: Literal["pinch", "wrap"] = "pinch" if obj.size_factor < PINCH_BELOW_SCALE else "wrap"
     pos = wrist_grasp_pos(obj, hand)
     return Approach("top", pre, PALM_DOWN_QUAT, _floats(pos), (0.0, 0.0, -1.0))
+
+
+_DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def _top_x(roll: float) -> np.ndarray:
+    """Hand X from above at ``roll`` (module doc): -(cos, sin, 0)."""
+    return np.array([-math.cos(roll), -math.sin(roll), 0.0])
+
+
+@functools.lru_cache(maxsize=256)
+def over_edge_rolls(obj: ObjectSpec, hand: HandSpec) -> tuple[float, ...]:
+    """The rolls from above that grasp a box over its vertical edges (the hand at 45 degrees
+    to its faces), sorted; empty where the rule does not apply. A box standing on a face
+    whose two horizontal widths are both at least ``OVER_EDGE_SPAN`` of the wrap's design
+    width is not wrapped square to a face, which the fingers cannot curl round, but across
+    its diagonal, the fingertips on two faces either side of an edge (docs/DESIGN.md
+    "Approaches")."""
+    if obj.geom_type != mujoco.mjtGeom.mjGEOM_BOX:
+        return ()
+    axes = _principal_axes(obj)
+    flat = [a for a in axes if abs(a[2]) <= _AXIS_SNAP]
+    if len(flat) != 2:  # not standing on a face
+        return ()
+    span = 2.0 * WRAP_RADIUS_M * finger_reach(hand)
+    if min(2.0 * _support(obj, a) for a in flat) < OVER_EDGE_SPAN * span:
+        return ()
+    face = math.atan2(-flat[0][1], -flat[0][0])  # hand X along a face's normal: square
+    rolls = {round(math.remainder(face + k * math.pi / 4, math.pi), 12) for k in (-1, 1)}
+    return tuple(sorted(0.0 if abs(r) < _SNAP else r for r in rolls))
 
 
 def plan(obj: ObjectSpec, hand: HandSpec, kind: str = "auto") -> tuple[Approach, ...]:
@@ -187,9 +227,13 @@ def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
             roll = math.remainder(math.atan2(-h[1], -h[0]), math.pi)  # hand X = -(cos, sin, 0)
             rolls.add(0.0 if abs(roll) < _SNAP else roll)
     rolls = rolls or {0.0}
+    over = over_edge_rolls(obj, hand)
+    if over:  # a large box: over its edges, scored as the square pose it is turned from
+        found = [_general(obj, hand, "top", _top_x(r), down, 0.0, r, raise_for_table=False) for r in over]
+        return [_scored(obj, hand, a, _turned(a.rotation, math.pi / 4)) for a in found if a is not None]
     out = []
     for roll in sorted(rolls):
-        x_h = np.array([-math.cos(roll), -math.sin(roll), 0.0])
+        x_h = _top_x(roll)
         a = (
             top(obj, hand)
             if roll == 0.0
@@ -198,6 +242,12 @@ def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
         if a is not None:
             out.append(_scored(obj, hand, a))
     return out
+
+
+def _turned(r: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation ``r`` turned by ``angle`` about world Z."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ r
 
 
 def _side_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
@@ -275,9 +325,10 @@ def _general(
     return Approach(kind, pre, quat, _floats(palm), _floats(z_h), azimuth, roll, seat=seat)
 
 
-def _scored(obj: ObjectSpec, hand: HandSpec, a: Approach) -> Approach:
-    """``a`` with its score (docs/DESIGN.md "Approaches")."""
-    r = a.rotation
+def _scored(obj: ObjectSpec, hand: HandSpec, a: Approach, r: np.ndarray | None = None) -> Approach:
+    """``a`` with its score (docs/DESIGN.md "Approaches"), measured at rotation ``r`` (None:
+    its own; a box over its edges is scored as the square pose it was turned from)."""
+    r = a.rotation if r is None else r
     e_x, e_y, e_z = (2.0 * _support(obj, r[:, i]) for i in range(3))
     span = 2.0 * WRAP_RADIUS_M * finger_reach(hand)  # the wrap's design width, 7.5 cm
     across = max(0.0, max(e_y, e_z) - e_x) / max(e_x, e_y, e_z)

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from . import observation as obs_mod
-from .approach import Approach
+from .approach import Approach, top
 from .config import MAX_QVEL, SUBSTEPS
 from .errors import InvalidInputError, SimulationDiverged, SimulationFailed
 from .hand import MAX_DOF_SPEED, HandSpec, to_hand_frame
@@ -594,9 +594,10 @@ def reset(
         if setting not in SETTINGS:
             raise InvalidInputError(f"reward setting must be one of {list(SETTINGS)}, got {setting!r}")
         setting = SETTINGS[setting]
-    # Today's approach builds today's scene (one cache entry, whatever its score says).
-    legacy = approach is None or approach.legacy
-    scene = build_scene(hand, obj) if legacy else build_scene(hand, obj, approach)
+    # The approach from above (approach.top) builds its scene (one cache entry, whatever a
+    # planned copy's score says); a palm-down approach where top turns the hand is its own.
+    today = approach is None or (approach.legacy and top(obj, hand).legacy)
+    scene = build_scene(hand, obj) if today else build_scene(hand, obj, approach)
     d = mujoco.MjData(scene.model)
     q0 = np.clip(ref.dof[0] + rng.uniform(-init_noise, init_noise, N_DOFS), DOF_LOWER, DOF_UPPER)
     d.qpos[scene.dof_qpos] = q0
