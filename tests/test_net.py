@@ -113,6 +113,8 @@ def test_a_network_past_its_bounds_is_refused() -> None:
         PolicyNet(replace(g, layers=(g.layers[0], (np.zeros((20, 7), np.float32), np.zeros(20, np.float32)))))
     with pytest.raises(InvalidInputError, match="phase index 30 of 20"):
         PolicyNet(replace(g, phase_index=30))
+    with pytest.raises(InvalidInputError, match="reference table"):
+        PolicyNet(replace(g, ref=np.zeros((0, 20), np.float32)))
     with pytest.raises(InvalidInputError, match=r"\[B, 20\]"):
         PolicyNet(g).act(np.zeros((2, 7)))
 

@@ -75,6 +75,11 @@ class PolicyNet:
             ("scale", g.scale), ("bound_lo", g.bound[0]), ("bound_hi", g.bound[1]),
         ):  # fmt: skip
             reals[lay[f"net_{key}"]] = value
+        if ref.ndim != 2 or ref.shape[0] < 1 or std.shape != mean.shape or mean.ndim != 1:
+            raise InvalidInputError(
+                f"policy network: a reference table [steps, out] and mean and std of one size, "
+                f"got {ref.shape}, {mean.shape} and {std.shape}"
+            )
         plan = np.zeros(lay["net_size"], dtype=np.int64)
         self.in_size, self.out_size = int(mean.size), int(ref.shape[1])
         keep: list[Any] = [plan, mean, std, ref, reals]
