@@ -7,11 +7,13 @@
  * microseconds with the caches cold after 10 physics steps, which made a served grasp 1.4x
  * its bare physics (docs/RELIABILITY.md "Performance").
  *
- * Two functions: sense(plan_address, t, first), and advance(plan_address, t, reward), which
- * is env.step's physics and checks followed by sense and, when asked, the reward; and the
- * policy network of policy.PolicyNet (net_act), and run(), the closed loop of both. All
- * write the control step's row of the episode's record when the plan has one
- * (rollout.EpisodeRecorder.begin). `plan` is an int64 array that env.Kernel
+ * The functions: sense(plan_address, t, first); advance(plan_address, t, reward), which is
+ * env.step's physics and checks followed by sense and, when asked, the reward;
+ * advance_batch, advance for a trainer shard's episodes in one call; net_act, the policy
+ * network of net.PolicyNet; run, the closed loop of the network and advance; and two for the
+ * environment's set-up and the benchmark, kinematics_tips and replay. sense, advance,
+ * advance_batch and run write the control step's row of the episode's record when the plan
+ * has one (rollout.EpisodeRecorder.begin). `plan` is an int64 array that env.Kernel
  * fills once per episode (its layout is the P_* indices below, mirrored in env.py): the
  * addresses of the mjModel, the mjData and the output buffers, and the scene's indices.
  * Frames and units are env.py's: hand (palm) frame, metres, radians, seconds.
@@ -539,10 +541,10 @@ static PyObject* advance_batch(PyObject* self, PyObject* const* args, Py_ssize_t
   Py_RETURN_NONE;
 }
 
-/* The policy network (policy.PolicyNet): the graph trainer/export.py writes, computed in
+/* The policy network (net.PolicyNet): the graph trainer/export.py writes, computed in
  * float32 as onnxruntime computes it: the observation normaliser clip((x - mean) / std), a
  * tanh MLP, and the action head clip(ref[clip(round(x[phase] * scale))] + k u, +/- bound).
- * policy.PolicyNet checks every network against onnxruntime when it loads (to 1e-4 rad/s;
+ * policy.OnnxPolicy checks every network against onnxruntime when it loads (to 1e-4 rad/s;
  * the order of the float32 sums differs). Net plan: int64 entries N_* below, one NL_*
  * block per layer; its reals are float32 NR_*. Read-only while it runs: one net may run in
  * several threads at once (the scratch is on the stack). */
