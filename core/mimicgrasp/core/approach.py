@@ -135,7 +135,7 @@ def top(obj: ObjectSpec, hand: HandSpec) -> Approach:
     over = over_edge_rolls(obj, hand)
     roll = min(over, key=abs) if over else 0.0
     if roll != 0.0:  # (at roll 0 the rule's pose is today's)
-        return _general(obj, hand, "top", _top_x(roll), _DOWN, 0.0, roll, raise_for_table=False)  # type: ignore[return-value]
+        return _from_above(obj, hand, roll)
     pre: Literal["pinch", "wrap"] = "pinch" if obj.size_factor < PINCH_BELOW_SCALE else "wrap"
     pos = wrist_grasp_pos(obj, hand)
     return Approach("top", pre, PALM_DOWN_QUAT, _floats(pos), (0.0, 0.0, -1.0))
@@ -144,9 +144,14 @@ def top(obj: ObjectSpec, hand: HandSpec) -> Approach:
 _DOWN = np.array([0.0, 0.0, -1.0])
 
 
-def _top_x(roll: float) -> np.ndarray:
-    """Hand X from above at ``roll`` (module doc): -(cos, sin, 0)."""
-    return np.array([-math.cos(roll), -math.sin(roll), 0.0])
+def _from_above(obj: ObjectSpec, hand: HandSpec, roll: float) -> Approach:
+    """The approach from above at ``roll`` (module doc: hand X = -(cos, sin, 0)), the object
+    where today's grasp holds it; from above the table never drops it."""
+    x_h = np.array([-math.cos(roll), -math.sin(roll), 0.0])
+    a = _general(obj, hand, "top", x_h, _DOWN, 0.0, roll, raise_for_table=False)
+    if a is None:
+        raise RuntimeError("an approach from above is never dropped for the table")
+    return a
 
 
 @functools.lru_cache(maxsize=256)
@@ -217,7 +222,6 @@ def _signature(obj: ObjectSpec, a: Approach) -> tuple[object, ...]:
 
 
 def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
-    down = np.array([0.0, 0.0, -1.0])
     # Rolls along the object's horizontal principal axes (hand X along one), the sign nearest
     # today's; none (a sphere, an upright cylinder): today's roll 0.
     rolls: set[float] = set()
@@ -229,19 +233,11 @@ def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
     rolls = rolls or {0.0}
     over = over_edge_rolls(obj, hand)
     if over:  # a large box: over its edges, scored as the square pose it is turned from
-        found = [_general(obj, hand, "top", _top_x(r), down, 0.0, r, raise_for_table=False) for r in over]
-        return [_scored(obj, hand, a, _turned(a.rotation, math.pi / 4)) for a in found if a is not None]
-    out = []
-    for roll in sorted(rolls):
-        x_h = _top_x(roll)
-        a = (
-            top(obj, hand)
-            if roll == 0.0
-            else _general(obj, hand, "top", x_h, down, 0.0, roll, raise_for_table=False)
-        )
-        if a is not None:
-            out.append(_scored(obj, hand, a))
-    return out
+        found = [_from_above(obj, hand, r) for r in over]
+        return [_scored(obj, hand, a, _turned(a.rotation, math.pi / 4)) for a in found]
+    return [
+        _scored(obj, hand, top(obj, hand) if r == 0.0 else _from_above(obj, hand, r)) for r in sorted(rolls)
+    ]
 
 
 def _turned(r: np.ndarray, angle: float) -> np.ndarray:

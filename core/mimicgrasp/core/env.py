@@ -640,13 +640,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
     sc, d = state.scene, state.data
     kernel = state.kernel if a.shape == (N_DOFS,) else None
     if kernel is not None:
-        code = kernel.advance(a, state.t, reward)
-        if code == 1:
-            raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
-        if code == 2:
-            _check_divergence(d, state.t, -1)  # raises, with the message of the numpy path
-        if code == 3:
-            raise _simulation_failed(state.t, kernel.fatal_message())
+        _raise_for(state, kernel.advance(a, state.t, reward))
         state.t += 1
         raw, obs = kernel.raw_result()  # in the policy's layout
         state.sensed = None  # the step's Sensed is built when read (StepResult.sensed)
@@ -656,7 +650,7 @@ def step(state: EnvState, action: np.ndarray, *, reward: bool = True) -> StepRes
         return StepResult(obs, terms["total"], terms, raw, state.done)
     else:
         if a.shape != (N_DOFS,) or not np.isfinite(a).all():
-            raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
+            raise _bad_action(a)
         d.ctrl[sc.finger_act] = a.clip(-MAX_DOF_SPEED, MAX_DOF_SPEED)
         d.ctrl[sc.wrist_act] = state.wrist[state.t + 1]
         resets = _bad_state_warnings(d)
@@ -718,7 +712,7 @@ def step_batch(
             s.sensed = None
     bad = np.flatnonzero(codes == 1)
     if bad.size:
-        raise InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a[bad[0]]!r}")
+        raise _bad_action(a[bad[0]])
     return codes
 
 
@@ -742,15 +736,24 @@ def run(state: EnvState, net: PolicyNet, n: int, *, reward: bool = True) -> int:
     code, taken = state.kernel.run(net.address, state.t, n, reward)
     state.t += taken
     state.sensed = None
-    if code == 1:
-        raise InvalidInputError(
-            f"action must be {N_DOFS} finite velocities (rad/s), got {state.kernel.action()!r}"
-        )
-    if code == 2:
-        _check_divergence(state.data, state.t, -1)
-    if code == 3:
-        raise _simulation_failed(state.t, state.kernel.fatal_message())
+    _raise_for(state, code)
     return taken
+
+
+def _bad_action(a: np.ndarray) -> InvalidInputError:
+    return InvalidInputError(f"action must be {N_DOFS} finite velocities (rad/s), got {a!r}")
+
+
+def _raise_for(state: EnvState, code: int) -> None:
+    """env.step's error for a compiled step's code from step ``state.t`` (0: none): 1 a
+    non-finite action (nothing changed), 2 diverged, 3 MuJoCo's fatal error."""
+    kernel = cast(Kernel, state.kernel)
+    if code == 1:
+        raise _bad_action(kernel.action())
+    if code == 2:
+        _check_divergence(state.data, state.t, -1)  # raises, with the message of the numpy path
+    if code == 3:
+        raise _simulation_failed(state.t, kernel.fatal_message())
 
 
 def _reward(state: EnvState, s: Sensed) -> dict[str, float]:

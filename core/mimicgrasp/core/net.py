@@ -119,7 +119,7 @@ class PolicyNet:
         """float [B, in] (or [in]) -> float64 [B, out] (or [out]) rad/s."""
         x = np.ascontiguousarray(obs, dtype=np.float64)
         flat = x.ndim == 1
-        x = x.reshape(-1, self.in_size) if x.size % self.in_size == 0 else x
+        x = x[None] if flat else x
         if x.ndim != 2 or x.shape[1] != self.in_size:
             raise InvalidInputError(
                 f"the policy network takes [B, {self.in_size}] observations, got {obs.shape}"

@@ -200,8 +200,8 @@ def rollout(
     rec = EpisodeRecorder(ref.n_steps, record_obs, layout)
     rec.begin(state, obs)
     policy.reset()
-    net: PolicyNet | None = getattr(policy, "net", None)
-    compiled = net is not None and state.kernel is not None and rec.bound
+    # The exporter's network runs inside the compiled closed loop where the episode has one.
+    net: PolicyNet | None = getattr(policy, "net", None) if rec.bound else None
     while not state.done:
         if deadline is not None and state.t % CHECK_EVERY == 0 and time.monotonic() > deadline:
             raise RolloutTimeout(
@@ -209,7 +209,7 @@ def rollout(
             )
         action = None
         try:
-            if compiled and net is not None:  # the closed loop in C: the steps of the loop below
+            if net is not None:  # the closed loop in C: the steps of the loop below
                 env.run(state, net, CHECK_EVERY - state.t % CHECK_EVERY, reward=reward)
                 rec.caught_up(state, reward)
                 continue
