@@ -1,13 +1,18 @@
 """Approaches with a policy (docs/DESIGN.md "Approaches"): hold success, Sim and penetration
-for top, side and auto with K = 1 and K = 4 on the issue's sized grid, a few seeds each; and
-the time of K = 4 candidates on 2 threads against one rollout (K = 1).
+for top, side and auto (the planner's best alone, the physics check in turn up to 4, K = 4
+at once) on the issue's sized grid, a few seeds each; the same three for objects drawn from
+the general task's training distribution (sized primitives and procedural meshes, a fixed
+draw: not the evaluation's objects), with the rollouts each answer took; and the time of
+K = 4 candidates on 2 threads against one rollout (K = 1).
 
 Each object is built through the wire model; the approaches are the server's
-(service.approaches), K candidates run as rollout_many runs them and the best is chosen as
-the server chooses it (rollout.best_candidate). "-" where the planner has no approach of
-that kind (a side approach that would put the hand into the table).
+(service.approaches), and a request is answered as the server answers it: its first K
+candidates at once (as rollout_many runs them), then the next approaches in turn while none
+holds, up to ``attempts`` (rollout.until_held), the best chosen by rollout.best_candidate.
+"-" where the planner has no approach of that kind (a side approach that would put the hand
+into the table).
 
-Run: .venv/bin/python bench/approaches.py [--policy policies/default.onnx] [--seeds 3]
+Run: .venv/bin/python bench/approaches.py [--policy policies/default.onnx] [--seeds 3] [--sample 44]
 """
 
 from __future__ import annotations
@@ -26,8 +31,16 @@ import numpy as np
 from mimicgrasp import wire
 from mimicgrasp.core.errors import InvalidInputError
 from mimicgrasp.core.hand import HandSpec
+from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import RolloutJob, RolloutResult, best_candidate, rollout_many
+from mimicgrasp.core.rollout import (
+    RolloutJob,
+    RolloutResult,
+    best_candidate,
+    rollout,
+    rollout_many,
+    until_held,
+)
 from mimicgrasp.server.service import approaches, object_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,22 +67,90 @@ GRID: dict[str, dict[str, Any]] = {
     "ellipsoid 9x6x5": {"shape": "ellipsoid", "size": [0.09, 0.06, 0.05]},
     "sphere r3": {"shape": "sphere", "radius": 0.03},
 }
-MODES = (("top", 1), ("side", 1), ("auto", 1), ("auto", 4))
+# (approach, candidates, attempts)
+MODES = (("top", 1, 1), ("side", 1, 1), ("auto", 1, 1), ("auto", 1, 4), ("auto", 4, 4))
+SAMPLE_MODES = MODES[2:]
+SAMPLE_SEED = 4242  # the draw of training-distribution objects (vecenv.sample_sized, sample_procedural)
 
 
-def _request(obj: dict[str, Any], kind: str, k: int, seed: int) -> wire.GraspRequest:
-    return wire.GraspRequest.model_validate({"object": obj, "approach": kind, "candidates": k, "seed": seed})
+def _label(kind: str, k: int, attempts: int) -> str:
+    return f"{kind} K={k}" + (f" <={attempts}" if attempts > k else "")
 
 
-def _best(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> RolloutResult | None:
+def _request(obj: dict[str, Any], kind: str, k: int, seed: int, attempts: int = 1) -> wire.GraspRequest:
+    return wire.GraspRequest.model_validate(
+        {"object": obj, "approach": kind, "candidates": k, "attempts": attempts, "seed": seed}
+    )
+
+
+def _answer(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> tuple[RolloutResult, int] | None:
+    """The server's answer to ``req`` (routes._rollout) and the rollouts it took."""
     try:
         found = approaches(req)
     except InvalidInputError:  # no approach of this kind reaches the object
         return None
     obj, hand = object_spec(req.object), HandSpec()
-    jobs = [RolloutJob(obj, hand, seed=req.seed, reward=False, approach=a) for a in found]
-    results = rollout_many(lambda: policy, jobs, threads)
-    return results[best_candidate(results)]
+    jobs = [RolloutJob(obj, hand, seed=req.seed, reward=False, approach=a) for a in found[: req.candidates]]
+    first = rollout_many(lambda: policy, jobs, threads)
+    results = until_held(
+        lambda a: rollout(policy, obj, hand, seed=req.seed, reward=False, approach=a),
+        found[req.candidates : req.attempts],
+        first,
+    )
+    return results[best_candidate(results)], len(results)
+
+
+def _best(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> RolloutResult | None:
+    out = _answer(policy, req, threads)
+    return None if out is None else out[0]
+
+
+def _sample(n: int) -> list[ObjectSpec]:
+    """``n`` objects of the general task's training distribution: two in three sized
+    primitives (upright or lying, any yaw), the rest procedural meshes."""
+    from mimicgrasp.trainer.config import GENERAL_TASK
+    from mimicgrasp.trainer.vecenv import sample_procedural, sample_sized
+
+    rng = np.random.default_rng(SAMPLE_SEED)
+    sized = [sample_sized(rng, GENERAL_TASK, (0.0, 0.0)) for _ in range(n - n // 3)]
+    return sized + [sample_procedural(rng, GENERAL_TASK, (0.0, 0.0)) for _ in range(n // 3)]
+
+
+def _sample_table(policy: OnnxPolicy, n: int, seeds: int, threads: int) -> None:
+    """Hold success over the sample by mode, and the rollouts an answer took on average."""
+    objs = _sample(n)
+    print(f"\n{n} objects of the training distribution (draw {SAMPLE_SEED}), seeds 0..{seeds - 1}:")
+    for kind, k, attempts in SAMPLE_MODES:
+        held = ran = total = 0
+        for obj in objs:
+            for s in range(seeds):
+                req = _request(_wire_object(obj), kind, k, s, attempts)
+                out = _answer(policy, req, threads)
+                if out is None:
+                    continue
+                held += out[0].metrics.hold_success
+                ran += out[1]
+                total += 1
+        print(
+            f"  {_label(kind, k, attempts):12s} hold {held}/{total} = {held / total:.0%};"
+            f" rollouts per answer {ran / total:.2f}"
+        )
+
+
+def _wire_object(obj: ObjectSpec) -> dict[str, Any]:
+    """The wire form of a sampled object (its mesh registered in this process's registry)."""
+    if obj.shape == "mesh":
+        return {"mesh": obj.mesh}
+    out: dict[str, Any] = {"shape": obj.shape, "yaw": obj.yaw}
+    if obj.size_xyz is not None:
+        out["size"] = list(obj.size_xyz)
+    if obj.radius is not None:
+        out["radius"] = obj.radius
+    if obj.height is not None:
+        out["height"] = obj.height
+    if obj.orientation is not None:
+        out["orientation"] = list(obj.orientation)
+    return out
 
 
 def main() -> None:
@@ -77,6 +158,7 @@ def main() -> None:
     ap.add_argument("--policy", type=Path, default=ROOT / "policies" / "default.onnx")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--sample", type=int, default=44, help="training-distribution objects (0: none)")
     ap.add_argument("--timing-only", action="store_true", help="only the K = 4 against K = 1 times")
     args = ap.parse_args()
     policy = OnnxPolicy(args.policy)
@@ -87,13 +169,15 @@ def main() -> None:
     print(
         "hold = held episodes / seeds; Sim, penetration (mm): means; approach: the chosen one's kind (auto)"
     )
-    head = f"{'object':30s}" + "".join(f" | {kind + ' K=' + str(k):>22s}" for kind, k in MODES)
+    head = f"{'object':30s}" + "".join(f" | {_label(*m):>22s}" for m in MODES)
     print(head)
     print("-" * len(head))
     for name, obj in GRID.items() if not args.timing_only else ():
         cells = []
-        for kind, k in MODES:
-            runs = [_best(policy, _request(obj, kind, k, s), args.threads) for s in range(args.seeds)]
+        for kind, k, attempts in MODES:
+            runs = [
+                _best(policy, _request(obj, kind, k, s, attempts), args.threads) for s in range(args.seeds)
+            ]
             if any(r is None for r in runs):
                 cells.append(f"{'-':>22s}")
                 continue
@@ -104,12 +188,14 @@ def main() -> None:
             kinds = "".join(sorted({r.approach.kind[0] for r in done if r.approach is not None}))
             cells.append(f"{hold}/{len(done)} {sim:5.3f} {pen:4.1f}mm {kinds:>3s}")
         print(f"{name:30s}" + "".join(f" | {c:>22s}" for c in cells))
+    if args.sample and not args.timing_only:
+        _sample_table(policy, args.sample, args.seeds, args.threads)
     # The time of K = 4 on the threads against K = 1, on the standing can and box: best of 5
     # repeats each, wall clock and this process's CPU time (the load average says how
     # much of the machine other processes took meanwhile).
     print()
     for name in ("cylinder r3.3 h12 standing", "box 5x5x12 standing"):
-        req1, req4 = _request(GRID[name], "auto", 1, 0), _request(GRID[name], "auto", 4, 0)
+        req1, req4 = _request(GRID[name], "auto", 1, 0), _request(GRID[name], "auto", 4, 0, 4)
         n4 = len(approaches(req4))
 
         def clock(req: wire.GraspRequest, threads: int) -> tuple[float, float]:

@@ -72,10 +72,13 @@ SMALL_ARENA_BYTES = 13_000
 
 
 def starve_arena(monkeypatch: pytest.MonkeyPatch, obj: ObjectSpec, hand: HandSpec | None = None) -> None:
-    """Make env.reset build ``obj`` (with ``hand``) with that small arena; others as usual."""
+    """Make env.reset build ``obj`` (with ``hand``, today's approach) with that small arena;
+    others as usual."""
     hand = hand or HandSpec()
     spec = scene.build_spec(hand, obj)
     spec.memory = SMALL_ARENA_BYTES
     small = scene._index(hand, obj, spec.compile())
     real = env.build_scene
-    monkeypatch.setattr(env, "build_scene", lambda h, o: small if (h, o) == (hand, obj) else real(h, o))
+    monkeypatch.setattr(
+        env, "build_scene", lambda h, o, *a: small if (h, o, *a) == (hand, obj) else real(h, o, *a)
+    )

@@ -20,7 +20,7 @@ from mimicgrasp.core import env
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import candidate_rank, rollout
+from mimicgrasp.core.rollout import candidate_rank, rollout, until_held
 from mimicgrasp.core.scene import build_scene
 from mimicgrasp.core.wrist import (
     PALM_DOWN_QUAT,
@@ -47,6 +47,7 @@ DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policies" / "default.onn
 def test_the_wire_offers_the_cores_approaches() -> None:
     assert wire.APPROACHES == ap.APPROACH_KINDS
     assert (wire.CANDIDATES_MIN, wire.CANDIDATES_MAX) == (ap.CANDIDATES_MIN, ap.CANDIDATES_MAX)
+    assert wire.ATTEMPTS_DEFAULT == ap.ATTEMPTS_DEFAULT
 
 
 @pytest.mark.parametrize("obj", [STANDING_CAN, STANDING_BOX], ids=["can", "box"])
@@ -271,7 +272,16 @@ def test_the_cache_key_holds_the_approach(app_client: TestClient) -> None:
 
 
 @pytest.mark.parametrize(
-    ("field", "value"), [("candidates", 0), ("candidates", 9), ("approach", "diagonal"), ("candidates", 1.5)]
+    ("field", "value"),
+    [
+        ("candidates", 0),
+        ("candidates", 9),
+        ("approach", "diagonal"),
+        ("candidates", 1.5),
+        ("attempts", 0),
+        ("attempts", 9),
+        ("attempts", "two"),
+    ],
 )
 def test_bad_approach_fields_are_422_naming_them(app_client: TestClient, field: str, value: object) -> None:
     post = app_client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.5}, field: value})
@@ -379,6 +389,10 @@ def test_the_sdk_takes_approach_and_candidates() -> None:
     assert (req.approach, req.candidates) == ("side", 4)
     with pytest.raises(LocalValidationError, match="candidates"):
         GraspClient.build_request("sphere", 0.5, candidates=9)
+    assert GraspClient.build_request("sphere", 0.5).attempts == wire.ATTEMPTS_DEFAULT
+    assert GraspClient.build_request("sphere", 0.5, attempts=1).attempts == 1
+    with pytest.raises(LocalValidationError, match="attempts"):
+        GraspClient.build_request("sphere", 0.5, attempts=0)
     with pytest.raises(LocalValidationError, match="approach"):
         GraspClient.build_request("sphere", 0.5, approach="diagonal")
 
@@ -396,3 +410,56 @@ def test_an_explicit_palm_down_approach_of_a_large_cube_is_kept() -> None:
     turned, _ = env.reset(np.random.default_rng(0), cube, HAND)
     assert turned.scene.approach == ap.top(cube, HAND)
     assert not np.allclose(state.scene.model.body_quat[1:], turned.scene.model.body_quat[1:])
+
+
+# A short standing capsule: the planner's two side approaches drop it with the shipped policy,
+# its approach from above holds it (docs/DESIGN.md "Approaches", "The physics check").
+SHORT_CAPSULE = {"shape": "capsule", "radius": 0.0195, "height": 0.064, "yaw": -0.15}
+
+
+def _rollouts(c: TestClient) -> float:
+    ran = [ln for ln in c.get("/metrics").text.splitlines() if ln.startswith("mimicgrasp_rollouts_total ")]
+    return float(ran[0].split()[1])
+
+
+def test_a_grasp_tries_the_next_approach_while_none_holds() -> None:
+    app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0))
+    with TestClient(app) as c:
+        one = c.post("/grasp", json={"object": SHORT_CAPSULE, "attempts": 1})
+        assert one.status_code == 200, one.text
+        assert len(one.json()["candidates"]) == 1 and not one.json()["metrics"]["hold_success"]
+        assert _rollouts(c) == 1
+        r = c.post("/grasp", json={"object": SHORT_CAPSULE})  # the default: up to ATTEMPTS_DEFAULT
+        assert r.status_code == 200, r.text
+        out = r.json()
+        cands = out["candidates"]
+        assert 1 < len(cands) <= wire.ATTEMPTS_DEFAULT
+        assert _rollouts(c) == 1 + len(cands)
+        # In the planner's order, each run because none before it held; the answer is the one that did.
+        planned = ap.plan(ObjectSpec("capsule", radius=0.0195, height=0.064, yaw=-0.15), HAND)
+        assert [c_["approach"]["score"] for c_ in cands] == [round(a.score, 6) for a in planned[: len(cands)]]
+        assert not any(c_["metrics"]["hold_success"] for c_ in cands[:-1])
+        assert cands[-1]["metrics"]["hold_success"] and out["metrics"] == cands[-1]["metrics"]
+        assert out["approach"] == cands[-1]["approach"] and out["approach"]["kind"] == "top"
+        assert cands[0] == one.json()["candidates"][0]  # the first rollout is the same either way
+        # K candidates at once, then the rest in turn: the same answer as one at a time.
+        two = c.post("/grasp", json={"object": SHORT_CAPSULE, "candidates": 2})
+        assert two.json()["candidates"] == cands and two.json()["frames"] == out["frames"]
+
+
+def test_until_held_stops_at_the_first_that_holds() -> None:
+    policy = OnnxPolicy(DEFAULT_POLICY)
+    ball = ObjectSpec("sphere", 0.75)
+    found = ap.plan(ball, HAND)[:3]
+    ran = until_held(lambda a: rollout(policy, ball, HAND, approach=a, reward=False), found)
+    assert len(ran) == 1 and ran[0].metrics.hold_success  # from above, held at once
+    capsule = ObjectSpec("capsule", radius=0.0195, height=0.064, yaw=-0.15)
+    tried = until_held(
+        lambda a: rollout(policy, capsule, HAND, approach=a, reward=False), ap.plan(capsule, HAND)[:1]
+    )
+    assert len(tried) == 1 and not tried[0].metrics.hold_success  # no more to try: what ran
+    more = until_held(
+        lambda a: rollout(policy, capsule, HAND, approach=a, reward=False), ap.plan(capsule, HAND)[1:4], tried
+    )
+    assert more[0] is tried[0] and more[-1].metrics.hold_success
+    assert not any(r.metrics.hold_success for r in more[:-1])

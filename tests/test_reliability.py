@@ -399,7 +399,8 @@ def test_identical_cold_requests_share_one_rollout(policy_dir: Path) -> None:
     answers, metrics = asyncio.run(run())
     assert {r.status_code for r in answers} == {200}
     assert len({r.content for r in answers}) == 1
-    assert metric_value(metrics, "mimicgrasp_rollouts_total") == 1.0
+    # One request's rollouts (the planner's approaches in turn while none holds), once.
+    assert metric_value(metrics, "mimicgrasp_rollouts_total") == len(answers[0].json()["candidates"])
     assert metric_value(metrics, "mimicgrasp_coalesced_total") == 63.0
 
 

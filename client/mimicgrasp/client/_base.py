@@ -19,6 +19,7 @@ from pydantic import ValidationError
 
 from mimicgrasp.wire import (
     ALL_SHAPES,
+    ATTEMPTS_DEFAULT,
     UNKNOWN_OBJECT_PROBLEM,
     Frames,
     GraspRequest,
@@ -201,6 +202,7 @@ class BaseClient:
         include_reference: bool = False,
         approach: str = "auto",
         candidates: int = 1,
+        attempts: int = ATTEMPTS_DEFAULT,
     ) -> GraspRequest:
         """Every field of the request (docs/API.md "POST /grasp"), validated locally: a cheap
         mistake fails here, with the server's own message. The object: the paper's form
@@ -211,7 +213,8 @@ class BaseClient:
         ``ObjectRequest`` as ``shape``. ``position`` is the object's centre
         (x, y) on the table in metres, ``yaw`` its rotation about up in radians; ``side`` the
         hand ("right" or "left"), ``root`` "world" or "wrist" (a hand-local clip); ``approach``
-        "auto", "top" or "side" and ``candidates`` 1 to 8 (docs/API.md "Approaches")."""
+        "auto", "top" or "side", ``candidates`` 1 to 8 and ``attempts`` 1 to 8, the rollouts
+        while none holds (docs/API.md "Approaches")."""
         form = {"scale": scale, "size": size, "radius": radius, "height": height, "orientation": orientation}
         if is_mesh_path(shape):
             raise TypeError(
@@ -238,6 +241,7 @@ class BaseClient:
             "include_reference": include_reference,
             "approach": approach,
             "candidates": candidates,
+            "attempts": attempts,
         }
         try:
             return GraspRequest.model_validate(data)

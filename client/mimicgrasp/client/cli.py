@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mimicgrasp.wire import APPROACHES, MESH_ID_PATTERN, GraspRequest
+from mimicgrasp.wire import APPROACHES, ATTEMPTS_DEFAULT, MESH_ID_PATTERN, GraspRequest
 
 from ._base import MESH_TYPES, MESH_UP, Upload, is_mesh_path, upload_of
 from ._sync import GraspClient
@@ -95,6 +95,7 @@ def cmd_grasp(c: GraspClient, a: argparse.Namespace) -> int:
         "root": a.root,
         "approach": a.approach,
         "candidates": a.candidates,
+        "attempts": a.attempts,
     }
     out = Path(a.output)
     if out.suffix.lower() == ".glb":
@@ -384,6 +385,12 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--approach", default="auto", choices=APPROACHES, help="how the wrist reaches the object")
     g.add_argument(
         "--candidates", type=int, default=1, help="approaches to try, 1 to 8; the best is answered"
+    )
+    g.add_argument(
+        "--attempts",
+        type=int,
+        default=ATTEMPTS_DEFAULT,
+        help=f"rollouts in all while none holds, 1 to 8 (default {ATTEMPTS_DEFAULT}; 1: the best alone)",
     )
     g.add_argument("-o", "--output", required=True, help="output file, .glb or .json")
     u = sub.add_parser(

@@ -32,6 +32,8 @@ FPS_MIN, FPS_MAX, FPS_DEFAULT = 10, 120, 30
 SEED_MAX = 2**31 - 1
 APPROACHES = ("auto", "top", "side")  # docs/API.md "Approaches"
 CANDIDATES_MIN, CANDIDATES_MAX = 1, 8
+# Rollouts a request may take while none of its approaches holds (docs/API.md "Approaches").
+ATTEMPTS_DEFAULT = 4
 POLICY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 # Uploaded meshes (docs/API.md "Meshes"): the id POST /objects answers, the media types it
 # reads, and the up axes a file may have.
@@ -271,6 +273,14 @@ class GraspRequest(BaseModel):
         le=CANDIDATES_MAX,
         description=f"Approaches to simulate, {CANDIDATES_MIN} to {CANDIDATES_MAX}: the planner's best "
         "K (fewer where fewer differ); the answer is the best by hold, then Sim, then penetration.",
+    )
+    attempts: Integral = Field(
+        ATTEMPTS_DEFAULT,
+        ge=CANDIDATES_MIN,
+        le=CANDIDATES_MAX,
+        description=f"Rollouts in all, {CANDIDATES_MIN} to {CANDIDATES_MAX}, while none holds: after the "
+        "first `candidates`, the planner's next approaches are simulated one at a time until one "
+        "holds (1: the planner's best alone).",
     )
 
 

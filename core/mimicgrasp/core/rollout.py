@@ -293,6 +293,23 @@ def candidate_rank(res: RolloutResult) -> tuple[bool, float, float]:
     return (not m.hold_success, -m.sim, m.max_penetration_mm)
 
 
+def until_held(
+    run: Callable[[Approach], RolloutResult],
+    approaches: Sequence[Approach],
+    done: Sequence[RolloutResult] = (),
+) -> list[RolloutResult]:
+    """``done`` and then ``run`` of each of ``approaches`` in turn while none of the results so
+    far holds (the physics check of the planner's order, docs/DESIGN.md "Approaches"): every
+    result in order, the last the first that held if any did. ``best_candidate`` of the list
+    is the answer."""
+    out = list(done)
+    for a in approaches:
+        if any(r.metrics.hold_success for r in out):
+            break
+        out.append(run(a))
+    return out
+
+
 def best_candidate(results: Sequence[RolloutResult]) -> int:
     """The index of the best of ``results`` by ``candidate_rank`` (the first among equals)."""
     if not results:

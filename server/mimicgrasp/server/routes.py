@@ -20,7 +20,7 @@ from mimicgrasp.core import meshes
 from mimicgrasp.core.errors import InvalidMeshError, RolloutTimeout, UnknownMeshError
 from mimicgrasp.core.meshes import MeshAsset, MeshLimits
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import RolloutResult, best_candidate
+from mimicgrasp.core.rollout import RolloutResult, best_candidate, until_held
 from mimicgrasp.wire import (
     EXTENT_MAX_M,
     EXTENT_MIN_M,
@@ -187,19 +187,23 @@ async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: st
     try:
         with anyio.fail_after(limit):
             if req.candidates == 1:  # one thread for the whole grasp, as ever
-                body: bytes = await run(_one, req, policy, mime, deadline)
-                return body
-            # K candidates (docs/API.md "Approaches"): each its own rollout in its own slot of
-            # the limiter, so together they never exceed max_concurrency; then the best.
-            found = await run(approaches, req)
-            done = await asyncio.gather(
-                *(run(simulate, req, policy, deadline, a) for a in found), return_exceptions=True
-            )
-            failed = next((r for r in done if isinstance(r, BaseException)), None)
-            if failed is not None:
-                raise failed
-            state.metrics.rollouts.inc(len(done) - 1)  # every candidate is a rollout; compute counts one
-            body = await run(_answer, req, policy, mime, list(done))
+                body, rollouts = await run(_one, req, policy, mime, deadline)
+            else:
+                # K candidates (docs/API.md "Approaches"): each its own rollout in its own slot
+                # of the limiter, so together they never exceed max_concurrency; then, while none
+                # holds, the next approaches in turn; then the best.
+                found = await run(approaches, req)
+                done = await asyncio.gather(
+                    *(run(simulate, req, policy, deadline, a) for a in found[: req.candidates]),
+                    return_exceptions=True,
+                )
+                failed = next((r for r in done if isinstance(r, BaseException)), None)
+                if failed is not None:
+                    raise failed
+                results = await run(_in_turn, req, policy, deadline, list(done))
+                rollouts = len(results)
+                body = await run(_answer, req, policy, mime, results)
+            state.metrics.rollouts.inc(rollouts - 1)  # every approach run is a rollout; compute counts one
             return body
     except (TimeoutError, RolloutTimeout) as exc:
         raise ServiceError(
@@ -397,8 +401,19 @@ async def _bounded_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
-def _one(req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> bytes:
-    return _answer(req, policy, mime, [simulate(req, policy, deadline)])
+def _in_turn(
+    req: GraspRequest, policy: OnnxPolicy, deadline: float, done: list[RolloutResult]
+) -> list[RolloutResult]:
+    """``done``, then the request's next approaches one at a time while none holds, up to
+    ``attempts`` rollouts in all (core.rollout.until_held)."""
+    found = approaches(req)
+    return until_held(lambda a: simulate(req, policy, deadline, a), found[len(done) : req.attempts], done)
+
+
+def _one(req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> tuple[bytes, int]:
+    """The answer of a one-candidate request and the rollouts it took."""
+    results = _in_turn(req, policy, deadline, [])
+    return _answer(req, policy, mime, results), len(results)
 
 
 def _answer(req: GraspRequest, policy: OnnxPolicy, mime: str, results: list[RolloutResult]) -> bytes:

@@ -100,9 +100,10 @@ class PolicyRegistry:
 
 
 def approaches(req: GraspRequest) -> tuple[Approach, ...]:
-    """The request's ``candidates`` best approaches of its kind (docs/API.md "Approaches"),
-    planned for the object the right hand simulates (a left hand's is the mirrored one);
-    fewer where the planner finds fewer distinct ones. InvalidInputError (422) where none."""
+    """The approaches of the request's kind it may simulate, best first (docs/API.md
+    "Approaches"): the planner's best ``max(candidates, attempts)``, planned for the object the
+    right hand simulates (a left hand's is the mirrored one); fewer where the planner finds
+    fewer distinct ones. InvalidInputError (422) where none."""
     obj = object_spec(req.object)
     sim_obj = obj if req.hand.side == "right" else mirror_object(obj)
     found = plan(sim_obj, HandSpec.from_scale(req.hand.finger_scale), req.approach)
@@ -111,7 +112,7 @@ def approaches(req: GraspRequest) -> tuple[Approach, ...]:
             f"approach: no {req.approach!r} approach reaches this object (the hand would go through "
             "the table, docs/API.md \"Approaches\"); expected 'top' or 'auto' for it"
         )
-    return found[: req.candidates]
+    return found[: max(req.candidates, req.attempts)]
 
 
 def simulate(

@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 
 from mimicgrasp.core import meshes
-from mimicgrasp.core.approach import plan
+from mimicgrasp.core.approach import ATTEMPTS_DEFAULT, plan
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import MESH, SHAPES, ObjectSpec
 from mimicgrasp.core.parallel import one_blas_thread
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import Policy, rollout
+from mimicgrasp.core.rollout import Policy, best_candidate, rollout, until_held
 
 from .config import TEACHERS, load_teacher, preset_of
 from .version import code_version
@@ -87,6 +87,11 @@ OBJECTS: dict[str, ObjectSpec] = {
 }
 
 
+PLANNER_NOTE = (
+    "From above: the paper's approach. The planner: as `POST /grasp` answers by default, the"
+    " planner's approaches in its order while none holds, at most"
+    f' {ATTEMPTS_DEFAULT} rollouts (docs/API.md "Approaches", `attempts`).'
+)
 EVAL_DECOMPOSE_S = 600.0  # s: the convex decomposition's wall-clock bound for a manifest's mesh
 MESH_KEY = "mesh:"  # a Cell.obj naming a file of a mesh manifest: "mesh:<path>"
 
@@ -135,7 +140,7 @@ class Cell:
     scale: float
     hand: str = "normal"
     obj: str = ""  # a key of OBJECTS, or MESH_KEY and a MeshEntry's JSON: that object
-    approach: str = ""  # "": the paper's from above; "auto": the planner's best (approach.plan)
+    approach: str = ""  # "": the paper's from above; "auto": the planner's, as a request answers
 
     def object_spec(self) -> ObjectSpec:
         if self.obj.startswith(MESH_KEY):
@@ -204,8 +209,14 @@ def run_cell(args: tuple[Cell, int]) -> CellResult:
     episodes_ = []
     for s in range(episodes):
         obj, hand = cell.object_spec(), hand_of(cell.hand)
-        approach = plan(obj, hand, "auto")[0] if cell.approach == "auto" else None
-        m = rollout(policy, obj, hand, seed=s, approach=approach).metrics
+        if cell.approach == "auto":  # as the service answers: the planner's, physics-checked in turn
+            tried = until_held(
+                lambda a: rollout(policy, obj, hand, seed=s, approach=a),  # noqa: B023 (called here)
+                plan(obj, hand, "auto")[:ATTEMPTS_DEFAULT],
+            )
+            m = tried[best_candidate(tried)].metrics
+        else:
+            m = rollout(policy, obj, hand, seed=s).metrics
         episodes_.append(
             CellResult(
                 cell,
@@ -309,6 +320,8 @@ def report(
         "",
         "## Sized objects (the standard hand; eta normalised by each object's characteristic size)",
         "",
+        PLANNER_NOTE,
+        "",
         HEADER,
     ]
     sized = {name: results[object_cell(default, name)] for name in OBJECTS}
@@ -322,6 +335,8 @@ def report(
         for c in results
         if c.policy == default and c.approach == "auto" and not c.obj.startswith(MESH_KEY)
     ]
+    for name in OBJECTS if planned else ():
+        out.append(_row(f"{name}, the planner", results[object_cell(default, name, approach="auto")]))
     if planned:
         out.append(_row("every sized object, the planner's approach", _aggregate(planned[0].cell, planned)))
     mesh_cells = sorted(
@@ -332,6 +347,8 @@ def report(
         out += [
             "",
             "## Held-out meshes (real third-party files no training or tuning saw; the standard hand)",
+            "",
+            PLANNER_NOTE,
             "",
             HEADER,
         ]
