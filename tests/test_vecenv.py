@@ -111,3 +111,27 @@ def test_a_task_can_reward_pinched_and_large_objects_with_their_own_settings() -
     bad = replace(PRESETS["smoke"][1], task=replace(task, large_setting="ours-typo"))
     with pytest.raises(ValueError, match=r"task.large_setting must be one of .*'ours-typo'"):
         check_settings(bad)
+
+
+def test_prefetched_episodes_are_the_same_bit_for_bit() -> None:
+    """The next episodes prepared in the background thread are those the environments would
+    start themselves: the same draws (objects of every form, hands, approaches), the same
+    observations, rewards and episode metrics, over two episodes of each environment."""
+    from mimicgrasp.trainer.config import GENERAL_TASK
+
+    actions = _reference_actions(4)
+    runs = []
+    for prefetch in (False, True):
+        with VecEnv(4, 2, GENERAL_TASK, "ours-grip", seed=5, layout="general", prefetch=prefetch) as vec:
+            obs, rewards, episodes = [vec.reset()], [], []
+            for _ in range(2):
+                for a in actions:
+                    batch = vec.step(a)
+                    obs.append(batch.obs)
+                    rewards.append(batch.reward)
+                    episodes += batch.episodes
+            runs.append((np.array(obs), np.array(rewards), episodes, [vec._shards[0].specs[0]]))
+    (obs_a, rew_a, ep_a, spec_a), (obs_b, rew_b, ep_b, spec_b) = runs
+    assert len(ep_a) == 8 and ep_a == ep_b and spec_a == spec_b
+    np.testing.assert_array_equal(obs_a, obs_b)
+    np.testing.assert_array_equal(rew_a, rew_b)

@@ -7,6 +7,13 @@ cores without the pipes and copies of worker processes (bench/trainer.py measure
 Episodes have a fixed length, so every environment finishes together: one update collects
 exactly one episode from each.
 
+The next episode of every environment is prepared while the current one runs (its object,
+hand and approach drawn, its scene built and reset: about 10 ms of Python each), in one
+background thread that works while the shards are in the compiled step (the GIL free), so
+that the episodes' endings, all at one step, do not hold the shards up one after another.
+Each environment draws from its own generator in the same order either way, so a run is
+the same, bit for bit, with and without it (``prefetch``).
+
 An episode whose physics breaks (``SimulationDiverged``, or MuJoCo's own fatal error,
 ``SimulationFailed``) ends there: that step is terminal with the lowest reward a step can
 have, the environment starts its next episode, and the batch counts the failure. A failure
@@ -18,7 +25,7 @@ from __future__ import annotations
 
 import traceback
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -125,11 +132,20 @@ class Batch:
 _TOTAL = TERM_NAMES.index("total")
 
 
+_Episode = tuple[env.EnvState, np.ndarray, EpisodeRecorder, tuple[ObjectSpec, HandSpec]]
+
+
 class _Shard:
-    """The environments one process steps."""
+    """The environments one thread steps; ``prefetch``: the thread that prepares each
+    environment's next episode (module doc), None to prepare it when it starts."""
 
     def __init__(
-        self, seeds: list[np.random.SeedSequence], task: TaskConfig, setting: str, layout: Layout
+        self,
+        seeds: list[np.random.SeedSequence],
+        task: TaskConfig,
+        setting: str,
+        layout: Layout,
+        prefetch: ThreadPoolExecutor | None = None,
     ) -> None:
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.task = task
@@ -139,8 +155,11 @@ class _Shard:
         self.states: list[env.EnvState] = []
         self.recorders: list[EpisodeRecorder] = []
         self.specs: list[tuple[ObjectSpec, HandSpec]] = []
+        self._prefetch = prefetch
+        self._next: list[Future[_Episode] | None] = [None] * len(seeds)
 
-    def _start(self, i: int) -> np.ndarray:
+    def _prepare(self, i: int) -> _Episode:
+        """Environment ``i``'s next episode, drawn from its own generator."""
         obj, hand, approach = sample_task(self.rngs[i], self.task)
         setting = episode_setting(self.task, self.setting, obj.size_factor)
         state, obs = env.reset(
@@ -148,12 +167,19 @@ class _Shard:
         )
         rec = EpisodeRecorder(state.reference.n_steps)
         rec.begin(state, obs)
+        return state, obs, rec, (obj, hand)
+
+    def _start(self, i: int) -> np.ndarray:
+        ready = self._next[i]
+        state, obs, rec, spec = ready.result() if ready is not None else self._prepare(i)
+        if self._prefetch is not None:  # the one after this, while this one runs
+            self._next[i] = self._prefetch.submit(self._prepare, i)
         if i < len(self.states):
-            self.states[i], self.recorders[i], self.specs[i] = state, rec, (obj, hand)
+            self.states[i], self.recorders[i], self.specs[i] = state, rec, spec
         else:
             self.states.append(state)
             self.recorders.append(rec)
-            self.specs.append((obj, hand))
+            self.specs.append(spec)
         return obs
 
     def reset(self) -> np.ndarray:
@@ -213,13 +239,17 @@ class VecEnv:
         setting: str,
         seed: int,
         layout: str = "paper",
+        prefetch: bool = True,
     ) -> None:
         seeds = np.random.SeedSequence(seed).spawn(num_envs)
         self.num_envs = num_envs
         self.n_steps = load_default_reference().n_steps
         splits = np.array_split(np.arange(num_envs), max(1, num_workers))
         lay = layout_named(layout)
-        self._shards = [_Shard([seeds[i] for i in part], task, setting, lay) for part in splits]
+        self._prefetch = ThreadPoolExecutor(1, thread_name_prefix="vecenv-next") if prefetch else None
+        self._shards = [
+            _Shard([seeds[i] for i in part], task, setting, lay, self._prefetch) for part in splits
+        ]
         self._bounds = [(int(part[0]), int(part[-1]) + 1) for part in splits]
         n = len(self._shards)
         self._pool = ThreadPoolExecutor(n, thread_name_prefix="vecenv") if n > 1 else None
@@ -261,8 +291,9 @@ class VecEnv:
         return out
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+        for pool in (self._pool, self._prefetch):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
     def __enter__(self) -> VecEnv:
