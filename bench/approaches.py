@@ -2,7 +2,8 @@
 for top, side and auto (the planner's best alone, the physics check in turn up to 4, K = 4
 at once) on the issue's sized grid, a few seeds each; the same three for objects drawn from
 the general task's training distribution (sized primitives and procedural meshes, a fixed
-draw: not the evaluation's objects), with the rollouts each answer took; and the time of
+draw: not the evaluation's objects), with the rollouts each answer took, and with
+``--procedural N`` the same for N procedural meshes alone (another fixed draw); and the time of
 K = 4 candidates on 2 threads against one rollout (K = 1).
 
 Each object is built through the wire model; the approaches are the server's
@@ -13,6 +14,7 @@ holds, up to ``attempts`` (rollout.until_held), the best chosen by rollout.best_
 into the table).
 
 Run: .venv/bin/python bench/approaches.py [--policy policies/default.onnx] [--seeds 3] [--sample 44]
+     [--procedural 40]
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ GRID: dict[str, dict[str, Any]] = {
 MODES = (("top", 1, 1), ("side", 1, 1), ("auto", 1, 1), ("auto", 1, 4), ("auto", 4, 4))
 SAMPLE_MODES = MODES[2:]
 SAMPLE_SEED = 4242  # the draw of training-distribution objects (vecenv.sample_sized, sample_procedural)
+PROCEDURAL_SEED = 777  # the draw of procedural meshes alone (--procedural)
 
 
 def _label(kind: str, k: int, attempts: int) -> str:
@@ -116,10 +119,18 @@ def _sample(n: int) -> list[ObjectSpec]:
     return sized + [sample_procedural(rng, GENERAL_TASK, (0.0, 0.0)) for _ in range(n // 3)]
 
 
-def _sample_table(policy: OnnxPolicy, n: int, seeds: int, threads: int) -> None:
-    """Hold success over the sample by mode, and the rollouts an answer took on average."""
-    objs = _sample(n)
-    print(f"\n{n} objects of the training distribution (draw {SAMPLE_SEED}), seeds 0..{seeds - 1}:")
+def _procedural(n: int) -> list[ObjectSpec]:
+    """``n`` procedural meshes of the general task (hulls, superquadrics, compounds)."""
+    from mimicgrasp.trainer.config import GENERAL_TASK
+    from mimicgrasp.trainer.vecenv import sample_procedural
+
+    rng = np.random.default_rng(PROCEDURAL_SEED)
+    return [sample_procedural(rng, GENERAL_TASK, (0.0, 0.0)) for _ in range(n)]
+
+
+def _sample_table(policy: OnnxPolicy, objs: list[ObjectSpec], title: str, seeds: int, threads: int) -> None:
+    """Hold success over ``objs`` by mode, and the rollouts an answer took on average."""
+    print(f"\n{len(objs)} {title}, seeds 0..{seeds - 1}:")
     for kind, k, attempts in SAMPLE_MODES:
         held = ran = total = 0
         for obj in objs:
@@ -139,9 +150,8 @@ def _sample_table(policy: OnnxPolicy, n: int, seeds: int, threads: int) -> None:
 
 def _wire_object(obj: ObjectSpec) -> dict[str, Any]:
     """The wire form of a sampled object (its mesh registered in this process's registry)."""
-    if obj.shape == "mesh":
-        return {"mesh": obj.mesh}
-    out: dict[str, Any] = {"shape": obj.shape, "yaw": obj.yaw}
+    out: dict[str, Any] = {"mesh": obj.mesh} if obj.shape == "mesh" else {"shape": obj.shape}
+    out["yaw"] = obj.yaw
     if obj.size_xyz is not None:
         out["size"] = list(obj.size_xyz)
     if obj.radius is not None:
@@ -159,6 +169,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--sample", type=int, default=44, help="training-distribution objects (0: none)")
+    ap.add_argument("--procedural", type=int, default=0, help="procedural meshes alone (0: none)")
     ap.add_argument("--timing-only", action="store_true", help="only the K = 4 against K = 1 times")
     args = ap.parse_args()
     policy = OnnxPolicy(args.policy)
@@ -189,7 +200,11 @@ def main() -> None:
             cells.append(f"{hold}/{len(done)} {sim:5.3f} {pen:4.1f}mm {kinds:>3s}")
         print(f"{name:30s}" + "".join(f" | {c:>22s}" for c in cells))
     if args.sample and not args.timing_only:
-        _sample_table(policy, args.sample, args.seeds, args.threads)
+        title = f"objects of the training distribution (draw {SAMPLE_SEED})"
+        _sample_table(policy, _sample(args.sample), title, args.seeds, args.threads)
+    if args.procedural and not args.timing_only:
+        title = f"procedural meshes of the training distribution (draw {PROCEDURAL_SEED})"
+        _sample_table(policy, _procedural(args.procedural), title, args.seeds, args.threads)
     # The time of K = 4 on the threads against K = 1, on the standing can and box: best of 5
     # repeats each, wall clock and this process's CPU time (the load average says how
     # much of the machine other processes took meanwhile).

@@ -531,3 +531,61 @@ def test_any_body_is_an_object_or_a_4xx_problem(client: TestClient, body: bytes,
         assert all(np.isfinite(r.json()["extents"]))
     else:
         assert r.headers["content-type"] == "application/problem+json"
+
+
+# -- rest: a mesh placed where it cannot stay comes to rest first (docs/DESIGN.md "Meshes") ---------
+
+
+@pytest.fixture(scope="module")
+def slab() -> meshes.MeshAsset:
+    """A 3 x 5 x 12 cm box as an uploaded mesh (one hull)."""
+    asset = meshes.load(trimesh.creation.box(extents=(0.03, 0.05, 0.12)).export(file_type="stl"), STL)
+    meshes.REGISTRY.put(asset)
+    return asset
+
+
+def _tilt(deg: float) -> tuple[float, float, float, float]:
+    a = np.radians(deg) / 2
+    return (float(np.sin(a)), 0.0, 0.0, float(np.cos(a)))  # about world x, (x, y, z, w)
+
+
+def _turned(q: np.ndarray, p: np.ndarray) -> float:
+    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(q, p)))))))
+
+
+def test_a_mesh_placed_on_its_edge_topples_first_and_rests_where_the_hand_meets_it(
+    slab: meshes.MeshAsset,
+) -> None:
+    tilted = ObjectSpec(mesh=slab.id, orientation=_tilt(30.0), offset=(0.01, -0.02), yaw=0.4)
+    rest = tilted.rest_quat
+    assert _turned(rest, tilted.placed_quat) > 45.0  # it fell over onto a face
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, rest)
+    faces_down = np.abs(r.reshape(3, 3)[2])  # world up in the box's own axes
+    assert faces_down.max() == pytest.approx(1.0, abs=1e-3)  # flat on one face
+    # Where it rests: the requested centre, its lowest vertex on the table, and still there.
+    assert tuple(tilted.rest_pos[:2]) == (0.01, -0.02)
+    assert tilted.rest_pos[2] == pytest.approx(tilted.lowest_below_centre(rest), abs=1e-12)
+    scene = build_scene(HandSpec(), tilted)
+    d = mujoco.MjData(scene.model)
+    adr = scene.object_qpos
+    start = d.qpos[adr : adr + 7].copy()
+    np.testing.assert_allclose(start[3:], rest, atol=1e-12)
+    mujoco.mj_step(scene.model, d, nstep=100)  # 0.4 s: the hand is still far above it
+    assert _turned(d.qpos[adr + 3 : adr + 7], start[3:]) < 1.0
+    assert np.linalg.norm(d.qpos[adr : adr + 3] - start[:3]) < 2e-3
+    # A left hand's is the mirror image of the right hand's, exactly.
+    left = mirror_object(tilted)
+    np.testing.assert_array_equal(left.rest_quat, rest * np.array([1.0, 1.0, -1.0, -1.0]))
+    assert left.half_height == tilted.half_height
+
+
+def test_a_mesh_that_rests_as_placed_keeps_its_pose_exactly(slab: meshes.MeshAsset) -> None:
+    for q in (None, _tilt(90.0), _tilt(3.0)):  # on its end, on its side, 3 degrees off (it settles back)
+        obj = ObjectSpec(mesh=slab.id, orientation=q, yaw=0.3)
+        turned = _turned(obj.rest_quat, obj.placed_quat)
+        if q == _tilt(3.0):
+            assert 1.0 < turned < 5.0  # settles flat onto its face
+        else:
+            np.testing.assert_array_equal(obj.rest_quat, obj.placed_quat)
+        assert not obj.rest_quat.flags.writeable

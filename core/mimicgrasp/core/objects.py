@@ -284,11 +284,11 @@ class ObjectSpec:
         Computed once (the planner reads it hundreds of times; a field change is a new spec)."""
         if self.paper_form and self.orientation is None:
             return self.size_at_scale / 2.0
+        if self.shape == MESH:  # as it rests (it may have toppled from where it was placed)
+            return self.lowest_below_centre(self.rest_quat)
         r = np.zeros(9)
         mujoco.mju_quat2Mat(r, np.asarray(self.own_quat))
         up = r.reshape(3, 3)[2]  # the world z component of each of the shape's own axes
-        if self.shape == MESH:  # the lowest vertex of the hulls the physics collides with
-            return -min(float((h @ up).min()) for h in self.hull_points())
         g = self.geom_size
         if self.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
             return g[0]
@@ -338,8 +338,9 @@ class ObjectSpec:
         return (w / n, x / n, y / n, z / n)
 
     @property
-    def rest_quat(self) -> np.ndarray:
-        """float64 [4], (w, x, y, z): the yaw about Z after the shape's own frame."""
+    def placed_quat(self) -> np.ndarray:
+        """float64 [4], (w, x, y, z): the object as placed, the yaw about Z after the shape's
+        own frame."""
         yaw = np.array([math.cos(self.yaw / 2), 0.0, 0.0, math.sin(self.yaw / 2)])
         own = self.own_quat
         if own == (1.0, 0.0, 0.0, 0.0):
@@ -347,6 +348,29 @@ class ObjectSpec:
         out = np.zeros(4)
         mujoco.mju_mulQuat(out, yaw, np.array(own))
         return out
+
+    @functools.cached_property
+    def rest_quat(self) -> np.ndarray:
+        """float64 [4], (w, x, y, z), read-only: the object's rotation at rest on the table. A
+        primitive rests as placed (``placed_quat``); a mesh as it comes to rest from there,
+        which for a mesh placed on a point or an edge is after it topples (scene.settled_quat;
+        docs/DESIGN.md "Object model")."""
+        if self.shape == MESH and self.solid:
+            from .scene import settled_quat  # (the scene module builds on this one)
+
+            q = settled_quat(self)
+        else:
+            q = self.placed_quat
+        q.setflags(write=False)  # cached, shared by threads
+        return q
+
+    def lowest_below_centre(self, quat: np.ndarray) -> float:
+        """m: how far the mesh form's lowest hull vertex lies below its centre when turned by
+        ``quat`` (w, x, y, z)."""
+        r = np.zeros(9)
+        mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=np.float64))
+        up = r.reshape(3, 3)[2]  # the world z component of each of the shape's own axes
+        return -min(float((h @ up).min()) for h in self.hull_points())
 
 
 def _check_number(name: str, v: object, lo: float, hi: float) -> None:
@@ -365,11 +389,18 @@ def _numbers(name: str, v: object, n: int, lo: float, hi: float) -> tuple[float,
     return tuple(float(x) for x in v)
 
 
-def add_object(world: mujoco.MjsBody, obj: ObjectSpec, spec: mujoco.MjSpec | None = None) -> mujoco.MjsBody:
-    """A free body named ``object`` resting on the table: one geom ``object``, or for a mesh
-    one mesh geom per hull (``object``, ``object_1``, ...; their meshes in ``spec``),
-    contiguous ids under the body (scene.Scene.object_ngeom)."""
-    body = world.add_body(name="object", pos=list(obj.rest_pos), quat=list(obj.rest_quat))
+def add_object(
+    world: mujoco.MjsBody,
+    obj: ObjectSpec,
+    spec: mujoco.MjSpec | None = None,
+    pose: tuple[np.ndarray, np.ndarray] | None = None,
+) -> mujoco.MjsBody:
+    """A free body named ``object`` resting on the table (``pose``: at this position and
+    (w, x, y, z) rotation instead): one geom ``object``, or for a mesh one mesh geom per hull
+    (``object``, ``object_1``, ...; their meshes in ``spec``), contiguous ids under the body
+    (scene.Scene.object_ngeom)."""
+    pos, quat = pose if pose is not None else (obj.rest_pos, obj.rest_quat)
+    body = world.add_body(name="object", pos=list(pos), quat=list(quat))
     body.add_freejoint(name="object")
     if obj.shape == MESH:
         if spec is None:

@@ -7,7 +7,8 @@ indices the environment needs; each rollout makes its own ``MjData``.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -54,7 +55,8 @@ class Scene:
     approach: Approach  # the wrist's (approach.py); today's from above unless one was given
 
 
-def build_spec(hand: HandSpec, obj: ObjectSpec, approach: Approach | None = None) -> mujoco.MjSpec:
+def _physics_spec() -> mujoco.MjSpec:
+    """An empty spec with the episode's physics options (config.py)."""
     spec = mujoco.MjSpec()
     spec.modelname = "mimicgrasp"
     spec.compiler.degree = False  # every angle in this code base is in radians
@@ -65,6 +67,65 @@ def build_spec(hand: HandSpec, obj: ObjectSpec, approach: Approach | None = None
     spec.option.iterations = SOLVER.iterations
     spec.option.ls_iterations = SOLVER.ls_iterations
     spec.option.jacobian = SOLVER.jacobian
+    return spec
+
+
+# A mesh comes to rest (settled_quat): simulated alone on the table from where it is placed
+# until it moves slower than these for SETTLE_STILL_S, or for SETTLE_MAX_S at most.
+SETTLE_MAX_S = 3.0
+SETTLE_STILL_S = 0.2
+SETTLE_SPEED_M_S = 2e-3  # of its centre
+SETTLE_SPIN_RAD_S = 2e-2
+# Rotated less than this from where it was placed, it rested there: placed_quat exactly.
+SETTLE_KEEP_RAD = 0.02
+_FLIP_WXYZ = np.array([1.0, 1.0, -1.0, -1.0])  # (w, x, y, z) of R -> of S R S, S = diag(-1, 1, 1)
+
+
+@functools.lru_cache(maxsize=SCENE_CACHE_SIZE)
+def settled_quat(obj: ObjectSpec) -> np.ndarray:
+    """float64 [4], (w, x, y, z): the rotation a mesh form comes to rest at on the table,
+    simulated alone with the episode's physics from ``obj.placed_quat``, its lowest point on
+    the table, at rest (docs/DESIGN.md "Object model"); ``placed_quat`` itself where it
+    turns less than ``SETTLE_KEEP_RAD`` (it was resting). A mirrored mesh's is the mirror
+    image of its original's (mirror.py), so a left hand's grasp stays the exact mirror."""
+    if obj.mirrored:  # the original: mirror.mirror_object undone
+        q = obj.orientation
+        original = replace(
+            obj,
+            offset=(-obj.offset[0], obj.offset[1]),
+            yaw=-obj.yaw,
+            orientation=None if q is None else (q[0], -q[1], -q[2], q[3]),
+            mirrored=False,
+        )
+        return np.asarray(settled_quat(original)) * _FLIP_WXYZ
+    placed = obj.placed_quat
+    spec = _physics_spec()
+    add_table(spec.worldbody)
+    start = np.array([0.0, 0.0, obj.lowest_below_centre(placed)])
+    add_object(spec.worldbody, obj, spec, pose=(start, placed))
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    check = max(1, round(0.02 / m.opt.timestep))  # every 20 ms
+    still_for = 0.0
+    for _ in range(round(SETTLE_MAX_S / (check * m.opt.timestep))):  # (one still rolling then rests there)
+        mujoco.mj_step(m, d, nstep=check)
+        if not np.isfinite(d.qpos).all():
+            return placed  # (the episode's own divergence guard will say more)
+        speed, spin = np.linalg.norm(d.qvel[:3]), np.linalg.norm(d.qvel[3:6])
+        still_for = (
+            still_for + check * m.opt.timestep
+            if speed < SETTLE_SPEED_M_S and spin < SETTLE_SPIN_RAD_S
+            else 0.0
+        )
+        if still_for >= SETTLE_STILL_S:
+            break
+    q = d.qpos[3:7] / np.linalg.norm(d.qpos[3:7])
+    turned = 2.0 * math.acos(min(1.0, abs(float(q @ placed))))
+    return placed if turned < SETTLE_KEEP_RAD else q.copy()
+
+
+def build_spec(hand: HandSpec, obj: ObjectSpec, approach: Approach | None = None) -> mujoco.MjSpec:
+    spec = _physics_spec()
     world = spec.worldbody
     world.add_light(pos=[0.0, -0.3, 0.8], dir=[0.0, 0.3, -0.8])
     add_table(world, obj.solid)
