@@ -589,3 +589,33 @@ def test_a_mesh_that_rests_as_placed_keeps_its_pose_exactly(slab: meshes.MeshAss
         else:
             np.testing.assert_array_equal(obj.rest_quat, obj.placed_quat)
         assert not obj.rest_quat.flags.writeable
+
+
+def test_a_toppled_mesh_is_squared_to_by_its_footprint() -> None:
+    """Rested off its own axes (a slab whose file turns it 30 degrees about x stands on an edge
+    and falls onto a face), the planner squares to the vertical and the footprint's principal
+    axes: from above, hand X along the slab's 12 cm and the palm square to its face."""
+    from mimicgrasp.core import approach as ap
+
+    box = trimesh.creation.box(extents=(0.03, 0.05, 0.12))
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30.0), [1.0, 0.0, 0.0]))
+    asset = meshes.load(box.export(file_type="stl"), STL)
+    meshes.REGISTRY.put(asset)
+    fallen = ObjectSpec(mesh=asset.id, yaw=0.4)
+    assert _turned(fallen.rest_quat, fallen.placed_quat) > 20.0
+    axes = ap._principal_axes(fallen)
+    assert np.array_equal(axes[2], [0.0, 0.0, 1.0]) and axes[0][2] == axes[1][2] == 0.0
+    assert abs(float(axes[0] @ axes[1])) < 1e-9
+    assert 2 * ap._support(fallen, axes[0]) == pytest.approx(0.12, abs=2e-3)  # its length, flat
+    best = ap.plan(fallen, HandSpec(), "top")[0]
+    assert abs(float(best.rotation[:, 0] @ axes[0])) == pytest.approx(1.0, abs=1e-6)
+    assert ap._misalignment(fallen, best.rotation) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_mesh_resting_on_its_own_axes_keeps_them(slab: meshes.MeshAsset) -> None:
+    from mimicgrasp.core import approach as ap
+
+    for q in (None, _tilt(30.0)):  # upright, and fallen flat onto a face of the box
+        obj = ObjectSpec(mesh=slab.id, orientation=q, yaw=0.4)
+        own = ap._own_axes(obj)
+        assert all(np.array_equal(a, own[:, i]) for i, a in enumerate(ap._principal_axes(obj)))

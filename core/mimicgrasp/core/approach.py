@@ -383,13 +383,37 @@ def _hull_cloud(obj: ObjectSpec) -> np.ndarray:
 
 def _principal_axes(obj: ObjectSpec) -> list[np.ndarray]:
     """The axes the roll may follow: a box's and an ellipsoid's three, a cylinder's or
-    capsule's own z (its others are arbitrary), none for a sphere."""
+    capsule's own z (its others are arbitrary), none for a sphere; a mesh's own three where
+    one of them is vertical at rest, else ``_resting_axes``."""
     axes = _own_axes(obj)
+    if obj.geom_type == mujoco.mjtGeom.mjGEOM_MESH:
+        if np.abs(axes[2]).max() >= _VERTICAL_COS:
+            return [axes[:, i] for i in range(3)]
+        return [a.copy() for a in _resting_axes(obj)]
     if obj.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
         return []
     if obj.geom_type in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
         return [axes[:, 2]]
     return [axes[:, i] for i in range(3)]
+
+
+# A mesh's own axis this close to the vertical (cosine) stands it as a primitive stands.
+_VERTICAL_COS = math.cos(math.radians(1.0))
+
+
+@functools.lru_cache(maxsize=64)
+def _resting_axes(obj: ObjectSpec) -> tuple[np.ndarray, ...]:
+    """A mesh that came to rest turned off its own axes (objects.ObjectSpec.rest_quat: it
+    toppled onto a face of its hulls): the vertical and the principal axes of its hull
+    points' footprint on the table (the horizontal directions of their largest and least
+    spread), which are what a hand reaching it from above or the side squares to."""
+    points = _hull_cloud(obj) @ _own_axes(obj).T  # [k, 3], the world frame at rest
+    flat = points[:, :2] - points[:, :2].mean(axis=0)
+    _, vectors = np.linalg.eigh(flat.T @ flat)
+    out = [np.array([v[0], v[1], 0.0]) for v in vectors.T[::-1]] + [np.array([0.0, 0.0, 1.0])]
+    for a in out:
+        a.setflags(write=False)  # cached, shared by threads
+    return tuple(out)
 
 
 def _support(obj: ObjectSpec, n: np.ndarray) -> float:
