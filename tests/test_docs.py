@@ -1,6 +1,7 @@
-"""The documents are true and stand alone: the README's tables are the joint table and the
-evaluation report, generated pages are what their commands write, every document they name
-exists, nothing points outside the repository, and the two commands do what they say."""
+"""The documents are true and stand alone: docs/API.md's joint table is the joint table and
+the README's table of the default the evaluation report, generated pages are what their
+commands write, every document they name exists, nothing points outside the repository, and
+the two commands do what they say."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from mimicgrasp.trainer.evaluate import runs_page
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
-README_MAX_BYTES = 12 * 1024
+README_MAX_BYTES = 11 * 1024
 
 
 def _tracked(*patterns: str) -> list[Path]:
@@ -25,8 +26,8 @@ def _tracked(*patterns: str) -> list[Path]:
     return [ROOT / p for p in out.stdout.split()]
 
 
-def test_readme_joint_table_is_current() -> None:
-    assert markdown_table() in README
+def test_api_joint_table_is_current() -> None:
+    assert markdown_table() in (ROOT / "docs" / "API.md").read_text(encoding="utf-8")
 
 
 def test_readme_is_for_users_and_short() -> None:

@@ -154,7 +154,7 @@ def clamp_to_limits(dof: np.ndarray, source: str) -> tuple[np.ndarray, tuple[str
 
 
 def markdown_table() -> str:
-    """The joint table as the README shows it (a test keeps the README in step)."""
+    """The joint table as docs/API.md shows it (a test keeps it in step)."""
     rows = [
         "| # | DoF | joint | axis | lower (deg) | upper (deg) | rest (deg) |",
         "|---|---|---|---|---|---|---|",
