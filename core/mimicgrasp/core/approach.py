@@ -389,7 +389,7 @@ def _principal_axes(obj: ObjectSpec) -> list[np.ndarray]:
     if obj.geom_type == mujoco.mjtGeom.mjGEOM_MESH:
         if np.abs(axes[2]).max() >= _VERTICAL_COS:
             return [axes[:, i] for i in range(3)]
-        return [a.copy() for a in _resting_axes(obj)]
+        return list(_resting_axes(obj))
     if obj.geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
         return []
     if obj.geom_type in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):

@@ -18,11 +18,11 @@ from .rollout import Policy, RolloutResult, Trajectory, rollout
 
 Side = Literal["right", "left"]
 _FLIP_X = np.array([-1.0, 1.0, 1.0])
-_FLIP_WXYZ = np.array([1.0, 1.0, -1.0, -1.0])  # (w, x, y, z) of R -> of S R S
+FLIP_WXYZ = np.array([1.0, 1.0, -1.0, -1.0])  # (w, x, y, z) of R -> of S R S
 
 
 def mirror_object(obj: ObjectSpec) -> ObjectSpec:
-    """The object reflected through x = 0: its offset's x and its yaw change sign, and its
+    """The object reflected through x = 0 (its own inverse): its offset's x and its yaw change sign, and its
     orientation R becomes S R S, (x, y, z, w) -> (x, -y, -z, w). Every primitive is its own
     mirror image in its own frame, so S R S of the shape is the reflected object exactly; a
     mesh is not, so its hulls are reflected in its own frame too (``mirrored``)."""
@@ -41,7 +41,7 @@ def mirror_trajectory(traj: Trajectory) -> Trajectory:
         traj,
         palm_pos=traj.palm_pos * _FLIP_X,
         object_pos=traj.object_pos * _FLIP_X,
-        object_quat=traj.object_quat * _FLIP_WXYZ,
+        object_quat=traj.object_quat * FLIP_WXYZ,
     )
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -78,7 +78,6 @@ SETTLE_SPEED_M_S = 2e-3  # of its centre
 SETTLE_SPIN_RAD_S = 2e-2
 # Rotated less than this from where it was placed, it rested there: placed_quat exactly.
 SETTLE_KEEP_RAD = 0.02
-_FLIP_WXYZ = np.array([1.0, 1.0, -1.0, -1.0])  # (w, x, y, z) of R -> of S R S, S = diag(-1, 1, 1)
 
 
 @functools.lru_cache(maxsize=SCENE_CACHE_SIZE)
@@ -88,16 +87,10 @@ def settled_quat(obj: ObjectSpec) -> np.ndarray:
     the table, at rest (docs/DESIGN.md "Object model"); ``placed_quat`` itself where it
     turns less than ``SETTLE_KEEP_RAD`` (it was resting). A mirrored mesh's is the mirror
     image of its original's (mirror.py), so a left hand's grasp stays the exact mirror."""
-    if obj.mirrored:  # the original: mirror.mirror_object undone
-        q = obj.orientation
-        original = replace(
-            obj,
-            offset=(-obj.offset[0], obj.offset[1]),
-            yaw=-obj.yaw,
-            orientation=None if q is None else (q[0], -q[1], -q[2], q[3]),
-            mirrored=False,
-        )
-        return np.asarray(settled_quat(original)) * _FLIP_WXYZ
+    if obj.mirrored:  # the original's, reflected
+        from .mirror import FLIP_WXYZ, mirror_object  # (mirror builds on the scene, through rollout)
+
+        return np.asarray(settled_quat(mirror_object(obj))) * FLIP_WXYZ
     placed = obj.placed_quat
     spec = _physics_spec()
     add_table(spec.worldbody)
