@@ -8,8 +8,9 @@ K = 4 candidates on 2 threads against one rollout (K = 1).
 
 Each object is built through the wire model; the approaches are the server's
 (service.approaches), and a request is answered as the server answers it: its first K
-candidates at once (as rollout_many runs them), then the next approaches in turn while none
-holds, up to ``attempts`` (rollout.until_held), the best chosen by rollout.best_candidate.
+candidates at once (in threads), then the next approaches in turn while none holds, up to
+``attempts`` (rollout.until_held), the best chosen by rollout.best_candidate; a candidate
+whose physics broke is passed over, as the server passes it over.
 "-" where the planner has no approach of that kind (a side approach that would put the hand
 into the table).
 
@@ -24,6 +25,7 @@ import math
 import os
 import platform
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -31,16 +33,16 @@ import mujoco
 import numpy as np
 
 from mimicgrasp import wire
-from mimicgrasp.core.errors import InvalidInputError
+from mimicgrasp.core.approach import Approach
+from mimicgrasp.core.errors import InvalidInputError, SimulationDiverged
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import (
-    RolloutJob,
+    BROKEN,
     RolloutResult,
     best_candidate,
     rollout,
-    rollout_many,
     until_held,
 )
 from mimicgrasp.server.service import approaches, object_spec
@@ -87,20 +89,35 @@ def _request(obj: dict[str, Any], kind: str, k: int, seed: int, attempts: int = 
 
 
 def _answer(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> tuple[RolloutResult, int] | None:
-    """The server's answer to ``req`` (routes._rollout) and the rollouts it took."""
+    """The server's answer to ``req`` (routes._rollout) and the rollouts it took, those whose
+    physics broke (passed over, as the server passes them) included."""
     try:
         found = approaches(req)
     except InvalidInputError:  # no approach of this kind reaches the object
         return None
     obj, hand = object_spec(req.object), HandSpec()
-    jobs = [RolloutJob(obj, hand, seed=req.seed, reward=False, approach=a) for a in found[: req.candidates]]
-    first = rollout_many(lambda: policy, jobs, threads)
-    results = until_held(
-        lambda a: rollout(policy, obj, hand, seed=req.seed, reward=False, approach=a),
-        found[req.candidates : req.attempts],
-        first,
-    )
-    return results[best_candidate(results)], len(results)
+    ran = [0]
+
+    def one(a: Approach) -> RolloutResult:
+        return rollout(policy, obj, hand, seed=req.seed, reward=False, approach=a)
+
+    def at_once(a: Approach) -> RolloutResult | None:
+        try:
+            return one(a)
+        except BROKEN:
+            return None
+
+    def in_turn(a: Approach) -> RolloutResult:
+        ran[0] += 1
+        return one(a)
+
+    firsts = found[: req.candidates]
+    with ThreadPoolExecutor(max(1, min(threads, len(firsts)))) as pool:
+        first = [r for r in pool.map(at_once, firsts) if r is not None]
+    results = until_held(in_turn, found[req.candidates : req.attempts], first)
+    if not results:
+        raise SimulationDiverged(f"every approach of {req.object!r} broke")
+    return results[best_candidate(results)], len(firsts) + ran[0]
 
 
 def _best(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> RolloutResult | None:

@@ -16,7 +16,8 @@ from fastapi.testclient import TestClient
 
 from mimicgrasp import wire
 from mimicgrasp.core import approach as ap
-from mimicgrasp.core import env
+from mimicgrasp.core import env, meshes
+from mimicgrasp.core.errors import SimulationDiverged
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
@@ -463,3 +464,67 @@ def test_until_held_stops_at_the_first_that_holds() -> None:
     )
     assert more[0] is tried[0] and more[-1].metrics.hold_success
     assert not any(r.metrics.hold_success for r in more[:-1])
+
+
+@pytest.fixture(scope="module")
+def unstable_candidate() -> tuple[ObjectSpec, ap.Approach]:
+    """A real approach whose physics breaks: a flat procedural mesh (the general task's draw
+    999, its 27th object, 1 cm high) with the palm pressed onto its top from above, where the
+    fingers close into the table (seed 1 diverges at control step 97). Not one the planner
+    offers; the physics check must survive one that breaks."""
+    from mimicgrasp.trainer.config import GENERAL_TASK
+    from mimicgrasp.trainer.vecenv import sample_procedural
+
+    rng = np.random.default_rng(999)
+    flat = [sample_procedural(rng, GENERAL_TASK, (0.0, 0.0)) for _ in range(27)][-1]
+    top = ap.plan(flat, HAND, "top")[-1]
+    r = top.rotation
+    pressed = ap._general(
+        flat, HAND, "top", r[:, 0], r[:, 2], 0.0, top.roll, raise_for_table=False, seat="palm"
+    )
+    assert pressed is not None
+    return flat, pressed
+
+
+def test_the_physics_check_passes_over_a_candidate_whose_physics_breaks(
+    unstable_candidate: tuple[ObjectSpec, ap.Approach],
+) -> None:
+    flat, pressed = unstable_candidate
+    policy = OnnxPolicy(DEFAULT_POLICY)
+
+    def run(a: ap.Approach) -> object:
+        return rollout(policy, flat, HAND, seed=1, approach=a, reward=False)
+
+    with pytest.raises(SimulationDiverged):  # the premise: this candidate really breaks
+        run(pressed)
+    planned = ap.plan(flat, HAND)[0]
+    tried = until_held(run, [pressed, planned])
+    assert len(tried) == 1 and tried[0].approach == planned  # the next one's answer, not an error
+    assert until_held(run, [pressed], tried) == tried
+    with pytest.raises(SimulationDiverged):  # nothing simulated: the error stands
+        until_held(run, [pressed])
+
+
+def test_a_grasp_answers_when_one_candidate_breaks(
+    unstable_candidate: tuple[ObjectSpec, ap.Approach], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The server with the breaking candidate first in the planner's order: one at a time and
+    K at once, the answer is the next candidate's; only all broken is the 500 it was."""
+    from mimicgrasp.server import routes
+
+    flat, pressed = unstable_candidate
+    planned = ap.plan(flat, HAND)
+    monkeypatch.setattr(routes, "approaches", lambda req: (pressed, *planned))
+    body = {"object": {"mesh": flat.mesh, "yaw": flat.yaw}, "seed": 1, "attempts": 2}
+    app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0, objects_dir=tmp_path))
+    with TestClient(app) as c:
+        # the server holds the procedural mesh as it holds an upload (its hulls are its own)
+        assert app.state.mimicgrasp.meshes.put(meshes.REGISTRY.get(flat.mesh))
+        for k in (1, 2):
+            r = c.post("/grasp", json={**body, "candidates": k})
+            assert r.status_code == 200, r.text
+            cands = r.json()["candidates"]
+            assert [x["approach"]["score"] for x in cands] == [round(planned[0].score, 6)]
+        assert _rollouts(c) == 4  # the broken ones count: each ran
+        broken = c.post("/grasp", json={**body, "attempts": 1})
+        assert broken.status_code == 500 and "diverged" in broken.json()["detail"]

@@ -206,10 +206,15 @@ def test_a_mujoco_fatal_error_is_a_500_problem_and_the_worker_serves_on(
     from mimicgrasp.core.objects import ObjectSpec
 
     starve_arena(monkeypatch, ObjectSpec("sphere", 0.75))
-    r = nan_client.post("/grasp", json={"object": {"shape": "sphere", "scale": 0.75}, "seed": 98})
+    body = {"object": {"shape": "sphere", "scale": 0.75}, "seed": 98, "attempts": 1}
+    r = nan_client.post("/grasp", json=body)
     assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
     assert r.json()["title"] == "Simulation error" and "mj_stackAlloc" in r.json()["detail"]
     assert nan_client.post("/grasp", json={**GRASP, "seed": 98}).status_code == 200
+    # With the physics check, the planner's next approach (its scene not starved) answers.
+    checked = nan_client.post("/grasp", json={**body, "attempts": 2})
+    assert checked.status_code == 200, checked.text
+    assert checked.json()["approach"]["kind"] == "side" and len(checked.json()["candidates"]) == 1
 
 
 def test_a_diverged_rollout_says_do_not_retry(

@@ -15,7 +15,7 @@ import numpy as np
 from . import env
 from .approach import Approach
 from .config import CONTROL_DT_S
-from .errors import InvalidInputError, PolicyOutputError, RolloutTimeout
+from .errors import InvalidInputError, PolicyOutputError, RolloutTimeout, SimulationDiverged, SimulationFailed
 from .hand import HandSpec
 from .joints import N_DOFS
 from .metrics import GraspMetrics, TrajectoryView, grasp_metrics, phase_grid
@@ -293,6 +293,11 @@ def candidate_rank(res: RolloutResult) -> tuple[bool, float, float]:
     return (not m.hold_success, -m.sim, m.max_penetration_mm)
 
 
+# The errors of a rollout whose physics broke (env's divergence check, MuJoCo's fatal error):
+# the physics check passes over such a candidate (until_held).
+BROKEN: tuple[type[Exception], ...] = (SimulationDiverged, SimulationFailed)
+
+
 def until_held(
     run: Callable[[Approach], RolloutResult],
     approaches: Sequence[Approach],
@@ -301,12 +306,22 @@ def until_held(
     """``done`` and then ``run`` of each of ``approaches`` in turn while none of the results so
     far holds (the physics check of the planner's order, docs/DESIGN.md "Approaches"): every
     result in order, the last the first that held if any did. ``best_candidate`` of the list
-    is the answer."""
+    is the answer.
+
+    An approach whose physics breaks (SimulationDiverged, SimulationFailed) is passed over
+    (it is not in the list; the next one runs), so that one unstable candidate does not lose
+    the answer of the others; when no approach simulated at all, its error is raised."""
     out = list(done)
+    broken: Exception | None = None
     for a in approaches:
         if any(r.metrics.hold_success for r in out):
             break
-        out.append(run(a))
+        try:
+            out.append(run(a))
+        except BROKEN as exc:
+            broken = exc
+    if not out and broken is not None:
+        raise broken
     return out
 
 

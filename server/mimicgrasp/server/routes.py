@@ -17,10 +17,11 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 
 from mimicgrasp.core import meshes
+from mimicgrasp.core.approach import Approach
 from mimicgrasp.core.errors import InvalidMeshError, RolloutTimeout, UnknownMeshError
 from mimicgrasp.core.meshes import MeshAsset, MeshLimits
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import RolloutResult, best_candidate, until_held
+from mimicgrasp.core.rollout import BROKEN, RolloutResult, best_candidate, until_held
 from mimicgrasp.wire import (
     EXTENT_MAX_M,
     EXTENT_MIN_M,
@@ -197,11 +198,15 @@ async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: st
                     *(run(simulate, req, policy, deadline, a) for a in found[: req.candidates]),
                     return_exceptions=True,
                 )
-                failed = next((r for r in done if isinstance(r, BaseException)), None)
+                # A candidate whose physics broke is passed over (core.rollout.until_held).
+                errors = [r for r in done if isinstance(r, BaseException)]
+                failed = next((r for r in errors if not isinstance(r, BROKEN)), None)
                 if failed is not None:
                     raise failed
-                results = await run(_in_turn, req, policy, deadline, list(done))
-                rollouts = len(results)
+                ok = [r for r in done if isinstance(r, RolloutResult)]
+                results, rollouts = await run(_in_turn, req, policy, deadline, ok, len(done))
+                if not results:  # every approach broke: the first one's error
+                    raise errors[0]
                 body = await run(_answer, req, policy, mime, results)
             state.metrics.rollouts.inc(rollouts - 1)  # every approach run is a rollout; compute counts one
             return body
@@ -402,18 +407,26 @@ async def _bounded_body(request: Request, limit: int) -> bytes:
 
 
 def _in_turn(
-    req: GraspRequest, policy: OnnxPolicy, deadline: float, done: list[RolloutResult]
-) -> list[RolloutResult]:
-    """``done``, then the request's next approaches one at a time while none holds, up to
-    ``attempts`` rollouts in all (core.rollout.until_held)."""
-    found = approaches(req)
-    return until_held(lambda a: simulate(req, policy, deadline, a), found[len(done) : req.attempts], done)
+    req: GraspRequest, policy: OnnxPolicy, deadline: float, done: list[RolloutResult], tried: int
+) -> tuple[list[RolloutResult], int]:
+    """``done`` (the results of the request's first ``tried`` approaches), then its next
+    approaches one at a time while none holds, up to ``attempts`` rollouts in all
+    (core.rollout.until_held); and the rollouts run in all, those whose physics broke included."""
+    ran = 0
+
+    def one(a: Approach) -> RolloutResult:
+        nonlocal ran
+        ran += 1
+        return simulate(req, policy, deadline, a)
+
+    results = until_held(one, approaches(req)[tried : req.attempts], done)
+    return results, tried + ran
 
 
 def _one(req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> tuple[bytes, int]:
     """The answer of a one-candidate request and the rollouts it took."""
-    results = _in_turn(req, policy, deadline, [])
-    return _answer(req, policy, mime, results), len(results)
+    results, rollouts = _in_turn(req, policy, deadline, [], 0)
+    return _answer(req, policy, mime, results), rollouts
 
 
 def _answer(req: GraspRequest, policy: OnnxPolicy, mime: str, results: list[RolloutResult]) -> bytes:
