@@ -268,7 +268,7 @@ GENERAL_DISTIL = TrainConfig(
     obs_layout="general",
     teacher="size-bands",
     total_steps=4_000_000,
-    max_minutes=45.0,
+    max_minutes=25.0,
 )
 GENERAL = replace(
     GENERAL_DISTIL,
@@ -431,7 +431,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 # before it (init_from names it). The last stage's network is the policy.
 CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": (
-        "The default policy: general-distil (45 min); evaluated and exported.",
+        "The default policy: general-distil (25 min); evaluated and exported.",
         ("general-distil",),
     ),
     "smoke-chain": (
