@@ -34,7 +34,7 @@ import numpy as np
 
 from mimicgrasp import wire
 from mimicgrasp.core.approach import Approach
-from mimicgrasp.core.errors import InvalidInputError, SimulationDiverged
+from mimicgrasp.core.errors import InvalidInputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
@@ -101,11 +101,11 @@ def _answer(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> tuple[R
     def one(a: Approach) -> RolloutResult:
         return rollout(policy, obj, hand, seed=req.seed, reward=False, approach=a)
 
-    def at_once(a: Approach) -> RolloutResult | None:
+    def at_once(a: Approach) -> RolloutResult | BaseException:
         try:
             return one(a)
-        except BROKEN:
-            return None
+        except BROKEN as exc:  # passed over by until_held, as the server's gather passes it
+            return exc
 
     def in_turn(a: Approach) -> RolloutResult:
         ran[0] += 1
@@ -113,10 +113,8 @@ def _answer(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> tuple[R
 
     firsts = found[: req.candidates]
     with ThreadPoolExecutor(max(1, min(threads, len(firsts)))) as pool:
-        first = [r for r in pool.map(at_once, firsts) if r is not None]
+        first = list(pool.map(at_once, firsts))
     results = until_held(in_turn, found[req.candidates : req.attempts], first)
-    if not results:
-        raise SimulationDiverged(f"every approach of {req.object!r} broke")
     return results[best_candidate(results)], len(firsts) + ran[0]
 
 

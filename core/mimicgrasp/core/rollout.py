@@ -301,25 +301,35 @@ BROKEN: tuple[type[Exception], ...] = (SimulationDiverged, SimulationFailed)
 def until_held(
     run: Callable[[Approach], RolloutResult],
     approaches: Sequence[Approach],
-    done: Sequence[RolloutResult] = (),
+    done: Sequence[RolloutResult | BaseException] = (),
 ) -> list[RolloutResult]:
     """``done`` and then ``run`` of each of ``approaches`` in turn while none of the results so
     far holds (the physics check of the planner's order, docs/DESIGN.md "Approaches"): every
     result in order, the last the first that held if any did. ``best_candidate`` of the list
     is the answer.
 
-    An approach whose physics breaks (SimulationDiverged, SimulationFailed) is passed over
-    (it is not in the list; the next one runs), so that one unstable candidate does not lose
-    the answer of the others; when no approach simulated at all, its error is raised."""
-    out = list(done)
-    broken: Exception | None = None
+    An approach whose physics breaks (``BROKEN``: SimulationDiverged, SimulationFailed) is
+    passed over (it is not in the list; the next one runs), so that one unstable candidate
+    does not lose the answer of the others; when no approach simulated at all, the first such
+    error is raised. ``done`` may hold the outcomes of candidates run at once, each a result or
+    its error (``asyncio.gather(..., return_exceptions=True)``): a broken one is passed over
+    the same way, any other error is raised before anything runs."""
+    out: list[RolloutResult] = []
+    broken: BaseException | None = None
+    for r in done:
+        if isinstance(r, BROKEN):
+            broken = broken or r
+        elif isinstance(r, BaseException):
+            raise r
+        else:
+            out.append(r)
     for a in approaches:
         if any(r.metrics.hold_success for r in out):
             break
         try:
             out.append(run(a))
         except BROKEN as exc:
-            broken = exc
+            broken = broken or exc
     if not out and broken is not None:
         raise broken
     return out

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 import anyio
@@ -21,7 +22,7 @@ from mimicgrasp.core.approach import Approach
 from mimicgrasp.core.errors import InvalidMeshError, RolloutTimeout, UnknownMeshError
 from mimicgrasp.core.meshes import MeshAsset, MeshLimits
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import BROKEN, RolloutResult, best_candidate, until_held
+from mimicgrasp.core.rollout import RolloutResult, best_candidate, until_held
 from mimicgrasp.wire import (
     EXTENT_MAX_M,
     EXTENT_MIN_M,
@@ -198,15 +199,8 @@ async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: st
                     *(run(simulate, req, policy, deadline, a) for a in found[: req.candidates]),
                     return_exceptions=True,
                 )
-                # A candidate whose physics broke is passed over (core.rollout.until_held).
-                errors = [r for r in done if isinstance(r, BaseException)]
-                failed = next((r for r in errors if not isinstance(r, BROKEN)), None)
-                if failed is not None:
-                    raise failed
-                ok = [r for r in done if isinstance(r, RolloutResult)]
-                results, rollouts = await run(_in_turn, req, policy, deadline, ok, len(done))
-                if not results:  # every approach broke: the first one's error
-                    raise errors[0]
+                # (a candidate whose physics broke is passed over: core.rollout.until_held)
+                results, rollouts = await run(_in_turn, req, policy, deadline, done, len(done))
                 body = await run(_answer, req, policy, mime, results)
             state.metrics.rollouts.inc(rollouts - 1)  # every approach run is a rollout; compute counts one
             return body
@@ -407,9 +401,13 @@ async def _bounded_body(request: Request, limit: int) -> bytes:
 
 
 def _in_turn(
-    req: GraspRequest, policy: OnnxPolicy, deadline: float, done: list[RolloutResult], tried: int
+    req: GraspRequest,
+    policy: OnnxPolicy,
+    deadline: float,
+    done: Sequence[RolloutResult | BaseException],
+    tried: int,
 ) -> tuple[list[RolloutResult], int]:
-    """``done`` (the results of the request's first ``tried`` approaches), then its next
+    """``done`` (the outcomes of the request's first ``tried`` approaches), then its next
     approaches one at a time while none holds, up to ``attempts`` rollouts in all
     (core.rollout.until_held); and the rollouts run in all, those whose physics broke included."""
     ran = 0
