@@ -15,6 +15,7 @@ from mimicgrasp.core.joints import N_DOFS
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.observation import OBS_SIZE
 from mimicgrasp.core.policy import OnnxPolicy
+from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.rollout import rollout
 from mimicgrasp.trainer import evaluate
 from mimicgrasp.trainer.config import PRESETS, preset_of
@@ -278,7 +279,7 @@ def test_self_imitation_beside_a_teacher_regresses_both_labels() -> None:
     T, N = 8, 4
     buf = Rollout(T, N, model.layout.size, N_DOFS)
     buf.obs.normal_()
-    buf.u.fill_(0.5)  # the student's actions
+    buf.taken.fill_(0.5)  # the actions the student executed
     buf.target.fill_(-0.5)  # the teacher's labels
     buf.done[-1] = 1.0
     own = torch.zeros(T, N, dtype=torch.bool)
@@ -288,3 +289,68 @@ def test_self_imitation_beside_a_teacher_regresses_both_labels() -> None:
     obs, target, _ = memory[0]
     assert obs.shape[0] == T * N + T and stats["distil/memory"] == T * N + T
     assert int((target == -0.5).all(1).sum()) == T * N and int((target == 0.5).all(1).sum()) == T
+
+
+def test_own_on_meshes_labels_mesh_episodes_by_their_own_held_actions() -> None:
+    """own_on_meshes: the teacher labels every state but a mesh episode's; a mesh episode
+    that held joins with the actions executed, one that dropped not at all."""
+    import torch
+
+    from mimicgrasp.trainer.train import Rollout, _labels, mesh_rows
+
+    T, N = 6, 4
+    buf = Rollout(T, N, 3, N_DOFS)
+    buf.done[-1] = 1.0
+    episodes = [
+        {"env": 0.0, "hold_success": 1.0, "max_penetration_mm": 1.0, "mesh": 1.0},  # held
+        {"env": 1.0, "hold_success": 0.0, "max_penetration_mm": 1.0, "mesh": 1.0},  # dropped
+        {"env": 2.0, "hold_success": 1.0, "max_penetration_mm": 1.0, "mesh": 0.0},
+        {"env": 3.0, "hold_success": 0.0, "max_penetration_mm": 1.0, "mesh": 0.0},
+    ]
+    assert torch.equal(mesh_rows(buf, episodes)[0], torch.tensor([True, True, False, False]))
+    cfg = replace(PRESETS["smoke-distil"][1], own_on_meshes=True)
+    rows, own = _labels(cfg, buf, episodes)
+    assert rows is not None and own is not None
+    assert torch.equal(rows[0], torch.tensor([False, False, True, True])) and rows.shape == (T, N)
+    assert torch.equal(own[0], torch.tensor([True, False, False, False]))
+    both = replace(cfg, self_imitation=True)  # every held episode's own actions
+    _, own = _labels(both, buf, episodes)
+    assert own is not None and torch.equal(own[0], torch.tensor([True, False, True, False]))
+    assert _labels(replace(cfg, own_on_meshes=False), buf, episodes) == (None, None)
+
+
+def test_a_distillation_keeps_the_actions_executed(tmp_path: Path) -> None:
+    """collect: ``taken`` is the teacher's action where it acted (teacher_mix 1) and the
+    student's sample where it did not (0); the episodes say which were on a mesh."""
+    import torch
+
+    from mimicgrasp.trainer.train import Rollout, Teacher, build_model, collect
+    from mimicgrasp.trainer.vecenv import VecEnv
+
+    cfg = PRESETS["smoke-distil"][1]
+    task = replace(cfg.task, procedural_share=0.5)
+    model = build_model(cfg)
+    T = load_default_reference().n_steps
+    for mix in (1.0, 0.0):
+        teacher = Teacher.of(replace(cfg, teacher_mix=mix))
+        assert teacher is not None
+        with VecEnv(2, 0, task, cfg.setting, seed=1, layout=cfg.obs_layout) as vec:
+            buf = Rollout(T, 2, model.layout.size, N_DOFS)
+            _, episodes, _ = collect(vec, model, vec.reset(), buf, 0.1, teacher)
+        assert torch.equal(buf.taken, buf.target if mix else buf.u)
+        assert not torch.equal(buf.u, buf.target)
+        assert len(episodes) == 2 and all(e["mesh"] in (0.0, 1.0) for e in episodes)
+
+
+def test_an_own_on_meshes_stage_runs_and_logs_its_meshes(tmp_path: Path) -> None:
+    cfg = replace(
+        PRESETS["smoke-distil"][1],
+        out_dir=str(tmp_path),
+        own_on_meshes=True,
+        task=replace(PRESETS["smoke-distil"][1].task, procedural_share=1.0),
+    )
+    run = train(cfg)
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    assert len(rows) == 2
+    # Every episode was on a mesh: the mesh hold rate is the hold rate.
+    assert all(r["episode/mesh_hold_success"] == r["episode/hold_success"] for r in rows)

@@ -177,6 +177,11 @@ class TrainConfig:
     updates), the critic their returns; the noise is ppo.fixed_std (or the learned std).
     With a teacher, the teacher's labels of every state are regressed as well (DAgger), the
     successful episodes' own actions beside them."""
+    own_on_meshes: bool = False
+    """With a teacher: the states of episodes on a mesh (the general task's procedural
+    objects, which the teacher never saw) are labelled with the student's own executed
+    actions where the episode held within train.SELF_IMITATION_PEN_MM, and not at all where
+    it did not; every other state keeps the teacher's label."""
     critic_warmup: int = 0
     """PPO updates at the start of the stage in which only the critic learns, the actor
     frozen: a stage started from a distillation inherits a critic of returns under the

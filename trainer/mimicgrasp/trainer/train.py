@@ -48,12 +48,14 @@ def build_model(cfg: TrainConfig) -> ActorCritic:
 
 class Rollout:
     """One update's worth of experience, [T, N] per field; ``target``: a teacher's actions
-    (normalised, as ``u``) in a distillation stage."""
+    (normalised, as ``u``) in a distillation stage; ``taken``: the actions executed, in the
+    same units (``u``, or the teacher's where it acted)."""
 
     def __init__(self, T: int, N: int, obs_size: int, act_size: int) -> None:
         self.obs = torch.zeros(T, N, obs_size)
         self.u = torch.zeros(T, N, act_size)
         self.target = torch.zeros(T, N, act_size)
+        self.taken = torch.zeros(T, N, act_size)
         self.logp = torch.zeros(T, N)
         self.value = torch.zeros(T, N)
         self.reward = torch.zeros(T, N)
@@ -105,6 +107,7 @@ def collect(
             dist, value = model.distribution(o)
             u = dist.sample()
             vel = model.head(o, u)
+        buf.taken[t] = u
         if teacher is not None:
             taught = torch.as_tensor(
                 teacher.policy.act_batch(obs[:, : teacher.policy.layout.size]), dtype=torch.float32
@@ -112,6 +115,7 @@ def collect(
             buf.target[t] = model.head.inverse(o, taught)
             rows = torch.as_tensor(teacher.rng.random(len(obs)) < teacher.mix)
             vel[rows] = taught[rows]
+            buf.taken[t, rows] = buf.target[t, rows]
         batch = vec.step(vel.numpy().astype(np.float64))
         buf.obs[t], buf.u[t], buf.value[t] = o, u, value
         buf.logp[t] = dist.log_prob(u).sum(-1)
@@ -195,6 +199,18 @@ def successful_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Ten
     return (whole & good).expand(T, N)
 
 
+def mesh_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Tensor:
+    """bool [T, N]: the steps of the environments whose whole episode in ``buf`` (as
+    successful_rows) was on a mesh object (vecenv: the procedural objects)."""
+    T, N = buf.done.shape
+    whole = (buf.done[:-1].sum(0) == 0) & (buf.done[-1] > 0)
+    mesh = torch.zeros(N, dtype=torch.bool)
+    for e in episodes:
+        if e.get("mesh", 0.0) > 0.5:
+            mesh[int(e["env"])] = True
+    return (whole & mesh).expand(T, N)
+
+
 def imitate(
     model: ActorCritic,
     opt: torch.optim.Optimizer,
@@ -207,16 +223,16 @@ def imitate(
     """A distillation update (DAgger): ``buf``'s labelled states join ``memory`` (the last
     cfg.teacher_buffer updates); the actor's mean regresses the teacher's actions and the
     critic the episodes' discounted returns (episodes end together, so nothing bootstraps).
-    ``rows`` (bool [T, N]): only those states join; ``own`` (bool [T, N]): those states
-    join a second time, labelled with the actions the student took (self-imitation beside a
-    teacher)."""
+    ``rows`` (bool [T, N]): only those states join with the teacher's labels; ``own`` (bool
+    [T, N]): those states join (again), labelled with the actions executed (self-imitation
+    beside a teacher)."""
     p = cfg.ppo
     _, ret = gae(buf.reward, buf.value, buf.done, torch.zeros(buf.reward.shape[1]), p.gamma, 1.0)
     keep = torch.ones(buf.done.shape, dtype=torch.bool) if rows is None else rows
     states, labels, rets = [buf.obs[keep]], [buf.target[keep]], [ret[keep]]
     if own is not None:
         states.append(buf.obs[own])
-        labels.append(buf.u[own])
+        labels.append(buf.taken[own])
         rets.append(ret[own])
     memory.append((torch.cat(states), torch.cat(labels), torch.cat(rets)))  # (new tensors)
     del memory[: -cfg.teacher_buffer]
@@ -244,6 +260,21 @@ def imitate(
     return stats
 
 
+def _labels(
+    cfg: TrainConfig, buf: Rollout, episodes: list[dict[str, float]]
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """A distillation update's ``rows`` and ``own`` (imitate): the teacher's labels on every
+    state (on none of a mesh episode's, with own_on_meshes), the episodes' own actions where
+    they held (every episode with self_imitation, the mesh episodes with own_on_meshes)."""
+    if not (cfg.self_imitation or cfg.own_on_meshes):
+        return None, None
+    held = successful_rows(buf, episodes)
+    if not cfg.own_on_meshes:
+        return None, held
+    on_mesh = mesh_rows(buf, episodes)
+    return ~on_mesh, held if cfg.self_imitation else held & on_mesh
+
+
 def summarise(
     update: int,
     steps: int,
@@ -258,6 +289,8 @@ def summarise(
         row[f"reward/{name}"] = float(buf.terms[..., i].mean())
     for key in ("return", "sim", "eta", "hold_success", "max_penetration_mm", "slip_mm"):
         row[f"episode/{key}"] = float(np.mean([e[key] for e in episodes])) if episodes else float("nan")
+    on_mesh = [e["hold_success"] for e in episodes if e.get("mesh", 0.0) > 0.5]
+    row["episode/mesh_hold_success"] = float(np.mean(on_mesh)) if on_mesh else float("nan")
     row.update(stats)
     row["episode/failures"] = failures  # last: logs written before it have one column fewer
     return row
@@ -344,14 +377,12 @@ def train(cfg: TrainConfig) -> Path:
             obs, episodes, failures = collect(vec, model, obs, buf, cfg.ppo.reward_scale, teacher)
             torch.set_num_threads(learn_threads)  # learning: the workers wait
             if cfg.self_imitation and teacher is None:
-                buf.target.copy_(buf.u)  # the actions taken, regressed where they succeeded
+                buf.target.copy_(buf.taken)  # the actions taken, regressed where they succeeded
                 stats = imitate(model, opt, buf, memory, cfg, successful_rows(buf, episodes))
-            elif cfg.self_imitation:  # the teacher's labels everywhere, its own where it held
-                stats = imitate(model, opt, buf, memory, cfg, own=successful_rows(buf, episodes))
             elif teacher is None:
                 stats = learn(model, opt, buf, obs, cfg, actor=update >= cfg.critic_warmup)
             else:
-                stats = imitate(model, opt, buf, memory, cfg)
+                stats = imitate(model, opt, buf, memory, cfg, *_labels(cfg, buf, episodes))
             model.norm.update(buf.obs)  # frozen during an update, refreshed between them
             steps += T * cfg.num_envs
             row = summarise(update + 1, steps, time.perf_counter() - t0, buf, episodes, stats, failures)

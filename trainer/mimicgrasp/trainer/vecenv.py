@@ -221,6 +221,7 @@ class _Shard:
             "hold_success": float(m.hold_success),
             "max_penetration_mm": m.max_penetration_mm,
             "slip_mm": m.slip_mm,
+            "mesh": float(obj.shape == MESH),
         }
 
 
