@@ -272,8 +272,9 @@ GENERAL_DISTIL = TrainConfig(
     task=GENERAL_TASK,
     obs_layout="general",
     teacher="size-bands",
+    own_on_meshes=True,
     total_steps=4_000_000,
-    max_minutes=25.0,
+    max_minutes=45.0,
 )
 GENERAL = replace(
     GENERAL_DISTIL,
@@ -391,7 +392,8 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         from_sizes_grip("large", "ours-track", (1.05, 1.35), 10.0),
     ),
     "general-distil": (
-        "The default: one network distils the size-band policy by DAgger over the general task (25 min).",
+        "The default: one network distils the size-band policy by DAgger over the general task"
+        " and its own held grasps on meshes (45 min).",
         # The teacher is the size-band composition shipped before one network did; its states
         # are the general task's, which widens it (docs/TRAINING.md "Distillation").
         GENERAL_DISTIL,
@@ -436,7 +438,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 # before it (init_from names it). The last stage's network is the policy.
 CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": (
-        "The default policy: general-distil (25 min); evaluated and exported.",
+        "The default policy: general-distil (45 min); evaluated and exported.",
         ("general-distil",),
     ),
     "smoke-chain": (
