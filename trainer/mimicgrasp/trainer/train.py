@@ -15,6 +15,7 @@ import math
 import platform
 import random
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -190,25 +191,29 @@ def successful_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Ten
     """bool [T, N]: the steps of the environments whose whole episode in ``buf`` (it began
     at the update's first step and ended at its last) held and stayed within
     SELF_IMITATION_PEN_MM."""
-    T, N = buf.done.shape
-    whole = (buf.done[:-1].sum(0) == 0) & (buf.done[-1] > 0)
-    good = torch.zeros(N, dtype=torch.bool)
-    for e in episodes:
-        if e["hold_success"] > 0.5 and e["max_penetration_mm"] <= SELF_IMITATION_PEN_MM:
-            good[int(e["env"])] = True
-    return (whole & good).expand(T, N)
+    return _whole_episodes(
+        buf, episodes, lambda e: e["hold_success"] > 0.5 and e["max_penetration_mm"] <= SELF_IMITATION_PEN_MM
+    )
 
 
 def mesh_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Tensor:
     """bool [T, N]: the steps of the environments whose whole episode in ``buf`` (as
     successful_rows) was on a mesh object (vecenv: the procedural objects)."""
+    return _whole_episodes(buf, episodes, lambda e: e.get("mesh", 0.0) > 0.5)
+
+
+def _whole_episodes(
+    buf: Rollout, episodes: list[dict[str, float]], chosen: Callable[[dict[str, float]], bool]
+) -> torch.Tensor:
+    """bool [T, N]: every step of the environments whose one episode in ``buf`` began at the
+    update's first step, ended at its last and is ``chosen``."""
     T, N = buf.done.shape
     whole = (buf.done[:-1].sum(0) == 0) & (buf.done[-1] > 0)
-    mesh = torch.zeros(N, dtype=torch.bool)
+    pick = torch.zeros(N, dtype=torch.bool)
     for e in episodes:
-        if e.get("mesh", 0.0) > 0.5:
-            mesh[int(e["env"])] = True
-    return (whole & mesh).expand(T, N)
+        if chosen(e):
+            pick[int(e["env"])] = True
+    return (whole & pick).expand(T, N)
 
 
 def imitate(
