@@ -46,7 +46,9 @@ from .service import PolicyRegistry, approaches, grasp_glb, grasp_json, simulate
 from .state import STATIC, Gate, State
 
 
-def get_state(request: Request) -> State:
+# The dependencies are async: FastAPI runs a plain function in its thread pool, a thread hop
+# per dependency per request.
+async def get_state(request: Request) -> State:
     state: State = request.app.state.mimicgrasp
     return state
 
@@ -55,7 +57,6 @@ StateDep = Annotated[State, Depends(get_state)]
 
 
 async def require_key(request: Request, state: StateDep) -> None:
-    # async: FastAPI would run a plain function in its thread pool, a thread hop per request.
     if not key_ok(state.settings.api_key, value(request.scope["headers"], b"x-api-key")):
         raise ServiceError(401, "Unauthorized", "missing or wrong X-API-Key header")
 
@@ -67,7 +68,7 @@ async def single_query(request: Request) -> None:
         raise RequestValidationError(errors)
 
 
-def registry(state: StateDep) -> PolicyRegistry:
+async def registry(state: StateDep) -> PolicyRegistry:
     if state.registry is None:  # only before the lifespan has loaded the policies
         raise ServiceError(503, "Not ready", "policies are still loading", {"Retry-After": "1"})
     return state.registry
@@ -227,7 +228,7 @@ def _counted(gate: Gate, fn: Any, *args: Any) -> Any:
 objects_router = APIRouter(tags=["objects"], dependencies=[Depends(require_key), Depends(single_query)])
 
 
-def mesh_store(state: StateDep) -> MeshStore:
+async def mesh_store(state: StateDep) -> MeshStore:
     if state.meshes is None:
         raise ServiceError(
             503,
