@@ -43,6 +43,9 @@ STANDING_CAN = ObjectSpec("cylinder", radius=0.033, height=0.12)
 STANDING_BOX = ObjectSpec("box", size_xyz=(0.05, 0.05, 0.12))
 SMALL_BALL = ObjectSpec("sphere", radius=0.03)
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "policies" / "default.onnx"
+# The default shipped before its mesh episodes learned from its own grasps: a real policy whose
+# actions break the physics of the unstable_candidate fixture (the default of today does not).
+DIVERGING_POLICY = Path(__file__).resolve().parent / "data" / "policies" / "diverging.onnx"
 
 
 def test_the_wire_offers_the_cores_approaches() -> None:
@@ -470,8 +473,8 @@ def test_until_held_stops_at_the_first_that_holds() -> None:
 def unstable_candidate() -> tuple[ObjectSpec, ap.Approach]:
     """A real approach whose physics breaks: a flat procedural mesh (the general task's draw
     999, its 27th object, 1 cm high) with the palm pressed onto its top from above, where the
-    fingers close into the table (seed 1 diverges at control step 97). Not one the planner
-    offers; the physics check must survive one that breaks."""
+    fingers close into the table (with DIVERGING_POLICY, seed 1 diverges at control step 97).
+    Not one the planner offers; the physics check must survive one that breaks."""
     from mimicgrasp.trainer.config import GENERAL_TASK
     from mimicgrasp.trainer.vecenv import sample_procedural
 
@@ -490,7 +493,7 @@ def test_the_physics_check_passes_over_a_candidate_whose_physics_breaks(
     unstable_candidate: tuple[ObjectSpec, ap.Approach],
 ) -> None:
     flat, pressed = unstable_candidate
-    policy = OnnxPolicy(DEFAULT_POLICY)
+    policy = OnnxPolicy(DIVERGING_POLICY)
 
     def run(a: ap.Approach) -> object:
         return rollout(policy, flat, HAND, seed=1, approach=a, reward=False)
@@ -515,8 +518,8 @@ def test_a_grasp_answers_when_one_candidate_breaks(
     flat, pressed = unstable_candidate
     planned = ap.plan(flat, HAND)
     monkeypatch.setattr(routes, "approaches", lambda req: (pressed, *planned))
-    body = {"object": {"mesh": flat.mesh, "yaw": flat.yaw}, "seed": 1, "attempts": 2}
-    app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0, objects_dir=tmp_path))
+    body = {"object": {"mesh": flat.mesh, "yaw": flat.yaw}, "seed": 1, "attempts": 2, "policy": "diverging"}
+    app = create_app(Settings(policies=DIVERGING_POLICY.parent, cache_bytes=0, objects_dir=tmp_path))
     with TestClient(app) as c:
         # the server holds the procedural mesh as it holds an upload (its hulls are its own)
         assert app.state.mimicgrasp.meshes.put(meshes.REGISTRY.get(flat.mesh))
