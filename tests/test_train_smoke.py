@@ -340,6 +340,7 @@ def test_a_distillation_keeps_the_actions_executed(tmp_path: Path) -> None:
         assert torch.equal(buf.taken, buf.target if mix else buf.u)
         assert not torch.equal(buf.u, buf.target)
         assert len(episodes) == 2 and all(e["mesh"] in (0.0, 1.0) for e in episodes)
+        assert all(0.6 <= e["hand_min"] <= e["hand_max"] <= 1.5 for e in episodes)
 
 
 def test_an_own_on_meshes_stage_runs_and_logs_its_meshes(tmp_path: Path) -> None:
@@ -354,3 +355,28 @@ def test_an_own_on_meshes_stage_runs_and_logs_its_meshes(tmp_path: Path) -> None
     assert len(rows) == 2
     # Every episode was on a mesh: the mesh hold rate is the hold rate.
     assert all(r["episode/mesh_hold_success"] == r["episode/hold_success"] for r in rows)
+
+
+def test_own_beyond_scales_labels_hands_the_teacher_never_had_as_meshes() -> None:
+    """own_beyond_scales: an episode whose hand has a segment scale outside the range is
+    labelled as a mesh episode; one inside it keeps the teacher's labels."""
+    import torch
+
+    from mimicgrasp.trainer.train import Rollout, _labels
+
+    T, N = 4, 3
+    buf = Rollout(T, N, 3, N_DOFS)
+    buf.done[-1] = 1.0
+    plain = {"hold_success": 1.0, "max_penetration_mm": 1.0, "mesh": 0.0}
+    episodes = [
+        {**plain, "env": 0.0, "hand_min": 0.8, "hand_max": 1.2},
+        {**plain, "env": 1.0, "hand_min": 0.8, "hand_max": 1.45},  # a long segment
+        {**plain, "env": 2.0, "hand_min": 0.62, "hand_max": 1.0},  # a short one
+    ]
+    cfg = replace(PRESETS["smoke-distil"][1], own_on_meshes=True, own_beyond_scales=(0.7, 1.3))
+    rows, own = _labels(cfg, buf, episodes)
+    assert rows is not None and own is not None
+    assert torch.equal(rows[0], torch.tensor([True, False, False]))
+    assert torch.equal(own[0], torch.tensor([False, True, True]))
+    rows, own = _labels(replace(cfg, own_beyond_scales=(0.0, 0.0)), buf, episodes)
+    assert rows is not None and own is not None and bool(rows.all()) and not own.any()

@@ -182,6 +182,9 @@ class TrainConfig:
     objects, which the teacher never saw) are labelled with the student's own executed
     actions where the episode held within train.SELF_IMITATION_PEN_MM, and not at all where
     it did not; every other state keeps the teacher's label."""
+    own_beyond_scales: tuple[float, float] = (0.0, 0.0)
+    """With own_on_meshes: the episodes of hands with a segment scale outside this range (the
+    scales the teacher was trained on) are labelled as the mesh episodes are; (0, 0): none."""
     critic_warmup: int = 0
     """PPO updates at the start of the stage in which only the critic learns, the actor
     frozen: a stage started from a distillation inherits a critic of returns under the

@@ -196,10 +196,19 @@ def successful_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Ten
     )
 
 
-def mesh_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Tensor:
+def mesh_rows(
+    buf: Rollout, episodes: list[dict[str, float]], scales: tuple[float, float] = (0.0, 0.0)
+) -> torch.Tensor:
     """bool [T, N]: the steps of the environments whose whole episode in ``buf`` (as
-    successful_rows) was on a mesh object (vecenv: the procedural objects)."""
-    return _whole_episodes(buf, episodes, lambda e: e.get("mesh", 0.0) > 0.5)
+    successful_rows) was on a mesh object (vecenv: the procedural objects), or, given
+    ``scales`` (lo, hi) other than (0, 0), by a hand with a segment scale outside them."""
+    lo, hi = scales
+
+    def beyond(e: dict[str, float]) -> bool:
+        far = (lo, hi) != (0.0, 0.0) and (e.get("hand_min", 1.0) < lo or e.get("hand_max", 1.0) > hi)
+        return e.get("mesh", 0.0) > 0.5 or far
+
+    return _whole_episodes(buf, episodes, beyond)
 
 
 def _whole_episodes(
@@ -276,7 +285,7 @@ def _labels(
     held = successful_rows(buf, episodes)
     if not cfg.own_on_meshes:
         return None, held
-    on_mesh = mesh_rows(buf, episodes)
+    on_mesh = mesh_rows(buf, episodes, cfg.own_beyond_scales)
     return ~on_mesh, held if cfg.self_imitation else held & on_mesh
 
 

@@ -211,7 +211,8 @@ class _Shard:
 
     def _summary(self, i: int) -> dict[str, float]:
         traj = self.recorders[i].trajectory()
-        obj, _ = self.specs[i]
+        obj, hand = self.specs[i]
+        scales = [v for finger in hand.finger_scale for v in finger]
         m = episode_metrics(traj, obj, self.ref)
         return {
             "env": float(i),  # which environment (of the VecEnv's, once it has offset it)
@@ -222,6 +223,8 @@ class _Shard:
             "max_penetration_mm": m.max_penetration_mm,
             "slip_mm": m.slip_mm,
             "mesh": float(obj.shape == MESH),
+            "hand_min": float(min(scales)),  # the hand's shortest and longest segment scales
+            "hand_max": float(max(scales)),
         }
 
 
