@@ -206,9 +206,14 @@ def mesh_rows(
 
     def beyond(e: dict[str, float]) -> bool:
         far = (lo, hi) != (0.0, 0.0) and (e.get("hand_min", 1.0) < lo or e.get("hand_max", 1.0) > hi)
-        return e.get("mesh", 0.0) > 0.5 or far
+        return _on_mesh(e) or far
 
     return _whole_episodes(buf, episodes, beyond)
+
+
+def _on_mesh(e: dict[str, float]) -> bool:
+    """Whether the episode ``e`` (vecenv's summary) was on a mesh object."""
+    return e.get("mesh", 0.0) > 0.5
 
 
 def _whole_episodes(
@@ -303,7 +308,7 @@ def summarise(
         row[f"reward/{name}"] = float(buf.terms[..., i].mean())
     for key in ("return", "sim", "eta", "hold_success", "max_penetration_mm", "slip_mm"):
         row[f"episode/{key}"] = float(np.mean([e[key] for e in episodes])) if episodes else float("nan")
-    on_mesh = [e["hold_success"] for e in episodes if e.get("mesh", 0.0) > 0.5]
+    on_mesh = [e["hold_success"] for e in episodes if _on_mesh(e)]
     row["episode/mesh_hold_success"] = float(np.mean(on_mesh)) if on_mesh else float("nan")
     row.update(stats)
     row["episode/failures"] = failures  # last: logs written before it have one column fewer
