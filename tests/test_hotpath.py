@@ -138,3 +138,29 @@ def test_the_api_key_guards_hits(policy_dir: Path) -> None:
         assert c.post("/grasp", content=BODY, headers=key).status_code == 200  # a hit
         assert c.post("/grasp", content=BODY, headers={**JSON, "X-API-Key": "wrong"}).status_code == 401
         assert c.post("/grasp", content=BODY, headers=JSON).status_code == 401
+
+
+def test_every_request_field_is_simulated_or_presentation() -> None:
+    """The rollouts' key reads the simulated fields only: a new field must say which it is,
+    or answers that differ in it would share (or not share) rollouts by accident."""
+    from mimicgrasp.server.cache import PRESENTATION_FIELDS, SIMULATED_FIELDS
+    from mimicgrasp.wire import GraspRequest
+
+    assert SIMULATED_FIELDS.isdisjoint(PRESENTATION_FIELDS)
+    assert set(GraspRequest.model_fields) == SIMULATED_FIELDS | PRESENTATION_FIELDS
+
+
+def test_the_rollouts_key_is_the_simulated_request() -> None:
+    from mimicgrasp.server.cache import simulation_key
+    from mimicgrasp.wire import GraspRequest
+
+    cube = {"shape": "cube", "scale": 0.8}
+
+    def key(policy: str = "p", **fields: object) -> str:
+        return simulation_key(GraspRequest.model_validate({"object": cube, **fields}), policy)
+
+    same = [key(), key(fps=60, include_reference=True), key(skeleton="vrm", root="wrist"), key(seed=0)]
+    assert len(set(same)) == 1
+    differ = [key(seed=1), key(hand={"side": "left"}), key(attempts=1), key(approach="top")]
+    assert len({*differ, same[0]}) == 5
+    assert key("q") != same[0]

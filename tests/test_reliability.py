@@ -409,6 +409,38 @@ def test_identical_cold_requests_share_one_rollout(policy_dir: Path) -> None:
     assert metric_value(metrics, "mimicgrasp_coalesced_total") == 63.0
 
 
+def test_one_grasp_in_two_formats_shares_its_rollouts(policy_dir: Path) -> None:
+    """The viewer's pair (the GLB, and the JSON with the reference) at once: the rollouts run
+    once for both, the two answers carry the same grasp; a different seed is its own."""
+    app = create_app(Settings(policies=policy_dir, max_concurrency=2, max_queue=4, cache_bytes=8 << 20))
+    body = {**GRASP, "seed": 5, "fps": 30}
+    glb, js = {"Accept": "model/gltf-binary"}, {"Accept": "application/json"}
+
+    async def run() -> tuple[list[httpx.Response], str]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://t", timeout=60) as c:
+                pair = await asyncio.gather(
+                    c.post("/grasp", json=body, headers=glb),
+                    c.post("/grasp", json={**body, "include_reference": True, "fps": 60}, headers=js),
+                    c.post("/grasp", json={**body, "skeleton": "mixamo", "root": "wrist"}, headers=glb),
+                )
+                other = await c.post("/grasp", json={**body, "seed": 6}, headers=js)
+                return [*pair, other], (await c.get("/metrics")).text
+
+    (g, j, g2, other), metrics = asyncio.run(run())
+    assert [r.status_code for r in (g, j, g2, other)] == [200] * 4
+    assert g.content[:4] == b"glTF" and g2.content[:4] == b"glTF" and g.content != g2.content
+    answer = j.json()
+    assert "reference" in answer and answer["fps"] == 60
+    extras = orjson.loads(g.content[20 : 20 + int.from_bytes(g.content[12:16], "little")])["extras"]
+    assert extras["metrics"] == answer["metrics"]  # the same grasp, serialised twice
+    # The pair's rollouts once (the physics check's approaches in turn), and the other seed's.
+    rollouts = metric_value(metrics, "mimicgrasp_rollouts_total")
+    assert rollouts == len(answer["candidates"]) + len(other.json()["candidates"]), metrics
+    assert metric_value(metrics, "mimicgrasp_coalesced_total") == 2.0
+
+
 def test_the_sdk_raises_a_diverged_rollout_at_once(nan_policy_dir: Path) -> None:
     """End to end: the real app's 500 for a policy answering NaN carries x-should-retry:
     false, and the SDK raises it after one request, sleeping never (a retry diverges alike)."""

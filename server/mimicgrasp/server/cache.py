@@ -1,9 +1,11 @@
 """The one response cache: serialised grasps, keyed canonically, bounded in bytes; and the
-single flight that lets identical cold requests share one rollout.
+single flight that lets cold requests of the same grasp share its rollouts.
 
 The key is a digest of the format, the policy file's sha256 and the canonical request
 (``canonical``). The canonical request is also what is simulated, so an answer is a pure
-function of its key (docs/API.md "Caching")."""
+function of its key (docs/API.md "Caching"). Identical cold requests share one answer; those
+that differ only in format or presentation (``PRESENTATION_FIELDS``: a GLB and a JSON of one
+grasp, as the viewer asks for) share its rollouts (``simulation_key``)."""
 
 from __future__ import annotations
 
@@ -12,12 +14,14 @@ import hashlib
 import threading
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import orjson
 from pydantic import ValidationError
 
 from mimicgrasp.wire import GraspRequest
+
+T = TypeVar("T")
 
 # Floats are rounded to this many decimals in the canonical request: 1 nm for positions,
 # 1e-9 rad, 1e-9 of lambda; 0.7500000000000001 is 0.75 and -0.0 is 0.0.
@@ -66,6 +70,21 @@ def cache_key(req: GraspRequest, policy_sha256: str, mime: str) -> str:
     canon = orjson.dumps(_canon(req.model_dump(mode="json")), option=orjson.OPT_SORT_KEYS)
     digest = hashlib.sha256(b"%s|%s|%s" % (mime.encode(), policy_sha256.encode(), canon)).hexdigest()
     return f"{digest}:{mime}"
+
+
+# The request's fields that its rollouts read (service.simulate, service.approaches); the
+# others only shape the answer (its frames, bone names, root, the reference clip), so the
+# answers that differ only in them, in any format, are serialised from the same rollouts.
+SIMULATED_FIELDS = frozenset({"object", "hand", "policy", "seed", "approach", "candidates", "attempts"})
+PRESENTATION_FIELDS = frozenset({"fps", "include_reference", "skeleton", "root"})
+
+
+def simulation_key(req: GraspRequest, policy_sha256: str) -> str:
+    """The key of the rollouts ``req`` is answered from: its canonical simulated fields and
+    the policy (``SIMULATED_FIELDS``), whatever its format and presentation."""
+    fields = _canon(req.model_dump(mode="json", include=set(SIMULATED_FIELDS)))
+    canon = orjson.dumps(fields, option=orjson.OPT_SORT_KEYS)
+    return hashlib.sha256(b"simulation|%s|%s" % (policy_sha256.encode(), canon)).hexdigest()
 
 
 def mime_of(key: str) -> str:
@@ -127,21 +146,21 @@ class ResponseCache:
                 self.bytes -= len(evicted) + ENTRY_OVERHEAD
 
 
-class SingleFlight:
+class SingleFlight(Generic[T]):
     """One computation per key in flight: the first caller starts it, later callers with
     the same key await the same result (or the same exception). The computation runs as
     its own task, so a caller that goes away does not cancel it for the others."""
 
     def __init__(self) -> None:
-        self._running: dict[str, asyncio.Future[bytes]] = {}
+        self._running: dict[str, asyncio.Future[T]] = {}
 
     def __len__(self) -> int:
         return len(self._running)
 
-    def joining(self, key: str) -> asyncio.Future[bytes] | None:
+    def joining(self, key: str) -> asyncio.Future[T] | None:
         return self._running.get(key)
 
-    async def run(self, key: str, compute: Callable[[], Awaitable[bytes]]) -> bytes:
+    async def run(self, key: str, compute: Callable[[], Awaitable[T]]) -> T:
         task = self._running.get(key)
         if task is None:
             task = asyncio.ensure_future(compute())
@@ -149,8 +168,8 @@ class SingleFlight:
             task.add_done_callback(self._done(key))
         return await asyncio.shield(task)
 
-    def _done(self, key: str) -> Callable[[asyncio.Future[bytes]], None]:
-        def done(task: asyncio.Future[bytes]) -> None:
+    def _done(self, key: str) -> Callable[[asyncio.Future[T]], None]:
+        def done(task: asyncio.Future[T]) -> None:
             self._running.pop(key, None)
             if not task.cancelled():
                 task.exception()  # retrieved: every waiter may have gone

@@ -5,8 +5,9 @@ document is FastAPI's own (schemathesis checks the server against it)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Annotated, Any, Literal
 
 import anyio
@@ -37,7 +38,7 @@ from mimicgrasp.wire import (
     Problem,
 )
 
-from .cache import cache_key, canonical, etag_of, grasp_headers
+from .cache import cache_key, canonical, etag_of, grasp_headers, simulation_key
 from .errors import GLB, PROBLEM, ServiceError
 from .forms import GraspQuery, repeated_parameters, to_request
 from .headers import choose, etag_matches, key_ok, value
@@ -165,46 +166,58 @@ async def grasp(request: Request, state: State, policy: OnnxPolicy, req: GraspRe
             {"Retry-After": str(state.settings.retry_after_s)},
         )
 
+    sim = simulation_key(req, policy.info.sha256)
+
     async def compute() -> bytes:  # (only the first of identical requests runs it)
         try:
-            body = await _rollout(state, req, policy, mime)
+            if state.physics.joining(sim) is not None:  # the same grasp in another format
+                state.metrics.coalesced.inc()
+            results = await state.physics.run(sim, lambda: _rollouts(state, req, policy))
+            with _timed(state):
+                body: bytes = await _limited(state, _answer, req, policy, mime, results)
         finally:
             state.gate.leave()
-        state.metrics.rollouts.inc()
         state.cache.put(key, body)
         return body
 
     return Response(await state.flight.run(key, compute), media_type=mime, headers=headers)
 
 
-async def _rollout(state: State, req: GraspRequest, policy: OnnxPolicy, mime: str) -> bytes:
-    limit = state.settings.request_timeout_s
-    # The deadline stops a running rollout (the thread checks it); fail_after stops the wait
-    # for a rollout slot. Either way the answer is 503 and the slot is free again.
-    deadline = time.monotonic() + limit
+async def _limited(state: State, fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` in a worker thread, in one slot of the limiter."""
     gate = state.gate
+    return await anyio.to_thread.run_sync(_counted, gate, fn, *args, limiter=gate.limiter)
 
-    async def run(fn: Any, *args: Any) -> Any:  # one slot of the limiter each
-        return await anyio.to_thread.run_sync(_counted, gate, fn, *args, limiter=gate.limiter)
 
+async def _rollouts(state: State, req: GraspRequest, policy: OnnxPolicy) -> list[RolloutResult]:
+    """The rollouts a grasp is answered from (each counted), its answer ``best_candidate``."""
+    with _timed(state) as deadline:
+        if req.candidates == 1:  # one thread for the whole physics check, as ever
+            results, rollouts = await _limited(state, _in_turn, req, policy, deadline, [], 0)
+        else:
+            # K candidates (docs/API.md "Approaches"): each its own rollout in its own slot of
+            # the limiter, so together they never exceed max_concurrency; then, while none
+            # holds clean, the next approaches in turn.
+            found = await _limited(state, approaches, req)
+            done = await asyncio.gather(
+                *(_limited(state, simulate, req, policy, deadline, a) for a in found[: req.candidates]),
+                return_exceptions=True,
+            )
+            # (a candidate whose physics broke is passed over: core.rollout.until_held)
+            results, rollouts = await _limited(state, _in_turn, req, policy, deadline, done, len(done))
+    state.metrics.rollouts.inc(rollouts)  # every approach run is a rollout
+    return list(results)
+
+
+@contextlib.contextmanager
+def _timed(state: State) -> Iterator[float]:
+    """The request's deadline: it stops a running rollout (the thread checks it), and
+    fail_after stops the wait for a rollout slot. Either way the answer is 503 and the slot is
+    free again."""
+    limit = state.settings.request_timeout_s
     try:
         with anyio.fail_after(limit):
-            if req.candidates == 1:  # one thread for the whole grasp, as ever
-                body, rollouts = await run(_one, req, policy, mime, deadline)
-            else:
-                # K candidates (docs/API.md "Approaches"): each its own rollout in its own slot
-                # of the limiter, so together they never exceed max_concurrency; then, while none
-                # holds, the next approaches in turn; then the best.
-                found = await run(approaches, req)
-                done = await asyncio.gather(
-                    *(run(simulate, req, policy, deadline, a) for a in found[: req.candidates]),
-                    return_exceptions=True,
-                )
-                # (a candidate whose physics broke is passed over: core.rollout.until_held)
-                results, rollouts = await run(_in_turn, req, policy, deadline, done, len(done))
-                body = await run(_answer, req, policy, mime, results)
-            state.metrics.rollouts.inc(rollouts - 1)  # every approach run is a rollout; compute counts one
-            return body
+            yield time.monotonic() + limit
     except (TimeoutError, RolloutTimeout) as exc:
         raise ServiceError(
             503,
@@ -420,12 +433,6 @@ def _in_turn(
 
     results = until_held(one, approaches(req)[tried : req.attempts], done)
     return results, tried + ran
-
-
-def _one(req: GraspRequest, policy: OnnxPolicy, mime: str, deadline: float) -> tuple[bytes, int]:
-    """The answer of a one-candidate request and the rollouts it took."""
-    results, rollouts = _in_turn(req, policy, deadline, [], 0)
-    return _answer(req, policy, mime, results), rollouts
 
 
 def _answer(req: GraspRequest, policy: OnnxPolicy, mime: str, results: list[RolloutResult]) -> bytes:

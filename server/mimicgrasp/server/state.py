@@ -11,6 +11,8 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import CounterMetricFamily
 from prometheus_client.registry import Collector
 
+from mimicgrasp.core.rollout import RolloutResult
+
 from . import protocol
 from .cache import ResponseCache, SingleFlight
 from .meshstore import MeshStore
@@ -72,7 +74,8 @@ class Metrics:
         )
         self.coalesced = Counter(
             "mimicgrasp_coalesced_total",
-            "requests answered by the rollout of an identical one in flight",
+            "requests answered from the rollouts of the same grasp in flight "
+            "(an identical request, or the same grasp in another format)",
             registry=self.registry,
         )
         self.rejections = Counter(
@@ -93,7 +96,8 @@ class State:
         self.registry: PolicyRegistry | None = None
         self.meshes: MeshStore | None = None  # opened in the lifespan (its folder)
         self.cache = ResponseCache(settings.cache_bytes)
-        self.flight = SingleFlight()
+        self.flight: SingleFlight[bytes] = SingleFlight()  # answers, by cache_key
+        self.physics: SingleFlight[list[RolloutResult]] = SingleFlight()  # rollouts, by simulation_key
         self.gate = Gate(settings.max_concurrency, settings.max_queue)
         self.metrics = Metrics()
         self.draining = False
