@@ -1,15 +1,16 @@
 """Approaches with a policy (docs/DESIGN.md "Approaches"): hold success, Sim and penetration
-for top, side and auto (the planner's best alone, the physics check in turn up to 4, K = 4
-at once) on the issue's sized grid, a few seeds each; the same three for objects drawn from
-the general task's training distribution (sized primitives and procedural meshes, a fixed
-draw: not the evaluation's objects), with the rollouts each answer took, and with
-``--procedural N`` the same for N procedural meshes alone (another fixed draw); and the time of
-K = 4 candidates on 2 threads against one rollout (K = 1).
+for top, side and auto (the planner's best alone, the physics check in turn up to the
+default bound, K = 4 at once) on the issue's sized grid, a few seeds each; the same for
+objects drawn from the general task's training distribution (sized primitives and procedural
+meshes, a fixed draw: not the evaluation's objects), with the answers held within the check's
+penetration limit and the rollouts each answer took, and with ``--procedural N`` the same
+for N procedural meshes alone (another fixed draw); and the time of K = 4 candidates on 2
+threads against one rollout (K = 1).
 
 Each object is built through the wire model; the approaches are the server's
 (service.approaches), and a request is answered as the server answers it: its first K
-candidates at once (in threads), then the next approaches in turn while none holds, up to
-``attempts`` (rollout.until_held), the best chosen by rollout.best_candidate; a candidate
+candidates at once (in threads), then the next approaches in turn while none holds clean, up
+to ``attempts`` (rollout.until_held), the best chosen by rollout.best_candidate; a candidate
 whose physics broke is passed over, as the server passes it over.
 "-" where the planner has no approach of that kind (a side approach that would put the hand
 into the table).
@@ -20,6 +21,9 @@ Run: .venv/bin/python bench/approaches.py [--policy policies/default.onnx] [--se
 
 from __future__ import annotations
 
+import mimicgrasp.core  # noqa: F401  (first: its one BLAS thread is set before numpy loads)
+
+# isort: split
 import argparse
 import math
 import os
@@ -33,15 +37,17 @@ import mujoco
 import numpy as np
 
 from mimicgrasp import wire
-from mimicgrasp.core.approach import Approach
+from mimicgrasp.core.approach import ATTEMPTS_DEFAULT, Approach
 from mimicgrasp.core.errors import InvalidInputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.rollout import (
     BROKEN,
+    CLEAN_PENETRATION_MM,
     RolloutResult,
     best_candidate,
+    held_clean,
     rollout,
     until_held,
 )
@@ -72,14 +78,30 @@ GRID: dict[str, dict[str, Any]] = {
     "sphere r3": {"shape": "sphere", "radius": 0.03},
 }
 # (approach, candidates, attempts)
-MODES = (("top", 1, 1), ("side", 1, 1), ("auto", 1, 1), ("auto", 1, 4), ("auto", 4, 4))
-SAMPLE_MODES = MODES[2:]
+MODES = (
+    ("top", 1, 1),
+    ("side", 1, 1),
+    ("auto", 1, 1),
+    ("auto", 1, ATTEMPTS_DEFAULT),
+    ("auto", 4, ATTEMPTS_DEFAULT),
+)
+# The sample tables' modes, with the physics check's penetration limit (mm): the server's
+# (rollout.CLEAN_PENETRATION_MM), or any hold at all (inf: the check before the limit); and
+# the check's earlier bound of 4 rollouts beside the default.
+SAMPLE_MODES = (
+    ("auto", 1, 1, CLEAN_PENETRATION_MM),
+    ("auto", 1, 4, CLEAN_PENETRATION_MM),
+    ("auto", 1, ATTEMPTS_DEFAULT, math.inf),
+    ("auto", 1, ATTEMPTS_DEFAULT, CLEAN_PENETRATION_MM),
+    ("auto", 4, ATTEMPTS_DEFAULT, CLEAN_PENETRATION_MM),
+)
 SAMPLE_SEED = 4242  # the draw of training-distribution objects (vecenv.sample_sized, sample_procedural)
 PROCEDURAL_SEED = 777  # the draw of procedural meshes alone (--procedural)
 
 
-def _label(kind: str, k: int, attempts: int) -> str:
-    return f"{kind} K={k}" + (f" <={attempts}" if attempts > k else "")
+def _label(kind: str, k: int, attempts: int, limit_mm: float = CLEAN_PENETRATION_MM) -> str:
+    label = f"{kind} K={k}" + (f" <={attempts}" if attempts > k else "")
+    return label + (" any" if limit_mm == math.inf else "")
 
 
 def _request(obj: dict[str, Any], kind: str, k: int, seed: int, attempts: int = 1) -> wire.GraspRequest:
@@ -88,9 +110,12 @@ def _request(obj: dict[str, Any], kind: str, k: int, seed: int, attempts: int = 
     )
 
 
-def _answer(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> tuple[RolloutResult, int] | None:
+def _answer(
+    policy: OnnxPolicy, req: wire.GraspRequest, threads: int, limit_mm: float = CLEAN_PENETRATION_MM
+) -> tuple[RolloutResult, int] | None:
     """The server's answer to ``req`` (routes._rollout) and the rollouts it took, those whose
-    physics broke (passed over, as the server passes them) included."""
+    physics broke (passed over, as the server passes them) included; ``limit_mm`` the check's
+    penetration limit (rollout.held_clean)."""
     try:
         found = approaches(req)
     except InvalidInputError:  # no approach of this kind reaches the object
@@ -114,8 +139,8 @@ def _answer(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> tuple[R
     firsts = found[: req.candidates]
     with ThreadPoolExecutor(max(1, min(threads, len(firsts)))) as pool:
         first = list(pool.map(at_once, firsts))
-    results = until_held(in_turn, found[req.candidates : req.attempts], first)
-    return results[best_candidate(results)], len(firsts) + ran[0]
+    results = until_held(in_turn, found[req.candidates : req.attempts], first, limit_mm)
+    return results[best_candidate(results, limit_mm)], len(firsts) + ran[0]
 
 
 def _best(policy: OnnxPolicy, req: wire.GraspRequest, threads: int) -> RolloutResult | None:
@@ -144,22 +169,30 @@ def _procedural(n: int) -> list[ObjectSpec]:
 
 
 def _sample_table(policy: OnnxPolicy, objs: list[ObjectSpec], title: str, seeds: int, threads: int) -> None:
-    """Hold success over ``objs`` by mode, and the rollouts an answer took on average."""
+    """Hold success over ``objs`` by mode, the answers held clean (within the check's
+    penetration limit) and those deeper than it, the deepest, and the rollouts an answer took
+    on average."""
     print(f"\n{len(objs)} {title}, seeds 0..{seeds - 1}:")
-    for kind, k, attempts in SAMPLE_MODES:
-        held = ran = total = 0
+    for kind, k, attempts, limit in SAMPLE_MODES:
+        held = clean = deep = ran = total = 0
+        worst = 0.0
         for obj in objs:
             for s in range(seeds):
                 req = _request(_wire_object(obj), kind, k, s, attempts)
-                out = _answer(policy, req, threads)
+                out = _answer(policy, req, threads, limit)
                 if out is None:
                     continue
-                held += out[0].metrics.hold_success
+                m = out[0].metrics
+                held += m.hold_success
+                clean += held_clean(m)
+                deep += m.max_penetration_mm > CLEAN_PENETRATION_MM
+                worst = max(worst, m.max_penetration_mm)
                 ran += out[1]
                 total += 1
         print(
-            f"  {_label(kind, k, attempts):12s} hold {held}/{total} = {held / total:.0%};"
-            f" rollouts per answer {ran / total:.2f}"
+            f"  {_label(kind, k, attempts, limit):16s} hold {held}/{total} = {held / total:.0%};"
+            f" held within {CLEAN_PENETRATION_MM:g} mm {clean}; deeper than {CLEAN_PENETRATION_MM:g} mm"
+            f" {deep}, deepest {worst:.1f} mm; rollouts per answer {ran / total:.2f}"
         )
 
 

@@ -4,6 +4,7 @@ the planner's choices, the table, today's approach bit for bit, K candidates on 
 from __future__ import annotations
 
 import math
+import types
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,9 +20,17 @@ from mimicgrasp.core import approach as ap
 from mimicgrasp.core import env, meshes
 from mimicgrasp.core.errors import SimulationDiverged
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
+from mimicgrasp.core.metrics import GraspMetrics
 from mimicgrasp.core.objects import SHAPES, ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
-from mimicgrasp.core.rollout import candidate_rank, rollout, until_held
+from mimicgrasp.core.rollout import (
+    CLEAN_PENETRATION_MM,
+    best_candidate,
+    candidate_rank,
+    held_clean,
+    rollout,
+    until_held,
+)
 from mimicgrasp.core.scene import build_scene
 from mimicgrasp.core.wrist import (
     PALM_DOWN_QUAT,
@@ -223,8 +232,10 @@ def app_client() -> Iterator[TestClient]:
         yield c
 
 
-def _rank(m: dict[str, object]) -> tuple[bool, float, float]:
-    return (not m["hold_success"], -float(m["sim"]), float(m["max_penetration_mm"]))  # type: ignore[arg-type]
+def _rank(m: dict[str, object]) -> tuple[bool, bool, float, float]:
+    pen = float(m["max_penetration_mm"])  # type: ignore[arg-type]
+    clean = bool(m["hold_success"]) and pen <= CLEAN_PENETRATION_MM
+    return (not m["hold_success"], not clean, -float(m["sim"]), pen)  # type: ignore[arg-type]
 
 
 def test_k_candidates_answer_the_best_of_k(app_client: TestClient) -> None:
@@ -467,6 +478,43 @@ def test_until_held_stops_at_the_first_that_holds() -> None:
     )
     assert more[0] is tried[0] and more[-1].metrics.hold_success
     assert not any(r.metrics.hold_success for r in more[:-1])
+
+
+def _result(hold: bool, sim: float, pen_mm: float) -> types.SimpleNamespace:
+    m = GraspMetrics(sim, 0.3, 1.0, True, hold, 5.0, 1.0, 50.0, pen_mm, (1.0,) * 5)
+    return types.SimpleNamespace(metrics=m)
+
+
+def test_a_clean_hold_ranks_before_a_deeper_one() -> None:
+    """Held first; among the held, those no deeper than CLEAN_PENETRATION_MM first, even at a
+    lower Sim; then Sim, then penetration."""
+    deep = _result(True, 0.95, CLEAN_PENETRATION_MM + 0.8)
+    clean = _result(True, 0.60, CLEAN_PENETRATION_MM - 0.5)
+    dropped = _result(False, 1.0, 0.1)
+    assert held_clean(clean.metrics) and not held_clean(deep.metrics) and not held_clean(dropped.metrics)
+    assert best_candidate([dropped, deep, clean]) == 2  # type: ignore[list-item]
+    assert best_candidate([dropped, deep]) == 1  # type: ignore[list-item]
+    assert best_candidate([dropped, deep, clean], limit_mm=math.inf) == 1  # type: ignore[list-item]
+    assert candidate_rank(clean) < candidate_rank(deep) < candidate_rank(dropped)  # type: ignore[arg-type]
+
+
+def test_until_held_runs_on_past_a_hold_deeper_than_the_limit() -> None:
+    """A real hold deeper than the check's limit is not where the check stops: the next
+    approaches run until one holds within it (or none is left)."""
+    policy = OnnxPolicy(DEFAULT_POLICY)
+    ball = ObjectSpec("sphere", 0.75)
+    found = ap.plan(ball, HAND)[:3]
+
+    def run(a: ap.Approach) -> object:
+        return rollout(policy, ball, HAND, approach=a, reward=False)
+
+    first = until_held(run, found)
+    assert len(first) == 1 and held_clean(first[0].metrics)  # the premise: held clean at once
+    limit = first[0].metrics.max_penetration_mm / 2
+    tried = until_held(run, found, limit_mm=limit)
+    assert len(tried) > 1 and tried[0].metrics == first[0].metrics
+    assert not any(held_clean(r.metrics, limit) for r in tried[:-1])
+    assert len(tried) == len(found) or held_clean(tried[-1].metrics, limit)
 
 
 @pytest.fixture(scope="module")

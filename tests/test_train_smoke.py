@@ -234,7 +234,8 @@ def test_self_imitation_keeps_the_steps_of_whole_successful_episodes() -> None:
     held within the penetration bound; none of a failed, dropped or restarted one."""
     import torch
 
-    from mimicgrasp.trainer.train import SELF_IMITATION_PEN_MM, Rollout, successful_rows
+    from mimicgrasp.core.rollout import CLEAN_PENETRATION_MM
+    from mimicgrasp.trainer.train import Rollout, successful_rows
 
     T, N = 6, 4
     buf = Rollout(T, N, 3, N_DOFS)
@@ -243,7 +244,7 @@ def test_self_imitation_keeps_the_steps_of_whole_successful_episodes() -> None:
     episodes = [
         {"env": 0.0, "hold_success": 1.0, "max_penetration_mm": 1.0},
         {"env": 1.0, "hold_success": 0.0, "max_penetration_mm": 1.0},  # dropped
-        {"env": 2.0, "hold_success": 1.0, "max_penetration_mm": SELF_IMITATION_PEN_MM + 0.5},
+        {"env": 2.0, "hold_success": 1.0, "max_penetration_mm": CLEAN_PENETRATION_MM + 0.5},
         {"env": 3.0, "hold_success": 1.0, "max_penetration_mm": 1.0},
     ]
     rows = successful_rows(buf, episodes)

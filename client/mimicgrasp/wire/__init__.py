@@ -32,8 +32,9 @@ FPS_MIN, FPS_MAX, FPS_DEFAULT = 10, 120, 30
 SEED_MAX = 2**31 - 1
 APPROACHES = ("auto", "top", "side")  # docs/API.md "Approaches"
 CANDIDATES_MIN, CANDIDATES_MAX = 1, 8
-# Rollouts a request may take while none of its approaches holds (docs/API.md "Approaches").
-ATTEMPTS_DEFAULT = 4
+# Rollouts a request may take while none of its approaches holds (docs/API.md "Approaches"):
+# by default every approach the planner has, up to the bound.
+ATTEMPTS_DEFAULT = CANDIDATES_MAX
 POLICY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 # Uploaded meshes (docs/API.md "Meshes"): the id POST /objects answers, the media types it
 # reads, and the up axes a file may have.

@@ -46,9 +46,10 @@ from .wrist import (
 ApproachKind = Literal["auto", "top", "side"]
 APPROACH_KINDS: tuple[str, ...] = get_args(ApproachKind)
 CANDIDATES_MIN, CANDIDATES_MAX = 1, 8
-# Rollouts of the planner's approaches, in its order, while none holds (rollout.until_held;
-# docs/DESIGN.md "Approaches": the planner's first choice is not always the one that holds).
-ATTEMPTS_DEFAULT = 4
+# Rollouts of the planner's approaches, in its order, while none holds clean
+# (rollout.until_held; docs/DESIGN.md "Approaches": the planner's first choice is not always
+# the one that holds): every approach it has, up to the bound (it plans at most 9).
+ATTEMPTS_DEFAULT = CANDIDATES_MAX
 
 N_AZIMUTHS = 8  # side approaches every 45 degrees for an object round about the vertical
 FIRST_AZIMUTH = -math.pi / 2  # the hand coming from -Y, the side the reference hand reaches from

@@ -286,11 +286,25 @@ def rollout_many(
         return list(pool.map(run, jobs))
 
 
-def candidate_rank(res: RolloutResult) -> tuple[bool, float, float]:
-    """The order of candidates (docs/DESIGN.md "Approaches"): held first, then higher Sim,
-    then less penetration; ``sorted`` keeps the planner's order among equals."""
+# A grasp is clean where it holds and no part of the hand went deeper than this into the
+# object (mm; the issue's penetration target on sized objects): the physics check runs on
+# while no candidate is clean, and clean candidates rank first (docs/DESIGN.md "Approaches").
+CLEAN_PENETRATION_MM = 2.0
+
+
+def held_clean(m: GraspMetrics, limit_mm: float = CLEAN_PENETRATION_MM) -> bool:
+    """Held, and never more than ``limit_mm`` into the object."""
+    return m.hold_success and m.max_penetration_mm <= limit_mm
+
+
+def candidate_rank(
+    res: RolloutResult, limit_mm: float = CLEAN_PENETRATION_MM
+) -> tuple[bool, bool, float, float]:
+    """The order of candidates (docs/DESIGN.md "Approaches"): held first, the clean among
+    them first (``held_clean``), then higher Sim, then less penetration; ``sorted`` keeps the
+    planner's order among equals."""
     m = res.metrics
-    return (not m.hold_success, -m.sim, m.max_penetration_mm)
+    return (not m.hold_success, not held_clean(m, limit_mm), -m.sim, m.max_penetration_mm)
 
 
 # The errors of a rollout whose physics broke (env's divergence check, MuJoCo's fatal error):
@@ -302,11 +316,12 @@ def until_held(
     run: Callable[[Approach], RolloutResult],
     approaches: Sequence[Approach],
     done: Sequence[RolloutResult | BaseException] = (),
+    limit_mm: float = CLEAN_PENETRATION_MM,
 ) -> list[RolloutResult]:
     """``done`` and then ``run`` of each of ``approaches`` in turn while none of the results so
-    far holds (the physics check of the planner's order, docs/DESIGN.md "Approaches"): every
-    result in order, the last the first that held if any did. ``best_candidate`` of the list
-    is the answer.
+    far holds clean (``held_clean`` within ``limit_mm``; the physics check of the planner's
+    order, docs/DESIGN.md "Approaches"): every result in order, the last the first that held
+    clean if any did. ``best_candidate`` of the list is the answer.
 
     An approach whose physics breaks (``BROKEN``: SimulationDiverged, SimulationFailed) is
     passed over (it is not in the list; the next one runs), so that one unstable candidate
@@ -324,7 +339,7 @@ def until_held(
         else:
             out.append(r)
     for a in approaches:
-        if any(r.metrics.hold_success for r in out):
+        if any(held_clean(r.metrics, limit_mm) for r in out):
             break
         try:
             out.append(run(a))
@@ -335,11 +350,11 @@ def until_held(
     return out
 
 
-def best_candidate(results: Sequence[RolloutResult]) -> int:
+def best_candidate(results: Sequence[RolloutResult], limit_mm: float = CLEAN_PENETRATION_MM) -> int:
     """The index of the best of ``results`` by ``candidate_rank`` (the first among equals)."""
     if not results:
         raise InvalidInputError("no candidates to choose from")
-    return min(range(len(results)), key=lambda k: candidate_rank(results[k]))
+    return min(range(len(results)), key=lambda k: candidate_rank(results[k], limit_mm))
 
 
 def episode_metrics(traj: Trajectory, obj: ObjectSpec, ref: Reference) -> GraspMetrics:

@@ -173,14 +173,14 @@ class TrainConfig:
     self_imitation: bool = False
     """Instead of PPO, the actor's mean regresses the actions its own noisy episodes took
     where they succeeded (held through the lift, penetration within
-    train.SELF_IMITATION_PEN_MM; filtered behaviour cloning over the last teacher_buffer
+    core.rollout.CLEAN_PENETRATION_MM; filtered behaviour cloning over the last teacher_buffer
     updates), the critic their returns; the noise is ppo.fixed_std (or the learned std).
     With a teacher, the teacher's labels of every state are regressed as well (DAgger), the
     successful episodes' own actions beside them."""
     own_on_meshes: bool = False
     """With a teacher: the states of episodes on a mesh (the general task's procedural
     objects, which the teacher never saw) are labelled with the student's own executed
-    actions where the episode held within train.SELF_IMITATION_PEN_MM, and not at all where
+    actions where the episode held within core.rollout.CLEAN_PENETRATION_MM, and not at all where
     it did not; every other state keeps the teacher's label."""
     own_beyond_scales: tuple[float, float] = (0.0, 0.0)
     """With own_on_meshes: the episodes of hands with a segment scale outside this range (the

@@ -28,6 +28,7 @@ from mimicgrasp.core.parallel import available_cores
 from mimicgrasp.core.policy import OnnxPolicy
 from mimicgrasp.core.reference import load_default_reference
 from mimicgrasp.core.reward import SETTINGS, TERM_NAMES
+from mimicgrasp.core.rollout import CLEAN_PENETRATION_MM
 
 from .config import CHAINS, PRESETS, TrainConfig, init_checkpoint, load_teacher, teacher_path
 from .model import ActorCritic
@@ -183,16 +184,12 @@ def learn(
     return stats
 
 
-# The penetration (mm) within which a self-imitation stage's episode counts as a success.
-SELF_IMITATION_PEN_MM = 2.0
-
-
 def successful_rows(buf: Rollout, episodes: list[dict[str, float]]) -> torch.Tensor:
     """bool [T, N]: the steps of the environments whose whole episode in ``buf`` (it began
-    at the update's first step and ended at its last) held and stayed within
-    SELF_IMITATION_PEN_MM."""
+    at the update's first step and ended at its last) held clean: within the served physics
+    check's CLEAN_PENETRATION_MM (core.rollout.held_clean)."""
     return _whole_episodes(
-        buf, episodes, lambda e: e["hold_success"] > 0.5 and e["max_penetration_mm"] <= SELF_IMITATION_PEN_MM
+        buf, episodes, lambda e: e["hold_success"] > 0.5 and e["max_penetration_mm"] <= CLEAN_PENETRATION_MM
     )
 
 
