@@ -134,6 +134,8 @@ CUTS: dict[str, Cut] = {
     "current + impratio 3": _opt(impratio=3.0),
     "current + PGS solver": _opt(solver=int(mujoco.mjtSolver.mjSOL_PGS)),
     "current + iterations 4": _opt(iterations=4),
+    "current + Euler integrator": _opt(integrator=int(mujoco.mjtIntegrator.mjINT_EULER)),
+    "current + tolerance 1e-5": _opt(tolerance=1e-5),
 }
 
 
