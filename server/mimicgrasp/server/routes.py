@@ -169,11 +169,12 @@ async def grasp(request: Request, state: State, policy: OnnxPolicy, req: GraspRe
     sim = simulation_key(req, policy.info.sha256)
 
     async def compute() -> bytes:  # (only the first of identical requests runs it)
+        deadline = time.monotonic() + state.settings.request_timeout_s
         try:
             if state.physics.joining(sim) is not None:  # the same grasp in another format
                 state.metrics.coalesced.inc()
-            results = await state.physics.run(sim, lambda: _rollouts(state, req, policy))
-            with _timed(state):
+            results = await state.physics.run(sim, lambda: _rollouts(state, req, policy, deadline))
+            with _timed(state, deadline):
                 body: bytes = await _limited(state, _answer, req, policy, mime, results)
         finally:
             state.gate.leave()
@@ -189,9 +190,11 @@ async def _limited(state: State, fn: Any, *args: Any) -> Any:
     return await anyio.to_thread.run_sync(_counted, gate, fn, *args, limiter=gate.limiter)
 
 
-async def _rollouts(state: State, req: GraspRequest, policy: OnnxPolicy) -> list[RolloutResult]:
+async def _rollouts(
+    state: State, req: GraspRequest, policy: OnnxPolicy, deadline: float
+) -> list[RolloutResult]:
     """The rollouts a grasp is answered from (each counted), its answer ``best_candidate``."""
-    with _timed(state) as deadline:
+    with _timed(state, deadline):
         if req.candidates == 1:  # one thread for the whole physics check, as ever
             results, rollouts = await _limited(state, _in_turn, req, policy, deadline, [], 0)
         else:
@@ -210,14 +213,14 @@ async def _rollouts(state: State, req: GraspRequest, policy: OnnxPolicy) -> list
 
 
 @contextlib.contextmanager
-def _timed(state: State) -> Iterator[float]:
-    """The request's deadline: it stops a running rollout (the thread checks it), and
-    fail_after stops the wait for a rollout slot. Either way the answer is 503 and the slot is
-    free again."""
+def _timed(state: State, deadline: float) -> Iterator[None]:
+    """The request's ``deadline`` (time.monotonic): it stops a running rollout (the thread
+    checks it), and fail_after stops the wait for a worker slot. Either way the answer is 503 and
+    the slot is free again."""
     limit = state.settings.request_timeout_s
     try:
-        with anyio.fail_after(limit):
-            yield time.monotonic() + limit
+        with anyio.fail_after(max(0.0, deadline - time.monotonic())):
+            yield
     except (TimeoutError, RolloutTimeout) as exc:
         raise ServiceError(
             503,
