@@ -113,7 +113,7 @@ def _request(obj: dict[str, Any], kind: str, k: int, seed: int, attempts: int = 
 def _answer(
     policy: OnnxPolicy, req: wire.GraspRequest, threads: int, limit_mm: float = CLEAN_PENETRATION_MM
 ) -> tuple[RolloutResult, int] | None:
-    """The server's answer to ``req`` (routes._rollout) and the rollouts it took, those whose
+    """The server's answer to ``req`` (routes._rollouts) and the rollouts it took, those whose
     physics broke (passed over, as the server passes them) included; ``limit_mm`` the check's
     penetration limit (rollout.held_clean)."""
     try:

@@ -64,12 +64,16 @@ def _clamp(data: Any, error: Any) -> None:
     data[last] = float(bound)
 
 
+def _digest(kind: str, policy_sha256: str, fields: dict[str, Any]) -> str:
+    """sha256 of ``kind``, the policy and the canonical ``fields`` of a request."""
+    canon = orjson.dumps(_canon(fields), option=orjson.OPT_SORT_KEYS)
+    return hashlib.sha256(b"%s|%s|%s" % (kind.encode(), policy_sha256.encode(), canon)).hexdigest()
+
+
 def cache_key(req: GraspRequest, policy_sha256: str, mime: str) -> str:
     """The key of ``req``'s canonical form (``canonical``: the same key for ``req`` and for
     ``canonical(req)``), its format and policy."""
-    canon = orjson.dumps(_canon(req.model_dump(mode="json")), option=orjson.OPT_SORT_KEYS)
-    digest = hashlib.sha256(b"%s|%s|%s" % (mime.encode(), policy_sha256.encode(), canon)).hexdigest()
-    return f"{digest}:{mime}"
+    return f"{_digest(mime, policy_sha256, req.model_dump(mode='json'))}:{mime}"
 
 
 # The request's fields that its rollouts read (service.simulate, service.approaches); the
@@ -82,9 +86,7 @@ PRESENTATION_FIELDS = frozenset({"fps", "include_reference", "skeleton", "root"}
 def simulation_key(req: GraspRequest, policy_sha256: str) -> str:
     """The key of the rollouts ``req`` is answered from: its canonical simulated fields and
     the policy (``SIMULATED_FIELDS``), whatever its format and presentation."""
-    fields = _canon(req.model_dump(mode="json", include=set(SIMULATED_FIELDS)))
-    canon = orjson.dumps(fields, option=orjson.OPT_SORT_KEYS)
-    return hashlib.sha256(b"simulation|%s|%s" % (policy_sha256.encode(), canon)).hexdigest()
+    return _digest("simulation", policy_sha256, req.model_dump(mode="json", include=set(SIMULATED_FIELDS)))
 
 
 def mime_of(key: str) -> str:

@@ -209,7 +209,7 @@ async def _rollouts(
             # (a candidate whose physics broke is passed over: core.rollout.until_held)
             results, rollouts = await _limited(state, _in_turn, req, policy, deadline, done, len(done))
     state.metrics.rollouts.inc(rollouts)  # every approach run is a rollout
-    return list(results)
+    return results
 
 
 @contextlib.contextmanager
