@@ -127,6 +127,25 @@ def test_the_paper_forms_keep_todays_approach_but_large_cubes_go_over_an_edge() 
     assert ap.over_edge_rolls(ObjectSpec("sphere", 1.5), HAND) == ()
 
 
+def test_a_large_box_offers_its_square_poses_after_its_edges() -> None:
+    """Over its edges first; then square to its faces (every roll along a horizontal axis),
+    each scored as its diagonal is plus SQUARE_OVER_EDGE_COST: the check's fallbacks."""
+    for obj, squares in ((ObjectSpec("cube", 1.2), 1), (ObjectSpec("box", size_xyz=(0.12, 0.07, 0.04)), 2)):
+        tops = [a for a in ap.plan(obj, HAND) if a.kind == "top"]
+        assert tops == list(ap.plan(obj, HAND, "top"))
+        edges = [a for a in tops if abs(abs(a.roll) - math.pi / 4) < 1e-9]
+        rest = tops[len(edges) :]
+        assert edges and tops[: len(edges)] == edges, [a.roll for a in tops]
+        assert len(rest) == squares, [a.roll for a in tops]
+        for a in rest:
+            assert min(abs(math.remainder(a.roll, math.pi / 2)), 1.0) < 1e-9  # square to a face
+            assert a.score >= edges[0].score + ap.SQUARE_OVER_EDGE_COST - 1e-6
+            assert np.allclose(a.rotation[:, 2], [0.0, 0.0, -1.0])  # palm down
+    # a box the rule leaves alone has its square poses alone
+    small = ObjectSpec("cube", 0.75)
+    assert [a.roll for a in ap.plan(small, HAND, "top")] == [0.0]
+
+
 def test_a_large_cube_over_an_edge_is_the_cube_turned_under_todays_hand() -> None:
     """The hand turned -45 degrees over a cube is physically the cube turned +45 degrees under
     today's palm-down hand: the same grasp, up to rounding (the scene's frames differ)."""

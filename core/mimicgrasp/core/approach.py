@@ -64,8 +64,10 @@ W_ALIGN = 1.0  # the palm and hand X along the object's principal axes (square t
 SIDE_COST = 0.05  # the shipped policies learnt from above; a side grasp holds by friction
 # A box standing on a face, both horizontal widths at least this share of the wrap's design
 # width (2 WRAP_RADIUS_M finger_reach: 7.5 cm for the standard hand), is grasped from above
-# over its edges (over_edge_rolls).
+# over its edges (over_edge_rolls); square to its faces is offered after those, this much
+# worse (its fingers often stop on a face wider than their curl, but not always).
 OVER_EDGE_SPAN = 0.9
+SQUARE_OVER_EDGE_COST = 0.05
 _AXIS_SNAP = 1e-6  # a principal axis this close to horizontal is horizontal
 # A side approach rises until the reference's motion keeps every hand geom this far above
 # the table, but the palm's centre line may rise at most to this far below the object's top.
@@ -236,12 +238,17 @@ def _top_candidates(obj: ObjectSpec, hand: HandSpec) -> list[Approach]:
             rolls.add(0.0 if abs(roll) < _SNAP else roll)
     rolls = rolls or {0.0}
     over = over_edge_rolls(obj, hand)
-    if over:  # a large box: over its edges, scored as the square pose it is turned from
-        found = [_from_above(obj, hand, r) for r in over]
-        return [_scored(obj, hand, a, _turned(a.rotation, math.pi / 4)) for a in found]
-    return [
-        _scored(obj, hand, top(obj, hand) if r == 0.0 else _from_above(obj, hand, r)) for r in sorted(rolls)
+    square = [
+        _scored(obj, hand, top(obj, hand) if r == 0.0 and not over else _from_above(obj, hand, r))
+        for r in sorted(rolls)
     ]
+    if not over:
+        return square
+    # A large box: over its edges first, each scored as the square pose it is turned from;
+    # then square to its faces, which the physics check tries when no diagonal holds clean.
+    found = [_from_above(obj, hand, r) for r in over]
+    edges = [_scored(obj, hand, a, _turned(a.rotation, math.pi / 4)) for a in found]
+    return edges + [replace(a, score=a.score + SQUARE_OVER_EDGE_COST) for a in square]
 
 
 def _turned(r: np.ndarray, angle: float) -> np.ndarray:
