@@ -20,11 +20,12 @@ class SolverConfig:
     """MuJoCo options. Elliptic friction cones with a high impratio keep grasped objects
     from creeping out of the hand (MuJoCo documentation, "Contact"). Sparse constraint
     Jacobians: the same physics (to rounding) at 0.8x the cost of dense ones, which MuJoCo
-    picks for a model this small (docs/DESIGN.md "Physics cost"). implicitfast: the
-    semi-implicit Euler integrator costs 0.9x, but the default retrained under it held less
-    (docs/DESIGN.md "The Euler integrator")."""
+    picks for a model this small (docs/DESIGN.md "Physics cost"). The semi-implicit Euler
+    integrator (joint damping implicit, the servos' damping explicit): stable at the 4 ms
+    step on every grid measured, 0.9x the CPU of implicitfast, the default retrained under
+    it (docs/DESIGN.md "The Euler integrator")."""
 
-    integrator: int = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+    integrator: int = int(mujoco.mjtIntegrator.mjINT_EULER)
     cone: int = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     impratio: float = 10.0
     iterations: int = 50

@@ -276,7 +276,7 @@ GENERAL_DISTIL = TrainConfig(
     obs_layout="general",
     teacher="size-bands",
     own_on_meshes=True,
-    total_steps=4_000_000,
+    total_steps=2_764_800,  # the shipped draw's (480 updates); the minutes cap a slower machine
     max_minutes=45.0,
 )
 GENERAL = replace(
