@@ -536,12 +536,22 @@ def test_until_held_runs_on_past_a_hold_deeper_than_the_limit() -> None:
     assert len(tried) == len(found) or held_clean(tried[-1].metrics, limit)
 
 
-@pytest.fixture(scope="module")
-def unstable_candidate() -> tuple[ObjectSpec, ap.Approach]:
+@pytest.fixture
+def unstable_candidate(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[ObjectSpec, ap.Approach]]:
     """A real approach whose physics breaks: a flat procedural mesh (the general task's draw
     999, its 27th object, 1 cm high) with the palm pressed onto its top from above, where the
     fingers close into the table (with DIVERGING_POLICY, seed 1 diverges at control step 97).
-    Not one the planner offers; the physics check must survive one that breaks."""
+    Not one the planner offers; the physics check must survive one that breaks. It breaks
+    under implicitfast, the integrator it was found with: the shipped Euler integrator
+    (config.SOLVER) holds it and every pressed candidate of that draw's first 60 objects
+    together, so these tests build their scenes with implicitfast (real MuJoCo either way)."""
+    from dataclasses import replace
+
+    from mimicgrasp.core import scene
+
+    implicitfast = replace(scene.SOLVER, integrator=int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST))
+    monkeypatch.setattr(scene, "SOLVER", implicitfast)
+    scene.build_scene.cache_clear()
     from mimicgrasp.trainer.config import GENERAL_TASK
     from mimicgrasp.trainer.vecenv import sample_procedural
 
@@ -553,7 +563,8 @@ def unstable_candidate() -> tuple[ObjectSpec, ap.Approach]:
         flat, HAND, "top", r[:, 0], r[:, 2], 0.0, top.roll, raise_for_table=False, seat="palm"
     )
     assert pressed is not None
-    return flat, pressed
+    yield flat, pressed
+    scene.build_scene.cache_clear()  # no implicitfast scene outlives the test
 
 
 def test_the_physics_check_passes_over_a_candidate_whose_physics_breaks(
