@@ -276,8 +276,10 @@ GENERAL_DISTIL = TrainConfig(
     obs_layout="general",
     teacher="size-bands",
     own_on_meshes=True,
-    total_steps=2_764_800,  # the shipped draw's (480 updates); the minutes cap a slower machine
-    max_minutes=45.0,
+    # The shipped draw's steps (480 updates), however long the machine takes: 45 minutes on a
+    # fast hour, 99 on a slow one (docs/TRAINING.md "The Euler draw at the shipped draw's steps").
+    total_steps=2_764_800,
+    max_minutes=0.0,
 )
 GENERAL = replace(
     GENERAL_DISTIL,
