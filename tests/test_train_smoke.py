@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 from dataclasses import asdict, replace
@@ -290,6 +291,43 @@ def test_self_imitation_beside_a_teacher_regresses_both_labels() -> None:
     obs, target, _ = memory[0]
     assert obs.shape[0] == T * N + T and stats["distil/memory"] == T * N + T
     assert int((target == -0.5).all(1).sum()) == T * N and int((target == 0.5).all(1).sum()) == T
+
+
+def test_an_imitation_without_its_critic_teaches_the_actor_the_same() -> None:
+    """imitation_critic off: the actor's weights after a distillation update are the same,
+    bit for bit, as with the critic fitted beside it, and the critic does not move."""
+    import torch
+
+    from mimicgrasp.trainer.train import Rollout, build_model, imitate
+
+    cfg = replace(PRESETS["smoke"][1], teacher_buffer=4)
+    T, N = 8, 4
+    torch.manual_seed(3)
+    model = build_model(cfg)
+    buf = Rollout(T, N, model.layout.size, N_DOFS)
+    buf.obs.normal_()
+    buf.target.normal_()
+    buf.reward.normal_()
+    buf.done[-1] = 1.0
+    after = {}
+    for fit in (True, False):
+        twin = copy.deepcopy(model)
+        opt = torch.optim.Adam(twin.parameters(), lr=1e-3)
+        torch.manual_seed(7)  # the same minibatches
+        stats = imitate(twin, opt, buf, [], replace(cfg, imitation_critic=fit))
+        assert ("loss/value" in stats) == fit
+        after[fit] = twin
+
+    def weights(m: torch.nn.Module) -> list[torch.Tensor]:
+        return list(m.parameters())
+
+    actors = zip(weights(after[True].actor), weights(after[False].actor), weights(model.actor), strict=True)
+    for a, b, start in actors:
+        assert torch.equal(a, b) and not torch.equal(a, start)
+    fit, kept = after[True].critic, after[False].critic
+    critics = zip(weights(fit), weights(kept), weights(model.critic), strict=True)
+    for fitted, kept, start in critics:
+        assert torch.equal(kept, start) and not torch.equal(fitted, start)
 
 
 def test_own_on_meshes_labels_mesh_episodes_by_their_own_held_actions() -> None:

@@ -185,6 +185,11 @@ class TrainConfig:
     own_beyond_scales: tuple[float, float] = (0.0, 0.0)
     """With own_on_meshes: the episodes of hands with a segment scale outside this range (the
     scales the teacher was trained on) are labelled as the mesh episodes are; (0, 0): none."""
+    imitation_critic: bool = True
+    """An imitation stage (a teacher's, or self_imitation) also fits the critic to its
+    episodes' returns: the warm start of a PPO stage that starts from it. Off, where no such
+    stage follows: the actor learns the same, bit for bit, at half the learning's cost (the
+    critic is as large as the actor; docs/TRAINING.md "Distillation")."""
     critic_warmup: int = 0
     """PPO updates at the start of the stage in which only the critic learns, the actor
     frozen: a stage started from a distillation inherits a critic of returns under the
@@ -276,6 +281,7 @@ GENERAL_DISTIL = TrainConfig(
     obs_layout="general",
     teacher="size-bands",
     own_on_meshes=True,
+    imitation_critic=False,  # the chain ends here; the general preset warms its critic up
     # The shipped draw's steps (480 updates), however long the machine takes: 45 minutes on a
     # fast hour, 99 on a slow one (docs/TRAINING.md "The Euler draw at the shipped draw's steps").
     total_steps=2_764_800,
@@ -286,6 +292,8 @@ GENERAL = replace(
     name="general",
     teacher="",
     ppo=PPOConfig(learning_rate=3e-5),
+    imitation_critic=True,
+    critic_warmup=15,  # general-distil leaves its critic untrained
     total_steps=6_000_000,
     max_minutes=35.0,
     init_from="general-distil",

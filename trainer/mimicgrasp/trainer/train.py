@@ -264,13 +264,17 @@ def imitate(
             idx = perm[start : start + size]
             z = model.norm(obs[idx])
             action_loss = (model.actor(z) - target[idx]).square().mean()
-            value_loss = 0.5 * (model.critic(z).squeeze(-1) - returns[idx]).square().mean()
+            loss, stats = action_loss, {"distil/action_mse": action_loss.item()}
+            if cfg.imitation_critic:  # its own network: the actor's gradients are the same
+                value_loss = 0.5 * (model.critic(z).squeeze(-1) - returns[idx]).square().mean()
+                loss = action_loss + p.value_coef * value_loss
+                stats["loss/value"] = value_loss.item()
             opt.zero_grad()
-            (action_loss + p.value_coef * value_loss).backward()
+            loss.backward()
             torch.nn.utils.clip_grad_norm_(model.actor.parameters(), p.max_grad_norm)
-            torch.nn.utils.clip_grad_norm_(model.critic.parameters(), p.max_grad_norm)
+            if cfg.imitation_critic:
+                torch.nn.utils.clip_grad_norm_(model.critic.parameters(), p.max_grad_norm)
             opt.step()
-            stats = {"distil/action_mse": action_loss.item(), "loss/value": value_loss.item()}
     stats["distil/memory"] = float(obs.shape[0])
     stats["policy/std"] = float(model.log_std.detach().exp().mean())
     return stats
