@@ -282,8 +282,8 @@ GENERAL_DISTIL = TrainConfig(
     teacher="size-bands",
     own_on_meshes=True,
     imitation_critic=False,  # the chain ends here; the general preset warms its critic up
-    # The shipped draw's steps (480 updates), however long the machine takes: 45 minutes on a
-    # fast hour, 99 on a slow one (docs/TRAINING.md "The Euler draw at the shipped draw's steps").
+    # 480 updates, however long the machine takes: 65 minutes on this 2-core machine without
+    # the critic's fit (docs/TRAINING.md "The chain's minutes").
     total_steps=2_764_800,
     max_minutes=0.0,
 )
@@ -406,7 +406,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "general-distil": (
         "The default: one network distils the size-band policy by DAgger over the general task"
-        " and its own held grasps on meshes (45 min).",
+        " and its own held grasps on meshes (65 min on 2 cores).",
         # The teacher is the size-band composition shipped before one network did; its states
         # are the general task's, which widens it (docs/TRAINING.md "Distillation").
         GENERAL_DISTIL,
@@ -451,7 +451,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 # before it (init_from names it). The last stage's network is the policy.
 CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": (
-        "The default policy: general-distil (45 min); evaluated and exported.",
+        "The default policy: general-distil (65 min on 2 cores); evaluated and exported.",
         ("general-distil",),
     ),
     "smoke-chain": (
