@@ -310,24 +310,24 @@ def test_an_imitation_without_its_critic_teaches_the_actor_the_same() -> None:
     buf.reward.normal_()
     buf.done[-1] = 1.0
     after = {}
-    for fit in (True, False):
+    for with_critic in (True, False):
         twin = copy.deepcopy(model)
         opt = torch.optim.Adam(twin.parameters(), lr=1e-3)
         torch.manual_seed(7)  # the same minibatches
-        stats = imitate(twin, opt, buf, [], replace(cfg, imitation_critic=fit))
-        assert ("loss/value" in stats) == fit
-        after[fit] = twin
-
-    def weights(m: torch.nn.Module) -> list[torch.Tensor]:
-        return list(m.parameters())
-
-    actors = zip(weights(after[True].actor), weights(after[False].actor), weights(model.actor), strict=True)
+        stats = imitate(twin, opt, buf, [], replace(cfg, imitation_critic=with_critic))
+        assert ("loss/value" in stats) == with_critic
+        after[with_critic] = twin
+    fitted, unfitted = after[True], after[False]
+    actors = zip(
+        fitted.actor.parameters(), unfitted.actor.parameters(), model.actor.parameters(), strict=True
+    )
     for a, b, start in actors:
         assert torch.equal(a, b) and not torch.equal(a, start)
-    fit, kept = after[True].critic, after[False].critic
-    critics = zip(weights(fit), weights(kept), weights(model.critic), strict=True)
-    for fitted, kept, start in critics:
-        assert torch.equal(kept, start) and not torch.equal(fitted, start)
+    critics = zip(
+        fitted.critic.parameters(), unfitted.critic.parameters(), model.critic.parameters(), strict=True
+    )
+    for moved, kept, start in critics:
+        assert torch.equal(kept, start) and not torch.equal(moved, start)
 
 
 def test_own_on_meshes_labels_mesh_episodes_by_their_own_held_actions() -> None:

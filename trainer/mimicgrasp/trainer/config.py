@@ -282,8 +282,7 @@ GENERAL_DISTIL = TrainConfig(
     teacher="size-bands",
     own_on_meshes=True,
     imitation_critic=False,  # the chain ends here; the general preset warms its critic up
-    # 480 updates, however long the machine takes: 65 minutes on this 2-core machine without
-    # the critic's fit (docs/TRAINING.md "The chain's minutes").
+    # 480 updates, however long the machine takes (docs/TRAINING.md "The chain's minutes").
     total_steps=2_764_800,
     max_minutes=0.0,
 )
@@ -292,7 +291,6 @@ GENERAL = replace(
     name="general",
     teacher="",
     ppo=PPOConfig(learning_rate=3e-5),
-    imitation_critic=True,
     critic_warmup=15,  # general-distil leaves its critic untrained
     total_steps=6_000_000,
     max_minutes=35.0,
