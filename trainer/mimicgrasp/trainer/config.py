@@ -282,6 +282,7 @@ GENERAL_DISTIL = TrainConfig(
     teacher="size-bands",
     own_on_meshes=True,
     imitation_critic=False,  # the chain ends here; the general preset warms its critic up
+    ppo=PPOConfig(epochs=3),  # 24 regressions of each labelled state, not 40
     # 480 updates, however long the machine takes (docs/TRAINING.md "The chain's minutes").
     total_steps=2_764_800,
     max_minutes=0.0,
