@@ -405,7 +405,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "general-distil": (
         "The default: one network distils the size-band policy by DAgger over the general task"
-        " and its own held grasps on meshes (65 min on 2 cores).",
+        " and its own held grasps on meshes (56 min on 2 cores).",
         # The teacher is the size-band composition shipped before one network did; its states
         # are the general task's, which widens it (docs/TRAINING.md "Distillation").
         GENERAL_DISTIL,
@@ -450,7 +450,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
 # before it (init_from names it). The last stage's network is the policy.
 CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": (
-        "The default policy: general-distil (65 min on 2 cores); evaluated and exported.",
+        "The default policy: general-distil (56 min on 2 cores); evaluated and exported.",
         ("general-distil",),
     ),
     "smoke-chain": (
