@@ -99,7 +99,7 @@ class PPOConfig:
     entropy_coef: float = 0.0
     """Weight of the entropy bonus."""
     epochs: int = 5
-    """Optimisation epochs per update."""
+    """Optimisation epochs per update (a distillation's passes over its memory)."""
     minibatches: int = 4
     """Minibatches per epoch."""
     max_grad_norm: float = 0.5
@@ -282,8 +282,9 @@ GENERAL_DISTIL = TrainConfig(
     teacher="size-bands",
     own_on_meshes=True,
     imitation_critic=False,  # the chain ends here; the general preset warms its critic up
-    ppo=PPOConfig(epochs=3),  # 24 regressions of each labelled state, not 40
-    # 480 updates, however long the machine takes (docs/TRAINING.md "The chain's minutes").
+    # 3 passes of the memory an update, and 480 updates however long the machine takes
+    # (docs/TRAINING.md "The chain's minutes").
+    ppo=PPOConfig(epochs=3),
     total_steps=2_764_800,
     max_minutes=0.0,
 )
