@@ -609,3 +609,79 @@ def test_a_grasp_answers_when_one_candidate_breaks(
         assert _rollouts(c) == 4  # the broken ones count: each ran
         broken = c.post("/grasp", json={**body, "attempts": 1})
         assert broken.status_code == 500 and "diverged" in broken.json()["detail"]
+
+
+# -- nudged seats: the physics check's last resort -----------------------------------------
+
+# Per-finger hand B of the report (a long thumb, a short ring finger): the planner's
+# approaches drop its 7.5 cm ball with the shipped default, a nudged seat holds it.
+HAND_B = (1.25, 0.9, 1.1, 0.8, 1.0)
+
+
+def test_candidates_are_the_plan_then_its_tops_nudged() -> None:
+    ball = ObjectSpec("sphere", 0.75)
+    planned = ap.plan(ball, HAND)
+    found = ap.candidates(ball, HAND)
+    tops = [a for a in planned if a.kind == "top"]
+    assert found[: len(planned)] == planned and all(a.nudge == (0.0, 0.0) for a in planned)
+    assert len(found) == len(planned) + len(tops) * len(ap.NUDGE_DIRECTIONS)
+    for k, a in enumerate(found[len(planned) :]):
+        base, (dx, dy) = (
+            tops[k // len(ap.NUDGE_DIRECTIONS)],
+            ap.NUDGE_DIRECTIONS[k % len(ap.NUDGE_DIRECTIONS)],
+        )
+        assert a.nudge == pytest.approx((ap.NUDGE_M * dx, ap.NUDGE_M * dy))
+        # The object's centre in the hand frame moves by the nudge; nothing else changes.
+        moved = a.rotation.T @ (ball.rest_pos - np.array(a.grasp_pos))
+        planned_seat = base.rotation.T @ (ball.rest_pos - np.array(base.grasp_pos))
+        assert moved - planned_seat == pytest.approx([*a.nudge, 0.0], abs=1e-12)
+        assert (a.kind, a.preshape, a.quat, a.direction, a.seat) == (
+            base.kind,
+            base.preshape,
+            base.quat,
+            base.direction,
+            base.seat,
+        )
+        assert a.as_dict()["nudge"] == pytest.approx(list(a.nudge))
+    # The trainer's draws are the planner's alone; a side request nudges nothing.
+    assert ap.candidates(STANDING_CAN, HAND, "side") == ap.plan(STANDING_CAN, HAND, "side")
+    # A large box's tops are turned over its edges: their nudges move the seat in the turned palm.
+    cube = ObjectSpec("cube", 1.2)
+    tops = list(ap.plan(cube, HAND, "top"))
+    nudged = ap.candidates(cube, HAND, "top")[len(tops) :]
+    assert any(not a.legacy for a in nudged) and len(nudged) == len(tops) * len(ap.NUDGE_DIRECTIONS)
+    for k, a in enumerate(nudged):
+        base = tops[k // len(ap.NUDGE_DIRECTIONS)]
+        moved = a.rotation.T @ (cube.rest_pos - np.array(a.grasp_pos))
+        planned_seat = base.rotation.T @ (cube.rest_pos - np.array(base.grasp_pos))
+        assert a.quat == base.quat and moved - planned_seat == pytest.approx([*a.nudge, 0.0], abs=1e-12)
+
+
+def test_a_nudged_seat_builds_its_own_scene() -> None:
+    """env.reset places the palm where the nudged approach says, not where today's top does
+    (a palm-down approach is not today's because it is palm down)."""
+    ball = ObjectSpec("sphere", 0.75)
+    a = ap.candidates(ball, HAND, "top")[1]
+    assert a.legacy and a.nudge != (0.0, 0.0)
+    state, _ = env.reset(np.random.default_rng(0), ball, HAND, approach=a)
+    today, _ = env.reset(np.random.default_rng(0), ball, HAND)
+    assert state.scene.approach == a and today.scene.approach == ap.top(ball, HAND)
+    wrist = mujoco.mj_name2id(state.scene.model, mujoco.mjtObj.mjOBJ_BODY, "wrist")
+    shift = state.scene.model.body_pos[wrist] - today.scene.model.body_pos[wrist]
+    assert shift == pytest.approx(-(a.rotation[:, :2] @ np.array(a.nudge)), abs=1e-12)
+
+
+def test_a_grasp_tries_a_nudged_seat_where_no_planned_approach_holds() -> None:
+    app = create_app(Settings(policies=DEFAULT_POLICY.parent, cache_bytes=0))
+    body = {"object": {"shape": "sphere", "scale": 0.75}, "hand": {"finger_scale": list(HAND_B)}}
+    with TestClient(app) as c:
+        r = c.post("/grasp", json=body)
+        assert r.status_code == 200, r.text
+        out = r.json()
+    cands = out["candidates"]
+    planned = ap.plan(ObjectSpec("sphere", 0.75), HandSpec.from_scale(HAND_B))
+    assert len(cands) > len(planned)
+    assert not any(c["metrics"]["hold_success"] for c in cands[: len(planned)])
+    assert all(c["approach"]["nudge"] == [0.0, 0.0] for c in cands[: len(planned)])
+    assert out["metrics"]["hold_success"] and out["approach"] == cands[-1]["approach"]
+    assert out["approach"]["kind"] == "top" and out["approach"]["nudge"] != [0.0, 0.0]

@@ -36,7 +36,7 @@ from mimicgrasp.client import (
 )
 from mimicgrasp.client import _constants as C
 from mimicgrasp.client.cli import main as cli
-from mimicgrasp.core.approach import ATTEMPTS_DEFAULT, plan
+from mimicgrasp.core.approach import ATTEMPTS_DEFAULT, candidates
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.objects import ObjectSpec
 from mimicgrasp.core.policy import OnnxPolicy
@@ -64,11 +64,11 @@ def sdk(app_client: TestClient) -> Iterator[GraspClient]:
 def test_grasp_json_glb_and_numpy(sdk: GraspClient, policy_dir: Path, tmp_path: Path) -> None:
     res = sdk.grasp("sphere", 0.75, finger_scale=[1.0, 1.0, 1.1, 1.0, 0.9], seed=2, fps=20)
     # The typed result is the core's answer to the same request, as the wire rounds it: the
-    # planner's approaches in turn while none holds.
+    # physics check's approaches in turn while none holds.
     policy, ball = OnnxPolicy(policy_dir / "default.onnx"), ObjectSpec("sphere", 0.75)
     hand = HandSpec.from_scale([1.0, 1.0, 1.1, 1.0, 0.9])
     tried = until_held(
-        lambda a: rollout(policy, ball, hand, seed=2, approach=a), plan(ball, hand)[:ATTEMPTS_DEFAULT]
+        lambda a: rollout(policy, ball, hand, seed=2, approach=a), candidates(ball, hand)[:ATTEMPTS_DEFAULT]
     )
     core = tried[best_candidate(tried)].metrics
     assert len(res.response.candidates) == len(tried)

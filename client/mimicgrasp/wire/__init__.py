@@ -372,6 +372,11 @@ class ApproachInfo(BaseModel):
     seat: Literal["wrap", "palm"] = Field(
         "wrap", description="A wrap's object at the wrap's depth, or (from the side) against the palm."
     )
+    nudge: list[float] = Field(
+        default_factory=lambda: [0.0, 0.0],
+        description="m, hand X and Y: how far the object's seat was moved from the planner's (the physics"
+        " check's nudged seats; 0, 0 for the planner's own).",
+    )
     score: float = Field(description="The planner's geometric cost (lower ranks first).")
 
 

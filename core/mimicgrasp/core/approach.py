@@ -48,7 +48,7 @@ APPROACH_KINDS: tuple[str, ...] = get_args(ApproachKind)
 CANDIDATES_MIN, CANDIDATES_MAX = 1, 8
 # Rollouts of the planner's approaches, in its order, while none holds clean
 # (rollout.until_held; docs/DESIGN.md "Approaches": the planner's first choice is not always
-# the one that holds): every approach it has, up to the bound (it plans at most 9).
+# the one that holds), then its nudged seats from above (``candidates``), up to the bound.
 ATTEMPTS_DEFAULT = CANDIDATES_MAX
 
 N_AZIMUTHS = 8  # side approaches every 45 degrees for an object round about the vertical
@@ -75,6 +75,13 @@ SIDE_MIN_GRIP_M = 0.005
 # From the side the table does not bound the depth: a wrap is also tried with the object
 # against the palm; ranked after the wrap's depth (today's rule) among equal scores.
 SEATS: tuple[Literal["wrap", "palm"], ...] = ("wrap", "palm")
+# The physics check's last resort (``candidates``; docs/DESIGN.md "Approaches", nudges): each
+# approach from above once more with the object's seat moved this far in the palm's plane, in
+# this order of hand (X, Y) directions: towards the fingertips, the little finger, the wrist,
+# the thumb. Where the object sits in the hand decides whether fingers of other lengths close
+# on it, and no fixed seat suits every hand.
+NUDGE_M = 0.01
+NUDGE_DIRECTIONS: tuple[tuple[float, float], ...] = ((0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 0.0))
 TABLE_PROBE_STRIDE = 10  # reference frames probed for the table: every 10th and the last
 _SNAP = 1e-9
 
@@ -86,7 +93,8 @@ class Approach:
     ``azimuth``, ``roll``: rad (module doc); a top approach's azimuth is 0. ``score``: the
     geometric cost it was ranked by (lower is better). ``seat``: a wrap's object centre at
     the wrap's depth (``wrist.wrap_centre_depth``) or, from the side only, against the palm
-    (its half extent along the approach plus the clearance); a pinch's is the pinch point."""
+    (its half extent along the approach plus the clearance); a pinch's is the pinch point.
+    ``nudge``: hand (X, Y) m, how far the object's seat is moved from that (``candidates``)."""
 
     kind: Literal["top", "side"]
     preshape: Literal["pinch", "wrap"]
@@ -98,6 +106,7 @@ class Approach:
     score: float = 0.0
     distance: float = APPROACH_HEIGHT_M
     seat: Literal["wrap", "palm"] = "wrap"
+    nudge: tuple[float, float] = (0.0, 0.0)
 
     @property
     def legacy(self) -> bool:
@@ -131,6 +140,7 @@ class Approach:
             "grasp_pos": [round(v, 6) + 0.0 for v in self.grasp_pos],
             "wrist_quat": [round(v, 6) + 0.0 for v in (x, y, z, w)],
             "seat": self.seat,
+            "nudge": [round(v, 6) + 0.0 for v in self.nudge],
             "score": round(self.score, 6),
         }
 
@@ -189,6 +199,25 @@ def plan(obj: ObjectSpec, hand: HandSpec, kind: str = "auto") -> tuple[Approach,
     if kind not in APPROACH_KINDS:
         raise ValueError(f"approach must be one of {list(APPROACH_KINDS)}, got {kind!r}")
     return _plan(obj, hand, kind)
+
+
+def candidates(obj: ObjectSpec, hand: HandSpec, kind: str = "auto") -> tuple[Approach, ...]:
+    """The approaches the physics check tries (``rollout.until_held``), in its order: every one
+    of ``plan``'s, then each of its approaches from above once more for each of
+    ``NUDGE_DIRECTIONS``, the object's seat ``NUDGE_M`` that way (``nudged``). The trainer
+    draws from ``plan`` alone (docs/DESIGN.md "Approaches")."""
+    found = plan(obj, hand, kind)
+    seats = [(NUDGE_M * dx, NUDGE_M * dy) for dx, dy in NUDGE_DIRECTIONS]
+    return found + tuple(nudged(a, seat) for a in found if a.kind == "top" for seat in seats)
+
+
+def nudged(a: Approach, seat: tuple[float, float]) -> Approach:
+    """``a`` with the object's seat moved by ``seat`` (hand X, Y, m): the palm moves the other
+    way in its own plane, so nothing else about the approach changes."""
+    r = a.rotation
+    pos = np.array(a.grasp_pos) - r[:, 0] * seat[0] - r[:, 1] * seat[1]
+    nudge = (a.nudge[0] + seat[0], a.nudge[1] + seat[1])
+    return replace(a, grasp_pos=_floats(pos), nudge=nudge)
 
 
 @functools.lru_cache(maxsize=256)

@@ -595,8 +595,12 @@ def reset(
             raise InvalidInputError(f"reward setting must be one of {list(SETTINGS)}, got {setting!r}")
         setting = SETTINGS[setting]
     # The approach from above (approach.top) builds its scene (one cache entry, whatever a
-    # planned copy's score says); a palm-down approach where top turns the hand is its own.
-    today = approach is None or (approach.legacy and top(obj, hand).legacy)
+    # planned copy's score says); a palm-down approach where top turns the hand, or that
+    # places the object elsewhere in the hand (a nudge), is its own.
+    today_top = top(obj, hand)
+    today = approach is None or (
+        approach.legacy and today_top.legacy and approach.grasp_pos == today_top.grasp_pos
+    )
     scene = build_scene(hand, obj) if today else build_scene(hand, obj, approach)
     d = mujoco.MjData(scene.model)
     q0 = np.clip(ref.dof[0] + rng.uniform(-init_noise, init_noise, N_DOFS), DOF_LOWER, DOF_UPPER)

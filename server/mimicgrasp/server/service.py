@@ -14,7 +14,7 @@ import numpy as np
 import orjson
 
 from mimicgrasp.core import animation, gltf
-from mimicgrasp.core.approach import Approach, plan, top
+from mimicgrasp.core.approach import Approach, candidates, top
 from mimicgrasp.core.errors import InvalidInputError, PolicyOutputError
 from mimicgrasp.core.hand import HandSpec
 from mimicgrasp.core.joints import DOF_NAMES, FINGERS, JOINT_NAMES
@@ -101,12 +101,13 @@ class PolicyRegistry:
 
 def approaches(req: GraspRequest) -> tuple[Approach, ...]:
     """The approaches of the request's kind it may simulate, best first (docs/API.md
-    "Approaches"): the planner's best ``max(candidates, attempts)``, planned for the object the
-    right hand simulates (a left hand's is the mirrored one); fewer where the planner finds
-    fewer distinct ones. InvalidInputError (422) where none."""
+    "Approaches"): the first ``max(candidates, attempts)`` of the physics check's order
+    (``approach.candidates``: the planner's, then its nudged seats from above), planned for the
+    object the right hand simulates (a left hand's is the mirrored one); fewer where there are
+    fewer. InvalidInputError (422) where none."""
     obj = object_spec(req.object)
     sim_obj = obj if req.hand.side == "right" else mirror_object(obj)
-    found = plan(sim_obj, HandSpec.from_scale(req.hand.finger_scale), req.approach)
+    found = candidates(sim_obj, HandSpec.from_scale(req.hand.finger_scale), req.approach)
     if not found:
         raise InvalidInputError(
             f"approach: no {req.approach!r} approach reaches this object (the hand would go through "

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from mimicgrasp.core import meshes
-from mimicgrasp.core.approach import ATTEMPTS_DEFAULT, plan
+from mimicgrasp.core.approach import ATTEMPTS_DEFAULT, NUDGE_M, candidates
 from mimicgrasp.core.baselines import CurlUntilContactPolicy, ReplayPolicy
 from mimicgrasp.core.hand import HAND_PRESETS, HandSpec
 from mimicgrasp.core.objects import MESH, SHAPES, ObjectSpec
@@ -89,8 +89,8 @@ OBJECTS: dict[str, ObjectSpec] = {
 
 PLANNER_NOTE = (
     "From above: the paper's approach. The planner: as `POST /grasp` answers by default, the"
-    " planner's approaches in its order while none holds, at most"
-    f' {ATTEMPTS_DEFAULT} rollouts (docs/API.md "Approaches", `attempts`).'
+    f" planner's approaches in its order, then its seats from above nudged {NUDGE_M * 100:g} cm,"
+    f' while none holds, at most {ATTEMPTS_DEFAULT} rollouts (docs/API.md "Approaches", `attempts`).'
 )
 EVAL_DECOMPOSE_S = 600.0  # s: the convex decomposition's wall-clock bound for a manifest's mesh
 MESH_KEY = "mesh:"  # a Cell.obj naming a file of a mesh manifest: "mesh:<path>"
@@ -212,7 +212,7 @@ def run_cell(args: tuple[Cell, int]) -> CellResult:
         if cell.approach == "auto":  # as the service answers: the planner's, physics-checked in turn
             tried = until_held(
                 lambda a: rollout(policy, obj, hand, seed=s, approach=a),  # noqa: B023 (called here)
-                plan(obj, hand, "auto")[:ATTEMPTS_DEFAULT],
+                candidates(obj, hand, "auto")[:ATTEMPTS_DEFAULT],
             )
             m = tried[best_candidate(tried)].metrics
         else:
@@ -246,9 +246,10 @@ def _mean(
     shapes: Sequence[str],
     scales: Sequence[float],
     hand: str = "normal",
+    approach: str = "",
 ) -> CellResult:
-    rs = [results[Cell(pol, s, lam, hand)] for s in shapes for lam in scales]
-    return _aggregate(Cell(pol, "+".join(shapes), -1.0, hand), rs)
+    rs = [results[Cell(pol, s, lam, hand, "", approach)] for s in shapes for lam in scales]
+    return _aggregate(Cell(pol, "+".join(shapes), -1.0, hand, "", approach), rs)
 
 
 def _row(label: str, r: CellResult, paper: tuple[float, float] | None = None) -> str:
@@ -310,12 +311,26 @@ def report(
                 )
             )
     out += ["", "## Retargeted hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", HEADER]
+    served = any(c.approach == "auto" and c.hand != "normal" for c in results)
     for hand in HANDS:
         for label, pol in pols.items():
             out.append(_row(f"{hand} hand, {label}", _mean(results, pol, SHAPES, TRAIN_SCALES, hand)))
-    out += ["", "## Other hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", HEADER]
+        if served:
+            out.append(
+                _row(f"{hand} hand, the planner", _mean(results, default, SHAPES, TRAIN_SCALES, hand, "auto"))
+            )
+    out += ["", "## Other hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", PLANNER_NOTE]
+    out += ["", HEADER]
     for hand in OTHER_HANDS:
         out.append(_row(f"{hand} hand, learned", _mean(results, default, SHAPES, TRAIN_SCALES, hand)))
+    for hand in OTHER_HANDS if served else ():
+        out.append(
+            _row(f"{hand} hand, the planner", _mean(results, default, SHAPES, TRAIN_SCALES, hand, "auto"))
+        )
+    for approach in ("", "auto") if served else ():
+        rs = [_mean(results, default, SHAPES, TRAIN_SCALES, h, approach) for h in OTHER_HANDS]
+        how = "the planner's approach" if approach else "from above"
+        out.append(_row(f"every other hand, {how}", _aggregate(rs[0].cell, rs)))
     out += [
         "",
         "## Sized objects (the standard hand; eta normalised by each object's characteristic size)",
@@ -331,9 +346,7 @@ def report(
         rs = [r for name, r in sized.items() if OBJECTS[name].shape == family]
         out.append(_row(f"every {family}", _aggregate(rs[0].cell, rs)))
     planned = [
-        results[c]
-        for c in results
-        if c.policy == default and c.approach == "auto" and not c.obj.startswith(MESH_KEY)
+        results[c] for c in results if c.policy == default and c.approach == "auto" and c.obj in OBJECTS
     ]
     for name in OBJECTS if planned else ():
         out.append(_row(f"{name}, the planner", results[object_cell(default, name, approach="auto")]))
@@ -380,7 +393,13 @@ def eval_plan(default: str, ablation: dict[str, str], mesh_entries: Sequence[Mes
     cells: list[Cell] = []
     for pol in (default, "replay", "curl"):
         cells += [Cell(pol, *c) for group in TARGET_GROUPS.values() for c in group]
-    cells += [Cell(default, s, lam, h) for h in OTHER_HANDS for s in SHAPES for lam in TRAIN_SCALES]
+    cells += [
+        Cell(default, s, lam, h, "", a)
+        for h in (*HANDS, *OTHER_HANDS)
+        for s in SHAPES
+        for lam in TRAIN_SCALES
+        for a in ("", "auto")
+    ]
     cells += [object_cell(default, name, approach=a) for name in OBJECTS for a in ("", "auto")]
     cells += [mesh_cell(default, e, a) for e in mesh_entries for a in ("", "auto")]
     for path in ablation.values():

@@ -112,7 +112,7 @@ def sample_task(rng: np.random.Generator, task: TaskConfig) -> tuple[ObjectSpec,
             hand = HandSpec.from_scale([round(float(v), 2) for v in rng.uniform(flo, fhi, 5)])
     approach = None
     if task.approach_share and rng.random() < task.approach_share:
-        options = plan(obj, hand, "auto")[: task.approach_candidates]
+        options = plan(obj, hand, "auto")[: task.approach_candidates]  # not its nudges (candidates)
         approach = options[int(rng.integers(len(options)))]
     return obj, hand, approach
 
