@@ -65,6 +65,15 @@ def test_readme_headline_table_is_the_evaluation_reports() -> None:
         "cubes / cylinders": ["cube, learned", "cylinder, learned"],
         "lambda 0.3 / 1.2": ["lambda 0.3, learned", "lambda 1.2, learned"],
         "short / long / mixed hands": ["short hand, learned", "long hand, learned", "mixed hand, learned"],
+        "the same hands, as served": [
+            "short hand, the planner",
+            "long hand, the planner",
+            "mixed hand, the planner",
+        ],
+        "the report's six other hands": [
+            "every other hand, from above",
+            "every other hand, the planner's approach",
+        ],
     }
     table = README.split("## The default policy", 1)[1].split("\n\n", 2)[1]
     found = 0

@@ -702,8 +702,9 @@ def model_card(path: str, results: dict[Cell, CellResult], sphere_only: bool, me
         stages = json.loads(meta["stages"])
         cfg = json.loads(meta.get("training_config", "{}"))
         task = cfg.get("task", {})
+        n = f"{len(stages)} stage{'' if len(stages) == 1 else 's'}"
         lines += [
-            f"- one network, trained by `mimicgrasp-train {Path(path).stem}` in {len(stages)} stages with "
+            f"- one network, trained by `mimicgrasp-train {Path(path).stem}` in {n} with "
             f"code {meta.get('code_version', '?')}, torch {meta.get('torch_version', '?')}, on "
             f"{meta.get('training_machine', '?')}:",
             *(f"  - preset `{st['preset']}`: {st['steps']:,} steps in {st['minutes']} min" for st in stages),
