@@ -597,9 +597,8 @@ def reset(
     # The approach from above (approach.top) builds its scene (one cache entry, whatever a
     # planned copy's score says); a palm-down approach where top turns the hand, or that
     # places the object elsewhere in the hand (a nudge), is its own.
-    today_top = top(obj, hand)
     today = approach is None or (
-        approach.legacy and today_top.legacy and approach.grasp_pos == today_top.grasp_pos
+        approach.legacy and (t := top(obj, hand)).legacy and approach.grasp_pos == t.grasp_pos
     )
     scene = build_scene(hand, obj) if today else build_scene(hand, obj, approach)
     d = mujoco.MjData(scene.model)
