@@ -78,27 +78,27 @@ def test_cors_headers_on_hits(app_client: TestClient) -> None:
         assert r.headers["access-control-allow-origin"] == "https://game.example"
 
 
+def _cube(seed: int) -> bytes:
+    return orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": seed, "attempts": 1})
+
+
 def test_the_cache_is_bounded_in_bytes(policy_dir: Path) -> None:
     """Room for two JSON answers: a third evicts the least recently used, and the bytes held
     never pass the bound (one rollout an answer: ``attempts`` 1)."""
     with TestClient(create_app(Settings(policies=policy_dir, cache_bytes=1 << 20))) as c:
-        cube = {"object": {"shape": "cube", "scale": 0.6}, "seed": 0, "attempts": 1}
-        one = c.post("/grasp", content=orjson.dumps(cube), headers=JSON)
+        one = c.post("/grasp", content=_cube(0), headers=JSON)
         size = len(one.content) + 200  # cache.ENTRY_OVERHEAD
     bound = 2 * size + size // 2
     app = create_app(Settings(policies=policy_dir, cache_bytes=bound))
     with TestClient(app) as c:
         cache = app.state.mimicgrasp.cache
         for seed in range(4):
-            body = orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": seed, "attempts": 1})
-            assert c.post("/grasp", content=body, headers=JSON).status_code == 200
+            assert c.post("/grasp", content=_cube(seed), headers=JSON).status_code == 200
             assert cache.bytes <= bound
         assert len(cache) == 2
         rollouts = _rollouts(c)
-        last = orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": 3, "attempts": 1})
-        c.post("/grasp", content=last, headers=JSON)
-        first = orjson.dumps({"object": {"shape": "cube", "scale": 0.6}, "seed": 0, "attempts": 1})
-        c.post("/grasp", content=first, headers=JSON)
+        c.post("/grasp", content=_cube(3), headers=JSON)
+        c.post("/grasp", content=_cube(0), headers=JSON)
         assert _rollouts(c) == rollouts + 1  # seed 3 a hit, seed 0 evicted long ago
 
 

@@ -201,6 +201,7 @@ def plan(obj: ObjectSpec, hand: HandSpec, kind: str = "auto") -> tuple[Approach,
     return _plan(obj, hand, kind)
 
 
+@functools.lru_cache(maxsize=256)
 def candidates(obj: ObjectSpec, hand: HandSpec, kind: str = "auto") -> tuple[Approach, ...]:
     """The approaches the physics check tries (``rollout.until_held``), in its order: every one
     of ``plan``'s, then each of its approaches from above once more for each of

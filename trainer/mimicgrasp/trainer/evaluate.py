@@ -321,16 +321,15 @@ def report(
             )
     out += ["", "## Other hands, unchanged policy (all shapes, lambda 0.5, 0.75, 1.0)", "", PLANNER_NOTE]
     out += ["", HEADER]
+    kinds = ("", "auto") if served else ("",)
+    each = {(h, a): _mean(results, default, SHAPES, TRAIN_SCALES, h, a) for h in OTHER_HANDS for a in kinds}
     for hand in OTHER_HANDS:
-        out.append(_row(f"{hand} hand, learned", _mean(results, default, SHAPES, TRAIN_SCALES, hand)))
-    for hand in OTHER_HANDS if served else ():
-        out.append(
-            _row(f"{hand} hand, the planner", _mean(results, default, SHAPES, TRAIN_SCALES, hand, "auto"))
-        )
-    for approach in ("", "auto") if served else ():
-        rs = [_mean(results, default, SHAPES, TRAIN_SCALES, h, approach) for h in OTHER_HANDS]
-        how = "the planner's approach" if approach else "from above"
-        out.append(_row(f"every other hand, {how}", _aggregate(rs[0].cell, rs)))
+        out.append(_row(f"{hand} hand, learned", each[hand, ""]))
+    if served:
+        out += [_row(f"{hand} hand, the planner", each[hand, "auto"]) for hand in OTHER_HANDS]
+        for approach, how in (("", "from above"), ("auto", "the planner's approach")):
+            rs = [each[h, approach] for h in OTHER_HANDS]
+            out.append(_row(f"every other hand, {how}", _aggregate(rs[0].cell, rs)))
     out += [
         "",
         "## Sized objects (the standard hand; eta normalised by each object's characteristic size)",
